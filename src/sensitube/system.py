@@ -1,0 +1,460 @@
+r"""The closed loop of a robot and its controller, and its sensitivities (paper Sect. II).
+
+A robot :math:`\dot q = f(q, u, p)` (eq. 1) runs a controller with internal state
+:math:`\xi` (eq. 3),
+
+.. math::
+
+    \dot\xi = g(q, \xi, r, p_n), \qquad u = h(q, \xi, r, p_n),
+
+which tracks a reference :math:`r(t)` using the *nominal* parameters :math:`p_n`.
+The closed loop is :math:`\dot x = F(x, r, p, p_n)` with :math:`x = (q, \xi)`.
+
+Sensitivities
+-------------
+With :math:`\gamma = (p, q_0)` the uncertain quantities, the sensitivity
+:math:`S = \partial x / \partial \gamma = [\Pi\ \Psi; \Pi_\xi\ \Psi_\xi]` obeys the
+variational equations (eqs. 5, 8, 12)
+
+.. math::
+
+    \dot S = \frac{\partial F}{\partial x} S + \frac{\partial F}{\partial p} [I\ 0],
+    \qquad S(0) = \begin{bmatrix} 0 & I \\ 0 & 0 \end{bmatrix},
+
+and the input sensitivities are :math:`[\Theta\ \Phi] = \partial h/\partial x\, S`
+(eqs. 5 and 10). Only the plant's parameters are differentiated: the controller keeps
+:math:`p_n`.
+
+Discretisation
+--------------
+Both the closed loop and the variational equations are integrated with the classical
+fixed-step RK4, stage by stage, with the Jacobians evaluated at the nominal stage
+points. For an explicit Runge-Kutta scheme this *is* the derivative of the discrete
+map :math:`x_{k+1} = \Phi_{RK4}(x_k)`, so :meth:`ClosedLoopSystem.propagate` returns
+the exact sensitivities of :meth:`ClosedLoopSystem.simulate` at the same ``dt`` (up to
+round-off), not an approximation of them.
+
+The reference enters at the RK4 stage times :math:`t_k, t_k + dt/2, t_k + dt`. A
+callable reference is evaluated exactly there; a sampled reference ``(N+1, n_r)`` is
+interpolated linearly between samples for the midpoint stages.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from . import _codegen
+from ._validation import (
+    as_batch,
+    as_count,
+    as_finite_array,
+    as_positive_float,
+    as_vector,
+    check_names,
+)
+from .trajectory import Trajectory
+
+__all__ = ["ClosedLoopSystem", "DivergenceError", "stage_times"]
+
+
+class DivergenceError(RuntimeError):
+    """The closed loop produced a non-finite state.
+
+    Attributes
+    ----------
+    step : int
+        Index of the first grid time whose state is not finite.
+    time : float
+        The corresponding time in seconds.
+    sample : int or None
+        Batch index of the first diverging sample, for batched simulations.
+    """
+
+    def __init__(self, step: int, time: float, sample: int | None = None):
+        self.step, self.time, self.sample = step, time, sample
+        where = "" if sample is None else f" for sample {sample}"
+        super().__init__(
+            f"closed loop diverged{where}: non-finite state at step {step} (t = {time:.4g} s)"
+        )
+
+
+def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grid times ``t_k = k dt`` (``N+1``) and RK4 midpoint times ``t_k + dt/2`` (``N``)."""
+    grid = dt * np.arange(n_steps + 1)
+    return grid, grid[:-1] + 0.5 * dt
+
+
+def _column(name: str, value, size: int, kind) -> ca.SX | ca.MX:
+    """Check a user callable's return value and make it a column of ``size`` entries."""
+    if isinstance(value, (list, tuple)):
+        value = ca.vertcat(*value)
+    if isinstance(value, np.ndarray) or isinstance(value, (int, float)):
+        value = kind(ca.DM(value))
+    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        raise TypeError(f"{name} must return a CasADi column vector, got {type(value).__name__}")
+    if value.numel() != size or (value.shape[1] != 1 and value.shape[0] != 1):
+        raise ValueError(f"{name} must return a vector of length {size}, got shape {value.shape}")
+    return ca.reshape(value, size, 1)
+
+
+def _call(function, *args):
+    """Call a Python callable or a casadi.Function with CasADi arguments."""
+    if isinstance(function, ca.Function):
+        result = function(*args)
+        return result[0] if isinstance(result, (list, tuple)) else result
+    return function(*args)
+
+
+class ClosedLoopSystem:
+    r"""A robot (eq. 1) in closed loop with its controller (eq. 3).
+
+    Parameters
+    ----------
+    dynamics : callable ``(q, u, p) -> dq/dt``
+        The robot, eq. (1). Takes and returns CasADi column vectors.
+    control : callable ``(q, xi, r, p_n) -> u``
+        The control law ``h``; ``p_n`` is the controller's nominal parameter vector.
+    n_q, n_u, n_p, n_r : int
+        Sizes of the state, input, parameter vector and reference.
+    controller_dynamics : callable ``(q, xi, r, p_n) -> dxi/dt``, optional
+        The controller's internal dynamics ``g`` (e.g. integral action); required
+        when ``n_xi > 0``.
+    n_xi : int
+        Size of the controller state.
+    state_names, input_names, parameter_names : sequence of str, optional
+        Names used in figures and error messages.
+    compile : bool, optional
+        Evaluate through generated C compiled once and cached by content hash
+        (see :mod:`sensitube._codegen`). Defaults to the environment variable
+        ``SENSITUBE_COMPILE`` (``1`` to enable), else off.
+
+    Notes
+    -----
+    The callables may be Python functions of CasADi symbols or ``casadi.Function``
+    objects. They are traced once with ``casadi.SX`` symbols (falling back to ``MX``).
+    """
+
+    def __init__(
+        self,
+        dynamics: Callable,
+        control: Callable,
+        n_q: int,
+        n_u: int,
+        n_p: int,
+        n_r: int,
+        controller_dynamics: Callable | None = None,
+        n_xi: int = 0,
+        state_names=None,
+        input_names=None,
+        parameter_names=None,
+        compile: bool | None = None,
+    ):
+        self.n_q = as_count("n_q", n_q)
+        self.n_u = as_count("n_u", n_u)
+        self.n_p = as_count("n_p", n_p, minimum=0)
+        self.n_r = as_count("n_r", n_r, minimum=0)
+        self.n_xi = as_count("n_xi", n_xi, minimum=0)
+        for name, value in (("dynamics", dynamics), ("control", control)):
+            if not callable(value):
+                raise TypeError(f"{name} must be callable or a casadi.Function")
+        if self.n_xi > 0 and controller_dynamics is None:
+            raise ValueError(f"controller_dynamics is required when n_xi = {self.n_xi} > 0")
+        if controller_dynamics is not None and not callable(controller_dynamics):
+            raise TypeError("controller_dynamics must be callable or a casadi.Function")
+        self.state_names = check_names("state_names", state_names, self.n_q, "q")
+        self.input_names = check_names("input_names", input_names, self.n_u, "u")
+        self.parameter_names = check_names("parameter_names", parameter_names, self.n_p, "p")
+        if compile is None:
+            compile = os.environ.get("SENSITUBE_COMPILE", "0") == "1"
+        self.compile = bool(compile)
+        try:
+            self._build(dynamics, control, controller_dynamics, ca.SX)
+        except (TypeError, ValueError):
+            raise
+        except Exception:  # an MX-only construct in a user callable
+            self._build(dynamics, control, controller_dynamics, ca.MX)
+
+    # ------------------------------------------------------------------ symbolic model
+    @property
+    def n_x(self) -> int:
+        """Size of the closed-loop state ``x = (q, xi)``."""
+        return self.n_q + self.n_xi
+
+    @property
+    def n_gamma(self) -> int:
+        """Number of uncertain quantities ``gamma = (p, q0)``."""
+        return self.n_p + self.n_q
+
+    def _build(self, dynamics, control, controller_dynamics, kind):
+        q, xi = kind.sym("q", self.n_q), kind.sym("xi", self.n_xi)
+        r, p, p_n = kind.sym("r", self.n_r), kind.sym("p", self.n_p), kind.sym("p_n", self.n_p)
+        u = _column("control", _call(control, q, xi, r, p_n), self.n_u, kind)
+        qdot = _column("dynamics", _call(dynamics, q, u, p), self.n_q, kind)
+        if self.n_xi:
+            xidot = _column(
+                "controller_dynamics", _call(controller_dynamics, q, xi, r, p_n), self.n_xi, kind
+            )
+        else:
+            xidot = kind(0, 1)
+        x = ca.vertcat(q, xi)
+        rhs = ca.vertcat(qdot, xidot)
+        #: ``F(x, r, p, p_n) -> dx/dt``: the closed loop.
+        self.closed_loop = ca.Function("closed_loop", [x, r, p, p_n], [rhs],
+                                       ["x", "r", "p", "p_n"], ["xdot"])
+        #: ``h(x, r, p_n) -> (u, du/dx)``: the control law and its Jacobian.
+        self.control_law = ca.Function(
+            "control_law", [x, r, p_n], [u, ca.jacobian(u, x)], ["x", "r", "p_n"], ["u", "du_dx"]
+        )
+        # Variational right-hand side dS/dt = F_x S + F_p [I 0] (eqs. 5, 8, 12).
+        S = kind.sym("S", self.n_x, self.n_gamma)
+        dS = ca.mtimes(ca.jacobian(rhs, x), S)
+        if self.n_p:
+            dS[:, : self.n_p] += ca.jacobian(rhs, p)
+        self._variational = ca.Function("variational", [x, S, r, p, p_n], [rhs, dS])
+        self._kind = kind
+
+    def _rk4(self, rhs, state, stage_refs, dt):
+        """One classical RK4 step of ``rhs(state, r)`` with the given stage references."""
+        r0, rm, r1 = stage_refs
+        k1 = rhs(state, r0)
+        k2 = rhs([s + 0.5 * dt * k for s, k in zip(state, k1)], rm)
+        k3 = rhs([s + 0.5 * dt * k for s, k in zip(state, k2)], rm)
+        k4 = rhs([s + dt * k for s, k in zip(state, k3)], r1)
+        return [
+            s + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d)
+            for s, a, b, c, d in zip(state, k1, k2, k3, k4)
+        ]
+
+    def _stage_symbols(self):
+        kind = self._kind
+        rr = kind.sym("rr", 3 * self.n_r)
+        refs = (rr[: self.n_r], rr[self.n_r : 2 * self.n_r], rr[2 * self.n_r :])
+        return rr, refs, kind.sym("p", self.n_p), kind.sym("p_n", self.n_p), kind.sym("dt")
+
+    @cached_property
+    def step_function(self) -> ca.Function:
+        """``(x, rr, p, p_n, dt) -> x_next``: one RK4 step of the closed loop.
+
+        ``rr = [r(t_k); r(t_k + dt/2); r(t_k + dt)]`` stacks the stage references.
+        """
+        x = self._kind.sym("x", self.n_x)
+        rr, refs, p, p_n, dt = self._stage_symbols()
+        (x_next,) = self._rk4(lambda s, r: [self.closed_loop(s[0], r, p, p_n)], [x], refs, dt)
+        return self._finish(ca.Function("rk4_step", [x, rr, p, p_n, dt], [x_next],
+                                        ["x", "rr", "p", "p_n", "dt"], ["x_next"]))
+
+    @cached_property
+    def sensitivity_step_function(self) -> ca.Function:
+        """``(x, S, rr, p, dt) -> (x_next, S_next)``: RK4 of the closed loop and eqs. (5, 8, 12).
+
+        The controller is at the nominal parameters, ``p_n = p`` (Sect. II).
+        """
+        x, S = self._kind.sym("x", self.n_x), self._kind.sym("S", self.n_x, self.n_gamma)
+        rr, refs, p, _, dt = self._stage_symbols()
+
+        def rhs(state, r):
+            return list(self._variational(state[0], state[1], r, p, p))
+
+        x_next, S_next = self._rk4(rhs, [x, S], refs, dt)
+        return self._finish(ca.Function("rk4_sensitivity_step", [x, S, rr, p, dt],
+                                        [x_next, S_next], ["x", "S", "rr", "p", "dt"],
+                                        ["x_next", "S_next"]))
+
+    @cached_property
+    def input_function(self) -> ca.Function:
+        """``(x, S, r, p_n) -> (u, [Theta Phi])`` on the grid (eqs. 5 and 10)."""
+        x, S = self._kind.sym("x", self.n_x), self._kind.sym("S", self.n_x, self.n_gamma)
+        r, p_n = self._kind.sym("r", self.n_r), self._kind.sym("p_n", self.n_p)
+        u, du_dx = self.control_law(x, r, p_n)
+        return self._finish(ca.Function("input_sensitivity", [x, S, r, p_n],
+                                        [u, ca.mtimes(du_dx, S)]))
+
+    def _finish(self, function: ca.Function) -> ca.Function:
+        if self._kind is ca.SX:
+            function = function.expand() if not function.is_a("SXFunction") else function
+        return _codegen.compiled(function) if self.compile else function
+
+    def simulation_function(self, n_steps: int) -> ca.Function:
+        """``(x0, RR, p, p_n, dt) -> X``: ``n_steps`` RK4 steps, ``X`` is ``n_x x N``.
+
+        ``RR`` is ``3 n_r x N`` (see :meth:`reference_stages`); ``p``, ``p_n`` and ``dt``
+        are held over the horizon, so the function maps cleanly over a batch.
+        """
+        steps = self.step_function.mapaccum("simulate_steps", n_steps)
+        x0, RR = ca.MX.sym("x0", self.n_x), ca.MX.sym("RR", 3 * self.n_r, n_steps)
+        p, p_n, dt = ca.MX.sym("p", self.n_p), ca.MX.sym("p_n", self.n_p), ca.MX.sym("dt")
+        return ca.Function("simulate", [x0, RR, p, p_n, dt], [steps(x0, RR, p, p_n, dt)],
+                           ["x0", "RR", "p", "p_n", "dt"], ["X"])
+
+    def propagation_function(self, n_steps: int) -> ca.Function:
+        """``(x0, S0, RR, p, dt) -> (X, S)``: the nominal and its sensitivities over
+        ``n_steps``; ``S`` stacks the ``n_x x n_gamma`` blocks horizontally.
+
+        Works with ``casadi.MX`` arguments, so a planner can differentiate through it.
+        """
+        steps = self.sensitivity_step_function.mapaccum("propagate_steps", n_steps, 2)
+        x0, S0 = ca.MX.sym("x0", self.n_x), ca.MX.sym("S0", self.n_x, self.n_gamma)
+        RR, p, dt = ca.MX.sym("RR", 3 * self.n_r, n_steps), ca.MX.sym("p", self.n_p), ca.MX.sym("dt")
+        return ca.Function("propagate", [x0, S0, RR, p, dt], steps(x0, S0, RR, p, dt),
+                           ["x0", "S0", "RR", "p", "dt"], ["X", "S"])
+
+    # ------------------------------------------------------------------ references
+    def reference_stages(self, reference, dt: float, n_steps: int) -> np.ndarray:
+        """Stage references ``(N, 3 n_r)``: rows ``[r(t_k), r(t_k + dt/2), r(t_k + dt)]``.
+
+        ``reference`` is a callable ``r(t)`` (CasADi or float in, length-``n_r`` out)
+        or an ``(N+1, n_r)`` array of samples, linearly interpolated at midpoints.
+        """
+        grid, mid = stage_times(dt, n_steps)
+        if callable(reference):
+            values = self._evaluate_reference(reference, np.concatenate([grid, mid]))
+            on_grid, at_mid = values[: n_steps + 1], values[n_steps + 1 :]
+        else:
+            on_grid = as_finite_array("reference", reference)
+            if on_grid.ndim == 1 and self.n_r == 1:
+                on_grid = on_grid[:, None]
+            if on_grid.shape != (n_steps + 1, self.n_r):
+                raise ValueError(
+                    f"reference samples must have shape (n_steps+1, n_r) = "
+                    f"({n_steps + 1}, {self.n_r}), got {on_grid.shape}"
+                )
+            at_mid = 0.5 * (on_grid[:-1] + on_grid[1:])
+        return np.hstack([on_grid[:-1], at_mid, on_grid[1:]])
+
+    def _evaluate_reference(self, reference, times: np.ndarray) -> np.ndarray:
+        t = ca.SX.sym("t")
+        try:
+            symbolic = reference(t)
+        except Exception:  # not CasADi-traceable: evaluate it at each stage time
+            values = [np.asarray(reference(float(ti)), dtype=float).reshape(-1) for ti in times]
+            if any(v.size != self.n_r for v in values):
+                raise ValueError(f"reference(t) must return {self.n_r} values") from None
+            values = np.array(values)
+        else:
+            expr = _column("reference", symbolic, self.n_r, ca.SX)
+            function = ca.Function("reference", [t], [expr]).map(times.size)
+            values = np.array(function(times[None, :])).T
+        if not np.all(np.isfinite(values)):
+            bad = int(np.argmax(~np.all(np.isfinite(values), axis=1)))
+            raise ValueError(f"reference(t) is not finite at t = {times[bad]:.4g} s")
+        return values
+
+    # ------------------------------------------------------------------ evaluation
+    def _check_horizon(self, dt, n_steps):
+        return as_positive_float("dt", dt), as_count("n_steps", n_steps)
+
+    def _check_divergence(self, states: np.ndarray, dt: float):
+        """Raise :class:`DivergenceError` at the first non-finite state (batch, time, ...)."""
+        finite = np.all(np.isfinite(states.reshape(states.shape[0], states.shape[1], -1)), axis=2)
+        if finite.all():
+            return
+        sample, step = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 1])]
+        raise DivergenceError(int(step), float(step * dt), int(sample) if states.shape[0] > 1
+                              else None)
+
+    def propagate(self, q0, p, reference, dt: float, n_steps: int) -> Trajectory:
+        """Integrate the nominal closed loop and all its sensitivities (eqs. 5, 8-12).
+
+        Parameters
+        ----------
+        q0 : array (n_q,)
+            Nominal initial state; the controller state starts at zero.
+        p : array (n_p,)
+            Nominal parameters, used by both the plant and the controller.
+        reference : callable or array (N+1, n_r)
+            The reference ``r(t)``.
+        dt : float
+            RK4 step in seconds.
+        n_steps : int
+            Number of steps ``N``.
+
+        Returns
+        -------
+        Trajectory
+            With ``Pi (N+1, n_q, n_p)``, ``Psi (N+1, n_q, n_q)``, ``Theta (N+1, n_u, n_p)``,
+            ``Phi (N+1, n_u, n_q)``, ``Pi_xi``, ``Psi_xi``; ``Pi(0) = 0``, ``Psi(0) = I``.
+        """
+        dt, n_steps = self._check_horizon(dt, n_steps)
+        q0 = as_vector("q0", q0, self.n_q)
+        p = as_vector("p", p, self.n_p)
+        stages = self.reference_stages(reference, dt, n_steps)
+        x0 = np.concatenate([q0, np.zeros(self.n_xi)])
+        S0 = np.zeros((self.n_x, self.n_gamma))
+        S0[: self.n_q, self.n_p :] = np.eye(self.n_q)
+        X, S = self.propagation_function(n_steps)(x0, S0, stages.T, p, dt)
+        x = np.vstack([x0, np.array(X).T])
+        S = np.concatenate(
+            [S0[None], np.array(S).reshape(self.n_x, n_steps, self.n_gamma).transpose(1, 0, 2)]
+        )
+        self._check_divergence(np.concatenate([x[None], S.reshape(1, n_steps + 1, -1)], 2), dt)
+        grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
+        inputs = self.input_function.map(n_steps + 1)
+        U, dU = inputs(x.T, ca.DM(S.transpose(1, 0, 2).reshape(self.n_x, -1)), grid_refs.T, p)
+        u = np.array(U).T
+        dU = np.array(dU).reshape(self.n_u, n_steps + 1, self.n_gamma).transpose(1, 0, 2)
+        n_p, n_q = self.n_p, self.n_q
+        return Trajectory(
+            t=dt * np.arange(n_steps + 1), q=x[:, :n_q], xi=x[:, n_q:], u=u,
+            p=p, p_controller=p,
+            Pi=S[:, :n_q, :n_p], Psi=S[:, :n_q, n_p:],
+            Pi_xi=S[:, n_q:, :n_p], Psi_xi=S[:, n_q:, n_p:],
+            Theta=dU[:, :, :n_p], Phi=dU[:, :, n_p:],
+            state_names=self.state_names, input_names=self.input_names,
+            parameter_names=self.parameter_names,
+        )
+
+    def simulate(self, q0, p, reference, dt: float, n_steps: int, p_controller=None,
+                 xi0=None) -> Trajectory:
+        """Simulate the nonlinear closed loop, plant at ``p`` and controller at ``p_controller``.
+
+        ``q0 (n_q,)`` or ``(B, n_q)`` and ``p (n_p,)`` or ``(B, n_p)`` (likewise
+        ``p_controller``, default ``p``) give a batch of ``B`` simulations, evaluated in
+        one compiled CasADi call (mapped over samples, ``mapaccum`` over time). Batched
+        results carry a leading batch axis: ``q (B, N+1, n_q)``, ``u (B, N+1, n_u)``.
+
+        Raises
+        ------
+        DivergenceError
+            When a state becomes non-finite; it names the step and the sample.
+        """
+        dt, n_steps = self._check_horizon(dt, n_steps)
+        q0, batched_q = as_batch("q0", q0, self.n_q)
+        p, batched_p = as_batch("p", p, self.n_p)
+        if p_controller is None:
+            p_c, batched_c = p, batched_p
+        else:
+            p_c, batched_c = as_batch("p_controller", p_controller, self.n_p)
+        xi_0, batched_xi = as_batch("xi0", np.zeros(self.n_xi) if xi0 is None else xi0, self.n_xi)
+        sizes = {a.shape[0] for a in (q0, p, p_c, xi_0) if a.shape[0] > 1}
+        if len(sizes) > 1:
+            raise ValueError(f"batch sizes of q0, p, p_controller and xi0 disagree: {sorted(sizes)}")
+        batch = sizes.pop() if sizes else 1
+        batched = batched_q or batched_p or batched_c or batched_xi
+        stages = self.reference_stages(reference, dt, n_steps)
+        x0 = np.hstack([np.broadcast_to(q0, (batch, self.n_q)),
+                        np.broadcast_to(xi_0, (batch, self.n_xi))])
+        P = np.broadcast_to(p, (batch, self.n_p))
+        P_c = np.broadcast_to(p_c, (batch, self.n_p))
+        simulation = self.simulation_function(n_steps)
+        if batch > 1:
+            simulation = simulation.map(batch, "thread", os.cpu_count() or 1)
+        X = np.array(simulation(x0.T, stages.T, P.T, P_c.T, dt))
+        x = np.concatenate([x0[:, None, :],
+                            X.reshape(self.n_x, batch, n_steps).transpose(1, 2, 0)], axis=1)
+        self._check_divergence(x, dt)
+        grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
+        controls = self.control_law.map((n_steps + 1) * batch)
+        U = np.array(controls(x.reshape(-1, self.n_x).T, np.tile(grid_refs.T, (1, batch)),
+                              np.repeat(P_c, n_steps + 1, axis=0).T)[0]).T
+        u = U.reshape(batch, n_steps + 1, self.n_u)
+        result = dict(q=x[..., : self.n_q], xi=x[..., self.n_q :], u=u, p=P, p_controller=P_c)
+        if not batched:
+            result = {key: value[0] for key, value in result.items()}
+        return Trajectory(t=dt * np.arange(n_steps + 1), state_names=self.state_names,
+                          input_names=self.input_names, parameter_names=self.parameter_names,
+                          **result)

@@ -1,0 +1,252 @@
+r"""Tubes from sensitivities (paper Sect. III).
+
+The uncertain quantities :math:`\gamma = (p, q_0)` deviate by
+:math:`\Delta\gamma = W^{1/2}\sigma` with :math:`\|\sigma\| \le 1` (eq. 13),
+:math:`W = \mathrm{diag}(\Delta\gamma_{\max}^2)`. To first order a quantity with
+sensitivity :math:`G` (e.g. :math:`\Gamma = [\Pi\ \Psi]`) deviates by
+:math:`G W^{1/2} \sigma` (eq. 14), which fills the ellipsoid with kernel
+:math:`K = G W G^T` (eq. 15).
+
+* :func:`tube_radius` is eq. (17): :math:`\alpha = \sqrt{n^T K n}`, the largest
+  :math:`n^T \Delta q` over the ellipsoid, i.e. the distance from the centre to the
+  supporting plane with normal :math:`n`.
+* :func:`legacy_tube_radius` is our reading of [11] in Fig. 1: the distance from the
+  centre to the ellipsoid's boundary *along* :math:`n`, :math:`1/\sqrt{n^T K^\dagger n}`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ._validation import as_finite_array, as_nonnegative_vector
+from .sampling import linear_worst_case, sample_ellipsoid
+from .trajectory import OutputSensitivity, Trajectory
+
+__all__ = ["tube_radius", "legacy_tube_radius", "Uncertainty"]
+
+_PSD_TOLERANCE = 1e-10
+
+
+def _check_weights(W, m: int) -> np.ndarray:
+    """``W`` as a length-``m`` vector (diagonal) or an ``(m, m)`` symmetric PSD matrix."""
+    W = as_finite_array("W", W)
+    if W.ndim == 1:
+        if W.shape[0] != m:
+            raise ValueError(f"W must have length m = {m} (columns of G), got {W.shape[0]}")
+        if np.any(W < 0):
+            raise ValueError(f"W must be >= 0 (squared maximum deviations), got min {W.min()!r}")
+        return W
+    if W.shape != (m, m):
+        raise ValueError(f"W must be a length-{m} vector or an ({m}, {m}) matrix, got {W.shape}")
+    if not np.allclose(W, W.T, rtol=1e-10, atol=1e-14 * max(1.0, np.abs(W).max())):
+        raise ValueError("W must be symmetric")
+    eigenvalues = np.linalg.eigvalsh(W)
+    if eigenvalues[0] < -_PSD_TOLERANCE * max(1.0, eigenvalues[-1]):
+        raise ValueError(f"W must be positive semi-definite, smallest eigenvalue {eigenvalues[0]:.3g}")
+    return W
+
+
+def _check_sensitivity(G) -> np.ndarray:
+    G = as_finite_array("G", G)
+    if G.ndim < 2:
+        raise ValueError(f"G must have shape (..., rows, m), got {G.shape}")
+    return G
+
+
+def _directions(n, rows: int) -> np.ndarray | None:
+    if n is None:
+        return None
+    n = as_finite_array("n", n)
+    if n.shape[-1] != rows or n.ndim > 2:
+        raise ValueError(f"n must have shape ({rows},) or (k, {rows}), got {n.shape}")
+    return n
+
+
+def kernel(G, W) -> np.ndarray:
+    """The ellipsoid kernel ``K = G W G^T`` (eq. 15), shape ``(..., rows, rows)``."""
+    G = _check_sensitivity(G)
+    W = _check_weights(W, G.shape[-1])
+    if W.ndim == 1:
+        return np.einsum("...im,m,...jm->...ij", G, W, G)
+    return G @ W @ np.swapaxes(G, -1, -2)
+
+
+def tube_radius(G, W, n=None) -> np.ndarray:
+    r"""Tube radius :math:`\alpha = \sqrt{n^T G W G^T n}` (eq. 17).
+
+    Parameters
+    ----------
+    G : array (..., rows, m)
+        Sensitivity of the ``rows`` quantities to the ``m`` uncertain ones; leading
+        axes (time, batch) broadcast.
+    W : array (m,) or (m, m)
+        Squared maximum deviations (diagonal), or a PSD matrix.
+    n : array (rows,) or (k, rows), optional
+        One direction or a stack of them. ``None`` gives one radius per row, along the
+        canonical basis (eq. 18).
+
+    Returns
+    -------
+    array (..., rows) for ``n=None``, (...,) for one direction, (..., k) for a stack.
+    """
+    G = _check_sensitivity(G)
+    W = _check_weights(W, G.shape[-1])
+    n = _directions(n, G.shape[-2])
+    if n is not None:
+        G = np.einsum("...im,ki->...km", G, np.atleast_2d(n))
+    if W.ndim == 1:
+        radius = np.sqrt(np.einsum("...km,m,...km->...k", G, W, G))
+    else:
+        radius = np.sqrt(np.maximum(np.einsum("...km,mj,...kj->...k", G, W, G), 0.0))
+    return radius[..., 0] if n is not None and n.ndim == 1 else radius
+
+
+def legacy_tube_radius(G, W, n=None, rcond: float = 1e-9) -> np.ndarray:
+    r"""The radius of [11], as we read Fig. 1: :math:`1/\sqrt{n^T K^\dagger n}`.
+
+    It is the distance from the centre of the ellipsoid
+    :math:`\{\Delta q : \Delta q^T K^\dagger \Delta q \le 1,\ \Delta q \in \mathrm{range}\,K\}`
+    to its boundary along the unit direction :math:`n`, computed on the ellipsoid of
+    all ``rows`` of ``G`` (the whole state, as Sect. III builds it) and then evaluated
+    along the directions of interest. Directions are normalised. By Cauchy-Schwarz,
+    :math:`(n^T K n)(n^T K^\dagger n) \ge (n^T P n)^2 = 1` for ``n`` in the range of
+    ``K`` (``P`` its projector), so it never exceeds :func:`tube_radius`. A direction
+    with a component outside the range leaves the (flat) ellipsoid at once: radius 0.
+    The radius is not differentiable where ``K`` changes rank.
+
+    ``rcond`` is the relative eigenvalue threshold below which ``K`` is taken singular.
+    """
+    K = kernel(G, W)
+    rows = K.shape[-1]
+    n = _directions(n, rows)
+    directions = np.eye(rows) if n is None else np.atleast_2d(n)
+    directions = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    eigenvalues, vectors = np.linalg.eigh(K)
+    in_range = eigenvalues > rcond * np.maximum(eigenvalues[..., -1:], 0.0)
+    with np.errstate(over="ignore", divide="ignore"):  # denormal eigenvalues: radius 0
+        inverse = np.where(in_range, 1.0 / np.where(in_range, eigenvalues, 1.0), 0.0)
+    coordinates = np.einsum("...ij,ki->...kj", vectors, directions)  # (..., k, rows)
+    quadratic = np.einsum("...kj,...j,...kj->...k", coordinates, inverse, coordinates)
+    outside = np.einsum("...kj,...j->...k", coordinates**2, ~in_range)
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        radius = np.where((outside < 1e-12) & (quadratic > 0), 1.0 / np.sqrt(quadratic), 0.0)
+    return radius[..., 0] if n is not None and n.ndim == 1 else radius
+
+
+Radius = Callable[..., np.ndarray]
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    r"""Bounds on the uncertain quantities and the tubes they give.
+
+    Parameters
+    ----------
+    parameter_bounds : array (n_p,)
+        :math:`\Delta p_{\max}` (>= 0; 0 for an exactly known parameter).
+    initial_state_bounds : array (n_q,)
+        :math:`\Delta q_{0,\max}` (>= 0).
+    include_initial_state : bool
+        Whether tubes include :math:`\Psi`. ``False`` gives the tubes of Fig. 2b
+        (parameters only). Sampling always covers the full set.
+
+    Notes
+    -----
+    :math:`\Gamma = [\Pi\ \Psi]` and :math:`W = \mathrm{diag}(\Delta p_{\max}^2,
+    \Delta q_{0,\max}^2)` (Sect. III, end).
+    """
+
+    parameter_bounds: np.ndarray
+    initial_state_bounds: np.ndarray
+    include_initial_state: bool = True
+
+    def __post_init__(self):
+        p = as_finite_array("parameter_bounds", self.parameter_bounds).reshape(-1)
+        q = as_finite_array("initial_state_bounds", self.initial_state_bounds).reshape(-1)
+        object.__setattr__(self, "parameter_bounds", as_nonnegative_vector("parameter_bounds", p, p.size))
+        object.__setattr__(self, "initial_state_bounds",
+                           as_nonnegative_vector("initial_state_bounds", q, q.size))
+
+    @property
+    def n_p(self) -> int:
+        return self.parameter_bounds.size
+
+    @property
+    def n_q(self) -> int:
+        return self.initial_state_bounds.size
+
+    @property
+    def semi_axes(self) -> np.ndarray:
+        """:math:`\\Delta\\gamma_{\\max} = (\\Delta p_{\\max}, \\Delta q_{0,\\max})`."""
+        return np.concatenate([self.parameter_bounds, self.initial_state_bounds])
+
+    @property
+    def W(self) -> np.ndarray:
+        """Diagonal of W for the tubes (initial-state entries dropped when excluded)."""
+        if self.include_initial_state:
+            return self.semi_axes**2
+        return self.parameter_bounds**2
+
+    def without_initial_state(self) -> "Uncertainty":
+        """The same bounds, with tubes that leave Ψ out (Fig. 2b)."""
+        return replace(self, include_initial_state=False)
+
+    def _check(self, trajectory: Trajectory, purpose: str):
+        trajectory.require_sensitivities(purpose)
+        n_q, n_p = trajectory.Psi.shape[-1], trajectory.Pi.shape[-1]
+        if (n_p, n_q) != (self.n_p, self.n_q):
+            raise ValueError(
+                f"Uncertainty has {self.n_p} parameter and {self.n_q} initial-state bounds, "
+                f"but the trajectory has n_p = {n_p} and n_q = {n_q}"
+            )
+
+    def _join(self, d_p: np.ndarray, d_q0: np.ndarray) -> np.ndarray:
+        return np.concatenate([d_p, d_q0], axis=-1) if self.include_initial_state else d_p
+
+    def gamma(self, trajectory: Trajectory) -> np.ndarray:
+        """:math:`\\Gamma = [\\Pi\\ \\Psi]` ``(N+1, n_q, n_p + n_q)`` (or Π alone)."""
+        self._check(trajectory, "Uncertainty.gamma")
+        return self._join(trajectory.Pi, trajectory.Psi)
+
+    def input_gamma(self, trajectory: Trajectory) -> np.ndarray:
+        """:math:`[\\Theta\\ \\Phi]` ``(N+1, n_u, n_p + n_q)`` (or Θ alone)."""
+        self._check(trajectory, "Uncertainty.input_gamma")
+        return self._join(trajectory.Theta, trajectory.Phi)
+
+    def state_tubes(self, trajectory: Trajectory, directions=None,
+                    radius: Radius = tube_radius) -> np.ndarray:
+        """State tube radii ``(N+1, n_q)`` (eq. 18), or along ``directions``.
+
+        ``radius`` picks the formula: :func:`tube_radius` (eq. 17) or
+        :func:`legacy_tube_radius`.
+        """
+        return radius(self.gamma(trajectory), self.W, directions)
+
+    def input_tubes(self, trajectory: Trajectory, radius: Radius = tube_radius) -> np.ndarray:
+        """Input tube radii ``(N+1, n_u)`` from :math:`[\\Theta\\ \\Phi]`."""
+        return radius(self.input_gamma(trajectory), self.W)
+
+    def output_tubes(self, output: OutputSensitivity, radius: Radius = tube_radius) -> np.ndarray:
+        """Output tube radii ``(N+1, n_y)`` from :math:`[\\Pi_y\\ \\Psi_y]` (eqs. 6, 27)."""
+        if output.Pi_y is None:
+            raise ValueError("output has no sensitivities: evaluate it on a propagated trajectory")
+        return radius(self._join(output.Pi_y, output.Psi_y), self.W)
+
+    def sample(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """``count`` perturbations uniform in the γ-ellipsoid: ``(Δp (count, n_p), Δq0 (count, n_q))``."""
+        samples = sample_ellipsoid(rng, self.semi_axes, count)
+        return samples[:, : self.n_p], samples[:, self.n_p :]
+
+    def worst_case(self, trajectory: Trajectory, step: int, direction) -> tuple[np.ndarray, np.ndarray]:
+        """The linear worst case along ``direction`` (state space) at grid ``step``.
+
+        Returns ``(Δp, Δq0)`` from :math:`\\sigma^* = W^{1/2}\\Gamma^T n /
+        \\|W^{1/2}\\Gamma^T n\\|` on the full set (Ψ included even when tubes leave it out).
+        """
+        trajectory.require_sensitivities("Uncertainty.worst_case")
+        G = np.concatenate([trajectory.Pi[step], trajectory.Psi[step]], axis=-1)
+        delta = linear_worst_case(G, self.semi_axes**2, direction).delta
+        return delta[: self.n_p], delta[self.n_p :]
