@@ -48,9 +48,9 @@ def compiled(function: ca.Function) -> ca.Function:
     name = function.name()
     with tempfile.TemporaryDirectory() as scratch:
         source_name = f"{name}.c"
-        ca.CodeGenerator(source_name, {"with_header": False}).add(function).generate(
-            scratch + os.sep
-        )
+        generator = ca.CodeGenerator(source_name, {"with_header": False})
+        generator.add(function)
+        generator.generate(scratch + os.sep)
         source = Path(scratch, source_name).read_bytes()
         digest = hashlib.sha256(
             source + " ".join((compiler,) + _FLAGS).encode() + ca.__version__.encode()

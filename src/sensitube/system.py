@@ -206,10 +206,10 @@ class ClosedLoopSystem:
         #: ``F(x, r, p, p_n) -> dx/dt``: the closed loop.
         self.closed_loop = ca.Function("closed_loop", [x, r, p, p_n], [rhs],
                                        ["x", "r", "p", "p_n"], ["xdot"])
-        #: ``h(x, r, p_n) -> (u, du/dx)``: the control law and its Jacobian.
-        self.control_law = ca.Function(
-            "control_law", [x, r, p_n], [u, ca.jacobian(u, x)], ["x", "r", "p_n"], ["u", "du_dx"]
-        )
+        #: ``h(x, r, p_n) -> u``: the control law.
+        self.control_law = ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"], ["u"])
+        self._control_jacobian = ca.Function("control_jacobian", [x, r, p_n],
+                                             [u, ca.jacobian(u, x)])
         # Variational right-hand side dS/dt = F_x S + F_p [I 0] (eqs. 5, 8, 12).
         S = kind.sym("S", self.n_x, self.n_gamma)
         dS = ca.mtimes(ca.jacobian(rhs, x), S)
@@ -270,7 +270,7 @@ class ClosedLoopSystem:
         """``(x, S, r, p_n) -> (u, [Theta Phi])`` on the grid (eqs. 5 and 10)."""
         x, S = self._kind.sym("x", self.n_x), self._kind.sym("S", self.n_x, self.n_gamma)
         r, p_n = self._kind.sym("r", self.n_r), self._kind.sym("p_n", self.n_p)
-        u, du_dx = self.control_law(x, r, p_n)
+        u, du_dx = self._control_jacobian(x, r, p_n)
         return self._finish(ca.Function("input_sensitivity", [x, S, r, p_n],
                                         [u, ca.mtimes(du_dx, S)]))
 
@@ -450,7 +450,7 @@ class ClosedLoopSystem:
         grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
         controls = self.control_law.map((n_steps + 1) * batch)
         U = np.array(controls(x.reshape(-1, self.n_x).T, np.tile(grid_refs.T, (1, batch)),
-                              np.repeat(P_c, n_steps + 1, axis=0).T)[0]).T
+                              np.repeat(P_c, n_steps + 1, axis=0).T)).T
         u = U.reshape(batch, n_steps + 1, self.n_u)
         result = dict(q=x[..., : self.n_q], xi=x[..., self.n_q :], u=u, p=P, p_controller=P_c)
         if not batched:

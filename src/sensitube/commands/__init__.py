@@ -1,0 +1,1 @@
+"""One module per CLI verb: ``configure(parser)`` adds its options, ``run(args)`` runs it."""

@@ -1,0 +1,33 @@
+"""Options shared by the CLI verbs."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+__all__ = ["add_output_options", "add_campaign_options", "default_out"]
+
+
+def default_out(verb: str) -> str:
+    """``sensitube-out/<verb>`` in the working directory."""
+    return os.path.join("sensitube-out", verb)
+
+
+def add_output_options(parser: argparse.ArgumentParser, verb: str) -> None:
+    parser.add_argument("--scenario", metavar="FILE.toml", default=None,
+                        help="scenario file (TOML); without it, the paper's setting")
+    parser.add_argument("--out", metavar="DIR", default=default_out(verb),
+                        help=f"output folder, written whole at the end (default: {default_out(verb)})")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or summary table")
+    parser.add_argument("--json", action="store_true", help="print summary.json to stdout")
+
+
+def add_campaign_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--samples", type=int, default=None, metavar="N",
+                        help="Monte Carlo samples (overrides the scenario)")
+    parser.add_argument("--seed", type=int, default=None, metavar="S",
+                        help="random seed (overrides the scenario)")
+    parser.add_argument("--scheduler", default=os.environ.get("SENSITUBE_SCHEDULER"),
+                        metavar="ADDRESS",
+                        help="dask.distributed scheduler for the simulations "
+                             "(default: $SENSITUBE_SCHEDULER, else in-process)")
