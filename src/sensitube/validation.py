@@ -5,7 +5,11 @@ sensitivities, and three position tubes are built:
 
 * ``proposed``: eq. (17) on :math:`\Gamma = [\Pi\ \Psi]` (Fig. 2a);
 * ``without_initial_state``: eq. (17) on :math:`\Pi` only (Fig. 2b);
-* ``legacy``: the radius of [11] on the ellipsoid of the whole state (Fig. 2c).
+* ``legacy``: the radius of [11] on the ellipsoid of the whole state (Fig. 2c);
+* ``legacy_position_ellipsoid``: the same radius on the 3-D ellipsoid of the position
+  rows only. Not in the paper: it shows how much of the legacy underestimation comes
+  from measuring the boundary of the thin whole-state ellipsoid (whose position axes
+  are strongly correlated with velocity and attitude) rather than from the formula.
 
 Perturbations :math:`(\Delta p, \Delta q_0)` drawn uniformly in the γ-ellipsoid are
 simulated on the nonlinear closed loop (controller at the nominal parameters). A run is
@@ -38,20 +42,22 @@ from .tubes import Uncertainty, legacy_tube_radius, tube_radius
 
 __all__ = ["TUBE_KINDS", "CaseResult", "position_tubes", "validate_case"]
 
-#: The three tubes compared in Fig. 2, in the order of its panels.
-TUBE_KINDS = ("proposed", "without_initial_state", "legacy")
+#: The tubes compared: the three of Fig. 2, in the order of its panels, and a diagnostic.
+TUBE_KINDS = ("proposed", "without_initial_state", "legacy", "legacy_position_ellipsoid")
 
 _TOLERANCE = 1e-9
 
 
 def position_tubes(nominal: Trajectory, uncertainty: Uncertainty,
                    axes: slice = slice(0, 3)) -> dict[str, np.ndarray]:
-    """The three tubes of Fig. 2 for the state components ``axes``: ``(N+1, 3)`` each."""
+    """The tubes of :data:`TUBE_KINDS` for the state components ``axes``: ``(N+1, 3)`` each."""
+    gamma = uncertainty.gamma(nominal)
     return {
         "proposed": uncertainty.state_tubes(nominal, radius=tube_radius)[:, axes],
         "without_initial_state":
             uncertainty.without_initial_state().state_tubes(nominal, radius=tube_radius)[:, axes],
         "legacy": uncertainty.state_tubes(nominal, radius=legacy_tube_radius)[:, axes],
+        "legacy_position_ellipsoid": legacy_tube_radius(gamma[:, axes], uncertainty.W),
     }
 
 

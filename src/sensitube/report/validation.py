@@ -16,13 +16,14 @@ _LABELS = {
     "proposed": "proposed, Π + Ψ (Fig. 2a)",
     "without_initial_state": "without Ψ (Fig. 2b)",
     "legacy": "legacy radius [11] (Fig. 2c)",
+    "legacy_position_ellipsoid": "legacy [11], position ellipsoid",
 }
 _AXES = ("x", "y", "z")
 _SHOWN_RUNS = 150
 
 
 def plot_case(result, path: Path, title: str = "") -> None:
-    """3 x 3 panels: rows are the position axes, columns the tube kinds.
+    """3 x 4 panels: rows are the position axes, columns the tube kinds.
 
     Each panel shows the deviation of the runs from the nominal, ``q_i(t) - q_{n,i}(t)``,
     with the tube ``±α_i(t)``; runs that leave the tube are drawn in red.
@@ -31,7 +32,8 @@ def plot_case(result, path: Path, title: str = "") -> None:
     centre = result.nominal.q[:, : len(_AXES)]
     deviation = result.samples_q - centre
     shown = deviation[:_SHOWN_RUNS]
-    figure, axes = plt.subplots(3, 3, figsize=(13, 8.5), sharex=True, sharey="row")
+    figure, axes = plt.subplots(3, len(result.tubes), figsize=(4.3 * len(result.tubes), 8.5),
+                                sharex=True, sharey="row")
     for column, (kind, radius) in enumerate(result.tubes.items()):
         outside = np.any(np.abs(shown) > radius * (1 + 1e-9) + 1e-12, axis=(1, 2))
         for row, name in enumerate(_AXES):
