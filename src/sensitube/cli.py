@@ -50,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``sensitube VERB ...``; returns the exit code (2 for a user mistake)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -68,6 +68,7 @@ def to_jsonable(value):
 
 
 def write_json(path: str | Path, data) -> None:
+    """Write ``data`` as indented JSON; non-finite numbers raise ``ValueError``."""
     Path(path).write_text(json.dumps(to_jsonable(data), indent=2, allow_nan=False) + "\n")
 
 

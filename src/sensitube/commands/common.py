@@ -14,6 +14,7 @@ def default_out(verb: str) -> str:
 
 
 def add_output_options(parser: argparse.ArgumentParser, verb: str) -> None:
+    """``--scenario``, ``--out`` (default ``sensitube-out/<verb>``), ``--quiet``, ``--json``."""
     parser.add_argument("--scenario", metavar="FILE.toml", default=None,
                         help="scenario file (TOML); without it, the paper's setting")
     parser.add_argument("--out", metavar="DIR", default=default_out(verb),
@@ -23,6 +24,7 @@ def add_output_options(parser: argparse.ArgumentParser, verb: str) -> None:
 
 
 def add_campaign_options(parser: argparse.ArgumentParser) -> None:
+    """``--samples``, ``--seed`` and ``--scheduler`` (dask address, or $SENSITUBE_SCHEDULER)."""
     parser.add_argument("--samples", type=int, default=None, metavar="N",
                         help="Monte Carlo samples (overrides the scenario)")
     parser.add_argument("--seed", type=int, default=None, metavar="S",
