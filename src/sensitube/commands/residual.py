@@ -1,0 +1,120 @@
+"""``sensitube residual``: residual-wrench bounds and the flights of Sect. V-B (Fig. 3).
+
+Without ``--scenario`` it runs our version of the paper's experiment on the truth
+simulator (:mod:`sensitube.robots.truth`): bounds on W_residual from the momentum
+observer on 4 calibration trajectories x 2 flights, then the test trajectory flown 5
+times with the controller's mass off by 0, -80, +80, -150 and +150 g, each compared with
+the tubes of mass (+-150 g) + W_residual + initial position (Fig. 3a) and without
+W_residual (Fig. 3b). The paper does not give its trajectories, its initial-state bound
+or its observer gain; ours are below (``residual_study.DEFAULT_*``).
+
+``--samples N`` sets the number of calibration flights per ``[[calibration]]``
+trajectory; ``--seed`` the seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..robots.truth import DEFAULT_TRUTH
+from ..scenario import Field, TableList, load_scenario
+from .common import add_campaign_options, add_output_options
+
+POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
+
+
+def _schema() -> dict:
+    from .. import residual_study as rs
+
+    truth = DEFAULT_TRUTH
+    return {
+        "duration": Field("float", rs.DEFAULT_DURATION, minimum=0.0, exclusive=True,
+                          help="reference duration T in s"),
+        "hold": Field("float", rs.DEFAULT_HOLD, minimum=0.0,
+                      help="s flown after T, holding the goal"),
+        "dt": Field("float", rs.DEFAULT_DT, minimum=0.0, exclusive=True, help="RK4 step in s"),
+        "seed": Field("int", rs.DEFAULT_SEED, minimum=0),
+        "observer_gain": Field("float", rs.DEFAULT_GAIN, minimum=0.0, exclusive=True,
+                               help="K_O in 1/s"),
+        "initial_position": Field("float", rs.DEFAULT_INITIAL_POSITION, minimum=0.0,
+                                  help="m, bound on each initial-position component"),
+        "mass_bound_kg": Field("float", 0.15, minimum=0.0, help="tube's plant-mass bound"),
+        "mass_offsets_kg": Field("vector", list(rs.DEFAULT_MASS_OFFSETS),
+                                 help="controller mass offset of each test flight"),
+        "calibration_repeats": Field("int", rs.DEFAULT_REPEATS, minimum=1,
+                                     help="flights per calibration trajectory"),
+        "measurement_noise": {
+            "velocity": Field("float", 0.0, minimum=0.0, help="m/s, std seen by the observer"),
+            "angular_velocity": Field("float", 0.0, minimum=0.0, help="rad/s, std"),
+        },
+        "calibration": TableList({"start": POSE, "goal": POSE}, default=rs.DEFAULT_CALIBRATION),
+        "flight": {"start": Field("vector", list(rs.DEFAULT_FLIGHT["start"]), length=6),
+                   "goal": Field("vector", list(rs.DEFAULT_FLIGHT["goal"]), length=6)},
+        "truth": {
+            "motor_time_constant": Field("float", truth.motor_time_constant, minimum=0.0,
+                                         exclusive=True, help="s"),
+            "rotor_drag": Field("float", truth.rotor_drag, minimum=0.0, help="N/(m/s)/(rad/s)"),
+            "body_drag": Field("vector", list(truth.body_drag), minimum=0.0, length=3,
+                               help="N s/m, body axes"),
+            "angular_drag": Field("float", truth.angular_drag, minimum=0.0, help="N m s/rad"),
+            "disturbance_force": Field("vector", list(truth.disturbance_force), length=3,
+                                       help="N, world frame"),
+            "disturbance_torque": Field("vector", list(truth.disturbance_torque), length=3,
+                                        help="N m, body frame"),
+        },
+    }
+
+
+#: The scenario schema (strict: unknown keys, wrong types and sizes are errors).
+SCHEMA = _schema()
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    add_output_options(parser, "residual")
+    add_campaign_options(parser)
+    for action in parser._actions:
+        if "--samples" in action.option_strings:
+            action.help = "calibration flights per [[calibration]] trajectory (overrides the scenario)"
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, SCHEMA,
+                             {"calibration_repeats": args.samples, "seed": args.seed})
+    if not scenario["mass_offsets_kg"]:
+        raise ValueError(f"{args.scenario or '<defaults>'}: key 'mass_offsets_kg': "
+                         "give at least one flight")
+    from ..residual_study import run_residual
+
+    summary = run_residual(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
+    if args.json:
+        import json
+
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    elif not args.quiet:
+        print_table(summary)
+        print(f"wrote {args.out}/summary.json and figures", file=sys.stderr)
+    return 0
+
+
+def print_table(summary: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(file=sys.stderr)
+    bounds = Table(title="W_residual bounds from the momentum observer (calibration flights)")
+    for name, unit in zip(summary["residual_bound_names"], summary["residual_bound_units"]):
+        bounds.add_column(f"{name} [{unit}]", justify="right")
+    bounds.add_row(*(f"{b:.4g}" for b in summary["residual_bounds"]))
+    console.print(bounds)
+    flights = Table(title="Truth flights vs position tubes (Sect. V-B, Fig. 3)")
+    for column in ("mass offset [g]", "inside with W", "worst ratio with W",
+                   "inside without W", "worst ratio without W", "max |dev| [mm]"):
+        flights.add_column(column, justify="right")
+    for f in summary["flights"]:
+        flights.add_row(f"{1000 * f['mass_offset_kg']:+.0f}", str(f["inside_with_residual"]),
+                        f"{f['worst_ratio_with_residual']:.3f}", str(f["inside_without_residual"]),
+                        f"{f['worst_ratio_without_residual']:.3f}",
+                        f"{1000 * max(f['max_abs_deviation_m']):.2f}")
+    console.print(flights)

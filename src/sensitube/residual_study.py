@@ -1,0 +1,492 @@
+r"""Residual dynamics: bounds from the momentum observer and the flights of Sect. V-B.
+
+The paper identifies bounds on :math:`W_{residual}` (eq. 24) by running the residual
+generator of [17] on recorded flights and taking the maximum of each component. It then
+flies one rest-to-rest full-pose trajectory five times, with the controller's mass off
+by 0, -80, +80, -150 and +150 g, and compares the flights with two position tubes: mass
+(+-150 g) + :math:`W_{residual}` + initial state (Fig. 3a), and the same without
+:math:`W_{residual}` (Fig. 3b).
+
+There is no robot here: :mod:`sensitube.robots.truth` plays it. The pipeline is
+
+1. :func:`calibrate`: calibration flights on the truth model, trajectories different
+   from the test flight, each repeated with seeded initial-position offsets; the
+   observer (:func:`sensitube.residual.estimate_residual`) runs on the measured states
+   (optionally with noise on the velocities) and the commanded inputs; the bound on
+   component :math:`i` is :math:`\max_t |\hat W_i(t)|` over all of them.
+2. The nominal flight (nominal model, nominal initial state) is propagated with its
+   sensitivities for the 28 parameters of ``tilthex.make_system(residual_wrench=True)``;
+   the tubes are :class:`~sensitube.Uncertainty` radii (eq. 17) built with
+   ``tilthex.uncertainty(mass=mass_bound / m, residual_wrench=bounds or 0,
+   initial_position=...)``.
+3. The test flights run on the truth model from initial positions drawn uniformly in
+   the ball of the initial-position bound (seeded), with the controller's mass offset.
+   A flight is *inside* a tube when all three position components stay within it at
+   every grid time (as in :mod:`sensitube.validation`); ``worst_ratio`` is the largest
+   :math:`|q_i(t) - q_{n,i}(t)| / \alpha_i(t)`.
+
+A controller-mass offset versus a plant-mass bound
+--------------------------------------------------
+The tube's :math:`\Pi` is w.r.t. the *plant's* mass, but the flights perturb the
+*controller's* (as in the paper). With :math:`r_c = 0` the mass enters the closed loop
+only through the translational channel,
+:math:`\ddot p = (m_c / m_p)(\ddot p^{vi} + g e_3) - g e_3 + W_f/m_p`, i.e. through the
+ratio :math:`m_c/m_p` (and :math:`W_f/m_p`, a second-order difference). A controller
+offset :math:`\delta` with the plant nominal gives the ratio :math:`1 + \delta/m_n`,
+exactly the ratio of a plant offset :math:`\delta_p = -\delta\, m_n/(m_n + \delta)`
+with the controller nominal. To first order :math:`\delta_p = -\delta`, and the tube is
+symmetric, so the +-150 g plant bound covers +-150 g in the controller to first order;
+exactly, +150 g corresponds to -140 g (inside) but -150 g to **+161.5 g**, 7.7 % beyond
+the bound. We keep the paper's +-150 g (the scenario's ``mass_bound_kg``) and report the
+equivalent plant offset of every flight, so a flight that leaves its tube by a few per
+cent on the mass-dominated part can be told apart from a real miss.
+
+Randomness: ``seed`` feeds one :class:`numpy.random.SeedSequence`; its first child draws
+the calibration flights' initial offsets and noise, its second the test flights'
+initial offsets. :func:`identify_residual_bounds` with the same settings therefore gives
+the same bounds as :func:`run_residual`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .campaign import Perturbations, simulate_batches
+from .references import rest_to_rest
+from .residual import estimate_residual
+from .robots import tilthex
+from .robots.truth import DEFAULT_TRUTH, TruthModel, make_truth_system, truth_initial_state
+from .robots.truth import true_residual
+from .sampling import sample_ellipsoid
+from .tubes import Uncertainty
+
+__all__ = [
+    "DEFAULT_CALIBRATION",
+    "DEFAULT_FLIGHT",
+    "DEFAULT_MASS_OFFSETS",
+    "DEFAULT_SETTINGS",
+    "Calibration",
+    "FlightSettings",
+    "FlightResult",
+    "calibrate",
+    "compare_flights",
+    "flight_tubes",
+    "identify_residual_bounds",
+    "run_residual",
+    "time_varying_residual_radius",
+]
+
+#: Calibration trajectories [x, y, z, roll, pitch, yaw] (m, rad): other directions,
+#: heights and yaw turns than the test flight, at similar speeds.
+DEFAULT_CALIBRATION = (
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-1.5, 1.0, 1.5, 0.0, 0.0, -0.5]},
+    {"start": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0], "goal": [1.0, 1.5, 1.0, 0.04, 0.04, 0.8]},
+    {"start": [1.0, -1.0, 1.0, 0.0, 0.0, 0.3], "goal": [-0.5, -1.5, 2.0, -0.05, 0.03, -0.4]},
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [0.3, -0.2, 1.2, 0.0, 0.0, 1.0]},
+)
+#: The test flight of Fig. 3 (the paper does not give its trajectory).
+DEFAULT_FLIGHT = {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                  "goal": [1.5, -1.0, 1.8, 0.05, -0.05, 0.6]}
+#: Controller mass offsets of the five flights (kg), Sect. V-B.
+DEFAULT_MASS_OFFSETS = (0.0, -0.08, 0.08, -0.15, 0.15)
+
+DEFAULT_DURATION = 3.0
+DEFAULT_HOLD = 1.0
+DEFAULT_DT = 0.01
+DEFAULT_GAIN = 20.0
+DEFAULT_INITIAL_POSITION = 0.005
+DEFAULT_REPEATS = 2
+DEFAULT_SEED = 2024
+
+_TOLERANCE = 1e-9
+_AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class FlightSettings:
+    """What every flight of the study shares (SI units).
+
+    ``duration`` is the reference's ``T`` (s), flown for ``hold`` s more at the goal;
+    ``dt`` the RK4 step and observer sample time (s); ``observer_gain`` :math:`K_O`
+    (1/s); ``initial_position`` the bound (m) on each initial-position component, used
+    for the tubes and for drawing the flights' initial offsets; ``truth`` the simulated
+    robot.
+    """
+
+    duration: float = DEFAULT_DURATION
+    hold: float = DEFAULT_HOLD
+    dt: float = DEFAULT_DT
+    observer_gain: float = DEFAULT_GAIN
+    initial_position: float = DEFAULT_INITIAL_POSITION
+    truth: TruthModel = DEFAULT_TRUTH
+
+    def __post_init__(self):
+        for name in ("duration", "dt", "observer_gain"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        for name in ("hold", "initial_position"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not isinstance(self.truth, TruthModel):
+            raise TypeError(f"truth must be a TruthModel, got {type(self.truth).__name__}")
+        total = self.duration + self.hold
+        if self.n_steps < 2 or abs(self.n_steps * self.dt - total) > 1e-9 * total:
+            raise ValueError(f"duration + hold = {total} s must be a whole number (>= 2) of "
+                             f"steps dt = {self.dt} s")
+
+    @property
+    def n_steps(self) -> int:
+        return int(round((self.duration + self.hold) / self.dt))
+
+    def reference(self, trajectory: dict):
+        """The rest-to-rest reference of ``{"start": pose, "goal": pose}``."""
+        return rest_to_rest(trajectory["start"], trajectory["goal"], self.duration)
+
+
+DEFAULT_SETTINGS = FlightSettings()
+
+
+def _start_state(pose) -> np.ndarray:
+    pose = np.asarray(pose, dtype=float)
+    return tilthex.hover_state(pose[:3], pose[3:])
+
+
+def _offsets(rng: np.random.Generator, bound: float, count: int) -> np.ndarray:
+    """``count`` initial-position offsets ``(count, 3)`` uniform in the ball of ``bound``."""
+    return sample_ellipsoid(rng, np.full(3, bound), count)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The calibration flights and the bounds they give.
+
+    ``estimates[j]`` and ``true[j]`` are ``(repeats, N+1, 6)`` for trajectory ``j``
+    (observer output and the truth's actual residual); ``bounds (6,)``.
+    """
+
+    t: np.ndarray
+    trajectories: tuple[dict, ...]
+    initial_offsets: tuple[np.ndarray, ...]
+    estimates: tuple[np.ndarray, ...]
+    true: tuple[np.ndarray, ...]
+    bounds: np.ndarray
+
+
+def _fly(system, settings: FlightSettings, trajectory: dict, d_q0: np.ndarray,
+         p_controller: np.ndarray, scheduler, advance):
+    """Truth flights of ``trajectory`` from its start offset by ``d_q0 (B, 3)`` with
+    controllers ``p_controller (B, 22)``; returns ``q (B, N+1, 24)``, ``u (B, N+1, 6)``."""
+    count = d_q0.shape[0]
+    starts = np.tile(_start_state(trajectory["start"]), (count, 1))
+    starts[:, :3] += d_q0
+    p = tilthex.nominal_parameters()
+    runs = Perturbations(truth_initial_state(starts), np.tile(p, (count, 1)), p_controller)
+    return simulate_batches(system, runs, settings.reference(trajectory), settings.dt,
+                            settings.n_steps, scheduler=scheduler, advance=advance)
+
+
+def calibrate(
+    seed: int = DEFAULT_SEED,
+    *,
+    settings: FlightSettings = DEFAULT_SETTINGS,
+    calibration=DEFAULT_CALIBRATION,
+    repeats: int = DEFAULT_REPEATS,
+    velocity_noise: float = 0.0,
+    angular_velocity_noise: float = 0.0,
+    scheduler: str | None = None,
+    advance: Callable[[int], None] = lambda n: None,
+) -> Calibration:
+    """Fly the calibration trajectories on the truth and run the observer on them.
+
+    Each entry of ``calibration`` (``{"start": pose, "goal": pose}``, poses
+    ``[x, y, z, roll, pitch, yaw]``) is flown ``repeats`` times with the nominal
+    controller, from initial positions offset uniformly in the ball of radius
+    ``settings.initial_position``. The observer sees the velocities with white Gaussian
+    noise of standard deviation ``velocity_noise`` (m/s) and ``angular_velocity_noise``
+    (rad/s) added, and the commanded inputs.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    if not calibration:
+        raise ValueError("calibration must list at least one trajectory")
+    for name, value in (("velocity_noise", velocity_noise),
+                        ("angular_velocity_noise", angular_velocity_noise)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
+    system = make_truth_system(settings.truth)
+    p = tilthex.nominal_parameters()
+    estimates, actual, offsets = [], [], []
+    for trajectory in calibration:
+        d_q0 = _offsets(rng, settings.initial_position, repeats)
+        q, u = _fly(system, settings, trajectory, d_q0, np.tile(p, (repeats, 1)), scheduler,
+                    advance)
+        measured = q[..., : tilthex.N_STATES].copy()
+        measured[..., 12:15] += velocity_noise * rng.standard_normal(measured[..., 12:15].shape)
+        measured[..., 15:18] += (angular_velocity_noise
+                                 * rng.standard_normal(measured[..., 15:18].shape))
+        estimates.append(estimate_residual(measured, u, settings.dt, settings.observer_gain, p))
+        actual.append(true_residual(q, u, p, truth=settings.truth))
+        offsets.append(d_q0)
+    bounds = np.max([np.abs(e).max(axis=(0, 1)) for e in estimates], axis=0)
+    return Calibration(t=settings.dt * np.arange(settings.n_steps + 1),
+                       trajectories=tuple(dict(f) for f in calibration),
+                       initial_offsets=tuple(offsets), estimates=tuple(estimates),
+                       true=tuple(actual), bounds=bounds)
+
+
+def identify_residual_bounds(seed: int = DEFAULT_SEED, *,
+                             settings: FlightSettings = DEFAULT_SETTINGS,
+                             **options) -> np.ndarray:
+    """Bounds ``(6,)`` on ``W_residual`` (N, N, N, N m, N m, N m): force in the world
+    frame, torque in the body frame, the layout of ``tilthex.uncertainty(residual_wrench=)``.
+
+    Deterministic for a seed. ``options`` are those of :func:`calibrate`; the defaults
+    fly the four :data:`DEFAULT_CALIBRATION` trajectories twice each (3 s + 1 s hold at
+    dt = 0.01 s, K_O = 20 1/s, initial offsets within 5 mm, no measurement noise),
+    about half a second of computation.
+    """
+    return calibrate(seed, settings=settings, **options).bounds
+
+
+# --------------------------------------------------------------------------- flights
+def _ratio(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    positive = radius > 1e-12
+    return np.where(positive, deviation / np.where(positive, radius, 1.0), np.nan)
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """The test flights against both tubes.
+
+    ``deviation (F, N+1, 3)``: flight position minus the nominal (m); ``tubes`` maps
+    ``"with_residual"`` / ``"without_residual"`` to ``(N+1, 3)`` radii (m);
+    ``estimates (F, N+1, 6)``: the observer on each test flight.
+    """
+
+    t: np.ndarray
+    nominal: np.ndarray
+    deviation: np.ndarray
+    tubes: dict
+    residual_only_tube: np.ndarray
+    estimates: np.ndarray
+    flights: list
+
+
+def time_varying_residual_radius(nominal, bounds, axes: slice = slice(0, 3)) -> np.ndarray:
+    r"""First-order radius ``(N+1, 3)`` of the deviation that *any* residual with
+    :math:`|W_j(t)| \le b_j` at all times can cause (diagnostic, not in the paper).
+
+    The closed loop linearised about the nominal is time invariant in the directions
+    W_residual drives: feedback linearisation cancels the model exactly, so the error
+    dynamics are the constant-gain PID channels driven by :math:`M^{-1}W`. The response
+    to a residual switched on at time :math:`s` is then :math:`\Pi_W(t - s)`, with
+    :math:`\Pi_W` the sensitivity to the constant parameter (switched on at 0), and
+    :math:`\Delta q_i(t) = \sum_j \int_0^t \dot\Pi_{ij}(t - s)\, W_j(s)\, ds`. Its
+    supremum over the box of bounded signals is
+    :math:`\sum_j b_j \int_0^t |\dot\Pi_{ij}|\, d\tau`, the total variation of
+    :math:`\Pi_{ij}` on :math:`[0, t]` (summed on the grid).
+    """
+    Pi = nominal.Pi[:, axes, tilthex.PARAMETER_SLICES["residual_wrench"]]
+    variation = np.concatenate([np.zeros((1,) + Pi.shape[1:]),
+                                np.cumsum(np.abs(np.diff(Pi, axis=0)), axis=0)])
+    return variation @ np.asarray(bounds, dtype=float)
+
+
+def _gamma_norm(mass_offset, mass_bound, initial_offset, initial_bound) -> float | None:
+    """:math:`\\|\\sigma\\|` of the known part of a flight's perturbation (plant-equivalent
+    mass and initial position; W_residual is unknown): above 1, the flight lies outside
+    the gamma-ellipsoid the tubes are built for. ``None`` where a zero bound is exceeded."""
+    parts = [(mass_offset, mass_bound)] + [(d, initial_bound) for d in initial_offset]
+    total = 0.0
+    for value, bound in parts:
+        if bound > 0:
+            total += (value / bound) ** 2
+        elif abs(value) > 0:
+            return None
+    return float(np.sqrt(total))
+
+
+def _inside(deviation, radius) -> np.ndarray:
+    return np.abs(deviation) <= radius * (1 + _TOLERANCE) + 1e-12
+
+
+def flight_tubes(bounds, *, settings: FlightSettings = DEFAULT_SETTINGS,
+                 flight=DEFAULT_FLIGHT, mass_bound: float = 0.15):
+    """The nominal flight and its position tubes.
+
+    Returns ``(nominal, tubes, residual_only)``: the propagated nominal
+    :class:`~sensitube.Trajectory` (28 parameters), a dict of ``(N+1, 3)`` radii (m)
+    ``with_residual`` (Fig. 3a), ``without_residual`` (Fig. 3b) and the diagnostic
+    ``time_varying_residual``, and the radius of ``W_residual`` alone.
+    """
+    m_n = tilthex.NOMINAL_MODEL.mass
+    if not (np.isfinite(mass_bound) and mass_bound >= 0):
+        raise ValueError(f"mass_bound must be a finite number >= 0 (kg), got {mass_bound!r}")
+    system = tilthex.make_system(residual_wrench=True)
+    nominal = system.propagate(_start_state(flight["start"]), tilthex.nominal_parameters(True),
+                               settings.reference(flight), settings.dt, settings.n_steps)
+
+    def tube(mass, wrench, initial):
+        uncertainty = tilthex.uncertainty(mass=mass / m_n, residual_wrench=wrench,
+                                          initial_position=initial)
+        return uncertainty.state_tubes(nominal)[:, :3]
+
+    bound_q0 = settings.initial_position
+    tubes = {"with_residual": tube(mass_bound, bounds, bound_q0),
+             "without_residual": tube(mass_bound, np.zeros(6), bound_q0)}
+    tubes["time_varying_residual"] = (tubes["without_residual"]
+                                      + time_varying_residual_radius(nominal, bounds))
+    return nominal, tubes, tube(0.0, bounds, 0.0)
+
+
+def _flight_row(t, deviation, tubes, estimate, bounds) -> dict:
+    row = {}
+    for kind, radius in tubes.items():
+        ratio = _ratio(np.abs(deviation), radius)
+        k, axis = np.unravel_index(np.nanargmax(ratio), ratio.shape)
+        within = _inside(deviation, radius)
+        row[f"inside_{kind}"] = bool(within.all())
+        row[f"worst_ratio_{kind}"] = float(ratio[k, axis])
+        row[f"worst_{kind}_at"] = {"t_s": float(t[k]), "axis": _AXES[axis]}
+        row[f"fraction_of_points_inside_{kind}"] = float(within.all(axis=1).mean())
+        row[f"max_excess_{kind}_m"] = float(max(0.0, (np.abs(deviation) - radius).max()))
+    row["max_abs_deviation_m"] = np.abs(deviation).max(axis=0).tolist()
+    row["max_abs_residual_estimate"] = np.abs(estimate).max(axis=0).tolist()
+    row["residual_estimate_within_bounds"] = bool(
+        np.all(np.abs(estimate) <= bounds * (1 + _TOLERANCE) + 1e-12))
+    return row
+
+
+def compare_flights(
+    bounds,
+    *,
+    seed: int = DEFAULT_SEED,
+    settings: FlightSettings = DEFAULT_SETTINGS,
+    flight=DEFAULT_FLIGHT,
+    mass_offsets=DEFAULT_MASS_OFFSETS,
+    mass_bound: float = 0.15,
+    scheduler: str | None = None,
+    advance: Callable[[int], None] = lambda n: None,
+) -> FlightResult:
+    """Fly ``flight`` once per controller mass offset (kg) on the truth and compare each
+    flight with the tubes of :func:`flight_tubes` for the residual ``bounds (6,)``."""
+    bounds = np.asarray(bounds, dtype=float).reshape(-1)
+    if bounds.shape != (6,) or not np.all(np.isfinite(bounds)) or np.any(bounds < 0):
+        raise ValueError(f"bounds must be 6 finite numbers >= 0, got {bounds}")
+    offsets = np.asarray(mass_offsets, dtype=float).reshape(-1)
+    m_n = tilthex.NOMINAL_MODEL.mass
+    if offsets.size == 0:
+        raise ValueError("mass_offsets must list at least one flight")
+    if np.any(np.abs(offsets) >= m_n):
+        raise ValueError(f"mass offsets must be smaller than the mass {m_n} kg in magnitude, "
+                         f"got {offsets.tolist()}")
+    nominal, tubes, residual_tube = flight_tubes(bounds, settings=settings, flight=flight,
+                                                 mass_bound=mass_bound)
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
+    d_q0 = _offsets(rng, settings.initial_position, offsets.size)
+    p = tilthex.nominal_parameters()
+    p_controller = np.tile(p, (offsets.size, 1))
+    p_controller[:, 0] += offsets
+    q, u = _fly(make_truth_system(settings.truth), settings, flight, d_q0, p_controller,
+                scheduler, advance)
+    centre = nominal.q[:, :3]
+    deviation = q[..., :3] - centre
+    estimates = estimate_residual(q, u, settings.dt, settings.observer_gain, p)
+    flights = []
+    for i, offset in enumerate(offsets):
+        equivalent = -offset * m_n / (m_n + offset)
+        flights.append({
+            "mass_offset_kg": float(offset),
+            "equivalent_plant_mass_offset_kg": float(equivalent),
+            "initial_position_offset_m": d_q0[i].tolist(),
+            "known_gamma_norm": _gamma_norm(equivalent, mass_bound, d_q0[i],
+                                            settings.initial_position),
+            **_flight_row(nominal.t, deviation[i], tubes, estimates[i], bounds)})
+    return FlightResult(t=nominal.t, nominal=centre, deviation=deviation, tubes=tubes,
+                        residual_only_tube=residual_tube, estimates=estimates, flights=flights)
+
+
+# --------------------------------------------------------------------------- the study
+def _truth_from(scenario: dict) -> TruthModel:
+    values = scenario.get("truth") or {}
+    return dataclasses.replace(DEFAULT_TRUTH, **{k: (tuple(v) if isinstance(v, list) else v)
+                                                 for k, v in values.items()})
+
+
+def run_residual(scenario: dict, out: str, *, quiet: bool = False,
+                 scheduler: str | None = None) -> dict:
+    """The study of Sect. V-B for a resolved ``residual`` scenario
+    (:data:`sensitube.commands.residual.SCHEMA`).
+
+    Writes ``out/summary.json``, ``out/residual_calibration.png`` (the estimated
+    :math:`W_{residual}(t)` with its bounds), ``out/fig3_tubes.png`` (all flights against
+    each tube, Fig. 3a/3b) and ``out/fig3_flights.png`` (each flight with both tubes)
+    through a staged folder, and returns the summary.
+    """
+    from .output import Stopwatch, run_metadata, staged_output, write_json
+    from .progress import progress
+    from .report.residual import plot_calibration, plot_flight_grid, plot_tubes
+
+    watch = Stopwatch()
+    truth = _truth_from(scenario)
+    noise = scenario["measurement_noise"]
+    settings = FlightSettings(duration=scenario["duration"], hold=scenario["hold"],
+                              dt=scenario["dt"], observer_gain=scenario["observer_gain"],
+                              initial_position=scenario["initial_position"], truth=truth)
+    common = dict(settings=settings, scheduler=scheduler)
+    n_calibration = len(scenario["calibration"]) * scenario["calibration_repeats"]
+    n_flights = len(scenario["mass_offsets_kg"])
+    with staged_output(out) as folder:
+        with progress("residual: calibration flights", n_calibration, quiet) as advance, \
+                watch("calibration"):
+            calibration = calibrate(
+                scenario["seed"], calibration=scenario["calibration"],
+                repeats=scenario["calibration_repeats"], velocity_noise=noise["velocity"],
+                angular_velocity_noise=noise["angular_velocity"], advance=advance, **common)
+        with progress("residual: test flights", n_flights, quiet) as advance, watch("flights"):
+            result = compare_flights(
+                calibration.bounds, seed=scenario["seed"], flight=scenario["flight"],
+                mass_offsets=scenario["mass_offsets_kg"], mass_bound=scenario["mass_bound_kg"],
+                advance=advance, **common)
+        with watch("figures"):
+            plot_calibration(calibration, folder / "residual_calibration.png")
+            plot_tubes(result, folder / "fig3_tubes.png")
+            plot_flight_grid(result, folder / "fig3_flights.png")
+        bounds = calibration.bounds
+        kinds = tuple(result.tubes)
+        summary = {
+            "residual_bounds": bounds.tolist(),
+            "residual_bound_names": list(tilthex.RESIDUAL_WRENCH_NAMES),
+            "residual_bound_units": ["N", "N", "N", "N m", "N m", "N m"],
+            "flights": result.flights,
+            "totals": {"flights": n_flights,
+                       **{f"inside_{kind}": sum(f[f"inside_{kind}"] for f in result.flights)
+                          for kind in kinds}},
+            "tubes": {f"max_radius_{kind}_m": result.tubes[kind].max(axis=0).tolist()
+                      for kind in kinds}
+            | {"max_radius_residual_only_m": result.residual_only_tube.max(axis=0).tolist(),
+               "mass_bound_kg": scenario["mass_bound_kg"],
+               "initial_position_bound_m": scenario["initial_position"]},
+            "calibration": {
+                "flights": [
+                    {"start": c["start"], "goal": c["goal"],
+                     "initial_position_offsets_m": offsets.tolist(),
+                     "max_abs_residual_estimate": np.abs(e).max(axis=(0, 1)).tolist(),
+                     "max_abs_true_residual": np.abs(w).max(axis=(0, 1)).tolist()}
+                    for c, offsets, e, w in zip(calibration.trajectories,
+                                                calibration.initial_offsets,
+                                                calibration.estimates, calibration.true)],
+                "observer_gain_per_s": scenario["observer_gain"],
+            },
+            "truth": truth.as_dict(),
+            **run_metadata(scenario, scenario["seed"], watch.times),
+        }
+        write_json(folder / "summary.json", summary)
+    return summary
