@@ -364,6 +364,17 @@ def _flight_row(t, deviation, tubes, estimate, bounds) -> dict:
     return row
 
 
+def _mass_offsets(mass_offsets) -> np.ndarray:
+    offsets = np.asarray(mass_offsets, dtype=float).reshape(-1)
+    m_n = tilthex.NOMINAL_MODEL.mass
+    if offsets.size == 0:
+        raise ValueError("mass_offsets must list at least one flight")
+    if not np.all(np.isfinite(offsets)) or np.any(np.abs(offsets) >= m_n):
+        raise ValueError(f"mass offsets must be smaller than the mass {m_n} kg in magnitude, "
+                         f"got {offsets.tolist()}")
+    return offsets
+
+
 def compare_flights(
     bounds,
     *,
@@ -380,13 +391,8 @@ def compare_flights(
     bounds = np.asarray(bounds, dtype=float).reshape(-1)
     if bounds.shape != (6,) or not np.all(np.isfinite(bounds)) or np.any(bounds < 0):
         raise ValueError(f"bounds must be 6 finite numbers >= 0, got {bounds}")
-    offsets = np.asarray(mass_offsets, dtype=float).reshape(-1)
+    offsets = _mass_offsets(mass_offsets)
     m_n = tilthex.NOMINAL_MODEL.mass
-    if offsets.size == 0:
-        raise ValueError("mass_offsets must list at least one flight")
-    if np.any(np.abs(offsets) >= m_n):
-        raise ValueError(f"mass offsets must be smaller than the mass {m_n} kg in magnitude, "
-                         f"got {offsets.tolist()}")
     nominal, tubes, residual_tube = flight_tubes(bounds, settings=settings, flight=flight,
                                                  mass_bound=mass_bound)
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
@@ -441,6 +447,7 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
                               dt=scenario["dt"], observer_gain=scenario["observer_gain"],
                               initial_position=scenario["initial_position"], truth=truth)
     common = dict(settings=settings, scheduler=scheduler)
+    _mass_offsets(scenario["mass_offsets_kg"])
     n_calibration = len(scenario["calibration"]) * scenario["calibration_repeats"]
     n_flights = len(scenario["mass_offsets_kg"])
     with staged_output(out) as folder:
