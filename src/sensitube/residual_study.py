@@ -41,6 +41,31 @@ the bound. We keep the paper's +-150 g (the scenario's ``mass_bound_kg``) and re
 equivalent plant offset of every flight, so a flight that leaves its tube by a few per
 cent on the mass-dominated part can be told apart from a real miss.
 
+What the tubes can and cannot promise here
+------------------------------------------
+Three properties of this experiment limit the paper's claim, whatever the numbers:
+
+* **W_residual is a constant parameter in the tube, not a signal.** :math:`\Pi_W(t)`
+  is the response to a wrench that is switched on at :math:`t = 0` and stays. The
+  Tilthex controller has integral action, which rejects a constant wrench: the
+  :math:`W` part of the tube peaks ~0.25 s into the flight and has vanished after
+  ~1.5 s (closed-loop poles at -8 and -12 rad/s). The truth's residual is not constant
+  (drag follows the velocity, the motor lag follows the rate of the command), so
+  mid-flight deviations caused by it meet a tube that only holds the mass part. The
+  diagnostic tube ``time_varying_residual`` (:func:`time_varying_residual_radius`)
+  bounds, to first order, the effect of *any* signal with :math:`|W_j(t)| \le b_j`.
+* **The perturbation of a +-150 g flight is outside the gamma-ellipsoid.** The tube
+  is the support function of the unit ball in :math:`\sigma`; a flight with the mass
+  at its bound (:math:`|\sigma_m| \ge 1`) *and* an initial offset *and* a residual has
+  :math:`\|\sigma\| > 1`. ``known_gamma_norm`` reports the part that is known.
+* **The residual depends on the closed loop.** The motor-lag part
+  :math:`F(u - u_c) \approx -\tau_m F \dot u_c` grows with the control activity, which
+  a mis-set controller mass or an initial offset increases; calibration flights with
+  the nominal controller need not bound it (``residual_estimate_within_bounds``).
+
+``worst_ratio`` is large wherever the tube has a waist (a sensitivity crossing zero);
+``max_excess_*_m`` gives the absolute exceedance beside it.
+
 Randomness: ``seed`` feeds one :class:`numpy.random.SeedSequence`; its first child draws
 the calibration flights' initial offsets and noise, its second the test flights'
 initial offsets. :func:`identify_residual_bounds` with the same settings therefore gives
@@ -89,8 +114,9 @@ DEFAULT_CALIBRATION = (
     {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [0.3, -0.2, 1.2, 0.0, 0.0, 1.0]},
 )
 #: The test flight of Fig. 3 (the paper does not give its trajectory).
+#: On the nominal model its propellers stay within 185-436 rad/s (limits 100-600).
 DEFAULT_FLIGHT = {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-                  "goal": [1.5, -1.0, 1.8, 0.05, -0.05, 0.6]}
+                  "goal": [1.5, -1.0, 1.8, 0.03, -0.03, 0.4]}
 #: Controller mass offsets of the five flights (kg), Sect. V-B.
 DEFAULT_MASS_OFFSETS = (0.0, -0.08, 0.08, -0.15, 0.15)
 
@@ -167,7 +193,9 @@ class Calibration:
     """The calibration flights and the bounds they give.
 
     ``estimates[j]`` and ``true[j]`` are ``(repeats, N+1, 6)`` for trajectory ``j``
-    (observer output and the truth's actual residual); ``bounds (6,)``.
+    (observer output and the truth's actual residual); ``bounds (6,)``;
+    ``saturated_fraction[j]`` per flight, the share of grid times with a commanded
+    input outside the motor range.
     """
 
     t: np.ndarray
@@ -176,6 +204,7 @@ class Calibration:
     estimates: tuple[np.ndarray, ...]
     true: tuple[np.ndarray, ...]
     bounds: np.ndarray
+    saturated_fraction: tuple[list, ...] = ()
 
 
 def _fly(system, settings: FlightSettings, trajectory: dict, d_q0: np.ndarray,
@@ -222,7 +251,7 @@ def calibrate(
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
     system = make_truth_system(settings.truth)
     p = tilthex.nominal_parameters()
-    estimates, actual, offsets = [], [], []
+    estimates, actual, offsets, saturated = [], [], [], []
     for trajectory in calibration:
         d_q0 = _offsets(rng, settings.initial_position, repeats)
         q, u = _fly(system, settings, trajectory, d_q0, np.tile(p, (repeats, 1)), scheduler,
@@ -231,6 +260,7 @@ def calibrate(
         measured[..., 12:15] += velocity_noise * rng.standard_normal(measured[..., 12:15].shape)
         measured[..., 15:18] += (angular_velocity_noise
                                  * rng.standard_normal(measured[..., 15:18].shape))
+        saturated.append([_saturated_fraction(run) for run in u])
         estimates.append(estimate_residual(measured, u, settings.dt, settings.observer_gain, p))
         actual.append(true_residual(q, u, p, truth=settings.truth))
         offsets.append(d_q0)
@@ -238,7 +268,7 @@ def calibrate(
     return Calibration(t=settings.dt * np.arange(settings.n_steps + 1),
                        trajectories=tuple(dict(f) for f in calibration),
                        initial_offsets=tuple(offsets), estimates=tuple(estimates),
-                       true=tuple(actual), bounds=bounds)
+                       true=tuple(actual), bounds=bounds, saturated_fraction=tuple(saturated))
 
 
 def identify_residual_bounds(seed: int = DEFAULT_SEED, *,
@@ -346,6 +376,13 @@ def flight_tubes(bounds, *, settings: FlightSettings = DEFAULT_SETTINGS,
     return nominal, tubes, tube(0.0, bounds, 0.0)
 
 
+def _saturated_fraction(u: np.ndarray) -> float:
+    """Fraction of grid times at which a commanded squared speed leaves the motor range
+    (the truth clips it; the tubes know nothing of it)."""
+    lower, upper = tilthex.input_bounds()
+    return float(np.any((u < lower) | (u > upper), axis=-1).mean())
+
+
 def _flight_row(t, deviation, tubes, estimate, bounds) -> dict:
     row = {}
     for kind, radius in tubes.items():
@@ -414,6 +451,7 @@ def compare_flights(
             "initial_position_offset_m": d_q0[i].tolist(),
             "known_gamma_norm": _gamma_norm(equivalent, mass_bound, d_q0[i],
                                             settings.initial_position),
+            "saturated_fraction": _saturated_fraction(u[i]),
             **_flight_row(nominal.t, deviation[i], tubes, estimates[i], bounds)})
     return FlightResult(t=nominal.t, nominal=centre, deviation=deviation, tubes=tubes,
                         residual_only_tube=residual_tube, estimates=estimates, flights=flights)
@@ -486,10 +524,12 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
                     {"start": c["start"], "goal": c["goal"],
                      "initial_position_offsets_m": offsets.tolist(),
                      "max_abs_residual_estimate": np.abs(e).max(axis=(0, 1)).tolist(),
-                     "max_abs_true_residual": np.abs(w).max(axis=(0, 1)).tolist()}
-                    for c, offsets, e, w in zip(calibration.trajectories,
-                                                calibration.initial_offsets,
-                                                calibration.estimates, calibration.true)],
+                     "max_abs_true_residual": np.abs(w).max(axis=(0, 1)).tolist(),
+                     "saturated_fraction": saturated}
+                    for c, offsets, e, w, saturated in zip(
+                        calibration.trajectories, calibration.initial_offsets,
+                        calibration.estimates, calibration.true,
+                        calibration.saturated_fraction)],
                 "observer_gain_per_s": scenario["observer_gain"],
             },
             "truth": truth.as_dict(),

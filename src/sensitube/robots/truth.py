@@ -99,6 +99,8 @@ class TruthModel:
 
     #: First-order time constant of the rotor speed (s). Brushless motors with 12-inch
     #: propellers measure 20-40 ms (speed step response of ESC, motor and rotor inertia).
+    #: The lag is the stiffest mode of the truth: fixed-step RK4 needs dt < 2.78 tau to
+    #: be stable and dt <~ tau/2 to be accurate (dt = 0.01 s for the default 30 ms).
     motor_time_constant: float = 0.030
     #: Rotor-drag coefficient c_r (N per (m/s) per (rad/s)), per rotor. At hover
     #: (358 rad/s) the six rotors give 6 * 2.1e-4 * 358 = 0.45 N s/m in the rotor planes,
