@@ -100,21 +100,26 @@ def run(args: argparse.Namespace) -> int:
 
 def print_table(summary: dict) -> None:
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     console = Console(file=sys.stderr)
     bounds = Table(title="W_residual bounds from the momentum observer (calibration flights)")
     for name, unit in zip(summary["residual_bound_names"], summary["residual_bound_units"]):
-        bounds.add_column(f"{name} [{unit}]", justify="right")
+        bounds.add_column(escape(f"{name} [{unit}]"), justify="right")
     bounds.add_row(*(f"{b:.4g}" for b in summary["residual_bounds"]))
     console.print(bounds)
     flights = Table(title="Truth flights vs position tubes (Sect. V-B, Fig. 3)")
-    for column in ("mass offset [g]", "inside with W", "worst ratio with W",
-                   "inside without W", "worst ratio without W", "max |dev| [mm]"):
-        flights.add_column(column, justify="right")
+    kinds = (("with_residual", "with W (3a)"), ("without_residual", "without W (3b)"),
+             ("time_varying_residual", "time-varying W (diagnostic)"))
+    flights.add_column(escape("mass offset [g]"), justify="right")
+    for _, label in kinds:
+        flights.add_column(escape(f"{label}: inside / worst ratio / max excess [mm]"),
+                           justify="right")
+    flights.add_column(escape("max |dev| [mm]"), justify="right")
     for f in summary["flights"]:
-        flights.add_row(f"{1000 * f['mass_offset_kg']:+.0f}", str(f["inside_with_residual"]),
-                        f"{f['worst_ratio_with_residual']:.3f}", str(f["inside_without_residual"]),
-                        f"{f['worst_ratio_without_residual']:.3f}",
+        cells = [f"{'yes' if f[f'inside_{kind}'] else 'no'} / {f[f'worst_ratio_{kind}']:.3g} / "
+                 f"{1000 * f[f'max_excess_{kind}_m']:.3f}" for kind, _ in kinds]
+        flights.add_row(f"{1000 * f['mass_offset_kg']:+.0f}", *cells,
                         f"{1000 * max(f['max_abs_deviation_m']):.2f}")
     console.print(flights)

@@ -109,7 +109,7 @@ def plot_tubes(result, path: Path) -> None:
                 count = sum(f[f"inside_{kind}"] for f in result.flights)
                 axis.set_title(f"{_TUBE_LABELS[kind]}\n{count}/{len(result.flights)} flights inside",
                                fontsize=10)
-                axis.legend(loc="upper right", fontsize=7)
+                axis.legend(loc="upper right", fontsize=7, framealpha=0.6)
     figure.suptitle("Truth-model flights (controller mass offsets): position deviation from "
                     "the nominal and sensitivity tubes")
     figure.tight_layout()
