@@ -96,7 +96,7 @@ def test_truth_system_layout_and_controller():
     full = tr.truth_initial_state(q18)
     assert full.shape == (2, 24)
     np.testing.assert_allclose(full[0, 18:], th.hover_input(None, (0.02, -0.01, 0.3)))
-    np.testing.assert_array_equal(tr.truth_initial_state(q18[1]), full[1])
+    np.testing.assert_allclose(tr.truth_initial_state(q18[1]), full[1], rtol=1e-13)
     # the controller is the nominal one, on the first 18 states
     rng = np.random.default_rng(1)
     x = np.concatenate([full[0], rng.normal(size=6)])

@@ -55,7 +55,6 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ..references import rotation_to_rpy
 from ..system import ClosedLoopSystem
 from . import tilthex
 from .tilthex import DEFAULT_GAINS, NOMINAL_MODEL, TilthexGains, TilthexModel
@@ -253,8 +252,11 @@ def truth_initial_state(q0, p=None, *, model: TilthexModel = NOMINAL_MODEL) -> n
     params = tilthex.nominal_parameters(model=model) if p is None \
         else np.asarray(p, dtype=float)[: tilthex.N_PARAMETERS]
     rows = np.atleast_2d(states)
-    motors = np.array([tilthex.hover_input(params, rotation_to_rpy(
-        row[3:12].reshape(3, 3, order="F")), model=model) for row in rows])
+    # tilthex.hover_input for every row at once: F_c u = [m g R^T e3; m g r_c x R^T e3]
+    up_body = rows[:, [5, 8, 11]]  # R^T e3: the third row of R (stored column-major)
+    m, r_c = params[0], params[1:4]
+    wrench = m * model.gravity * np.hstack([up_body, np.cross(r_c, up_body)])
+    motors = np.linalg.solve(tilthex.allocation_matrix(params, model=model), wrench.T).T
     full = np.hstack([rows, motors])
     return full if states.ndim == 2 else full[0]
 
