@@ -300,7 +300,7 @@ def test_json_flag_prints_the_summary(tmp_path, capsys):
         ("calibration = []\n", "key 'calibration': the list is empty"),
         ("[flight]\nstart = [0, 0, 1]\n", r"key 'flight.start': expected 6 numbers"),
         ("[truth]\nmotor_time_constant = 0.0\n", "key 'truth.motor_time_constant': must be > 0"),
-        ("[truth]\nbody_drag = [0.1, -0.1, 0.1]\n", r"key 'truth.body_drag'\[1\]: must be >= 0"),
+        ("[truth]\nbody_drag = [0.1, -0.1, 0.1]\n", r"key 'truth.body_drag\[1\]': must be >= 0"),
         ("[measurement_noise]\nposition = 0.01\n", "unknown key 'measurement_noise.position'"),
         ("duration = 1.0\ndt = 0.3\nhold = 0.0\n", "whole number"),
     ],

@@ -64,7 +64,12 @@ def _number(value, where: str, field: Field) -> float:
     return int(value) if field.kind == "int" else float(value)
 
 
-def _value(value, where: str, field: Field):
+def _where(source: str, key: str) -> str:
+    return f"{source}: key '{key}'"
+
+
+def _value(value, source: str, key: str, field: Field):
+    where = _where(source, key)
     if field.kind in ("float", "int"):
         return _number(value, where, field)
     if field.kind == "bool":
@@ -82,9 +87,8 @@ def _value(value, where: str, field: Field):
             raise ScenarioError(f"{where}: expected a list of numbers, got {type(value).__name__}")
         if field.length is not None and len(value) != field.length:
             raise ScenarioError(f"{where}: expected {field.length} numbers, got {len(value)}")
-        return [_number(v, f"{where}[{i}]", Field("float", minimum=field.minimum,
-                                                  exclusive=field.exclusive))
-                for i, v in enumerate(value)]
+        entry = Field("float", minimum=field.minimum, exclusive=field.exclusive)
+        return [_number(v, _where(source, f"{key}[{i}]"), entry) for i, v in enumerate(value)]
     raise AssertionError(f"unknown field kind {field.kind!r}")
 
 
@@ -99,7 +103,7 @@ def resolve(data: dict, schema: dict, source: str, prefix: str = "") -> dict:
         )
     resolved = {}
     for key, spec in schema.items():
-        where = f"{source}: key '{prefix}{key}'"
+        where = _where(source, prefix + key)
         if isinstance(spec, dict):
             resolved[key] = resolve(data.get(key, {}), spec, source, f"{prefix}{key}.")
         elif isinstance(spec, TableList):
@@ -113,7 +117,7 @@ def resolve(data: dict, schema: dict, source: str, prefix: str = "") -> dict:
             resolved[key] = [resolve(t, spec.schema, source, f"{prefix}{key}[{i}].")
                              for i, t in enumerate(tables)]
         elif key in data:
-            resolved[key] = _value(data[key], where, spec)
+            resolved[key] = _value(data[key], source, prefix + key, spec)
         else:
             resolved[key] = spec.default
     return resolved

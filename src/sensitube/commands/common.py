@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import sys
+from collections.abc import Callable
 
-__all__ = ["add_output_options", "add_campaign_options", "default_out"]
+__all__ = ["add_output_options", "add_campaign_options", "default_out", "report_summary"]
 
 
 def default_out(verb: str) -> str:
@@ -23,13 +26,26 @@ def add_output_options(parser: argparse.ArgumentParser, verb: str) -> None:
     parser.add_argument("--json", action="store_true", help="print summary.json to stdout")
 
 
-def add_campaign_options(parser: argparse.ArgumentParser) -> None:
+def add_campaign_options(parser: argparse.ArgumentParser,
+                         samples_help: str = "Monte Carlo samples (overrides the scenario)") -> None:
     """``--samples``, ``--seed`` and ``--scheduler`` (dask address, or $SENSITUBE_SCHEDULER)."""
-    parser.add_argument("--samples", type=int, default=None, metavar="N",
-                        help="Monte Carlo samples (overrides the scenario)")
+    parser.add_argument("--samples", type=int, default=None, metavar="N", help=samples_help)
     parser.add_argument("--seed", type=int, default=None, metavar="S",
                         help="random seed (overrides the scenario)")
     parser.add_argument("--scheduler", default=os.environ.get("SENSITUBE_SCHEDULER"),
                         metavar="ADDRESS",
                         help="dask.distributed scheduler for the simulations "
                              "(default: $SENSITUBE_SCHEDULER, else in-process)")
+
+
+def report_summary(args: argparse.Namespace, summary: dict,
+                   print_table: Callable[[dict], None]) -> int:
+    """The end of every verb: ``--json`` prints the summary to stdout; otherwise, unless
+    ``--quiet``, a table and the output folder go to stderr. Returns exit code 0."""
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    elif not args.quiet:
+        print_table(summary)
+        print(f"wrote {args.out}/summary.json and figures", file=sys.stderr)
+    return 0

@@ -19,7 +19,7 @@ import sys
 
 from ..robots.truth import DEFAULT_TRUTH
 from ..scenario import Field, TableList, load_scenario
-from .common import add_campaign_options, add_output_options
+from .common import add_campaign_options, add_output_options, report_summary
 
 POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
 
@@ -72,10 +72,8 @@ SCHEMA = _schema()
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add_output_options(parser, "residual")
-    add_campaign_options(parser)
-    for action in parser._actions:
-        if "--samples" in action.option_strings:
-            action.help = "calibration flights per [[calibration]] trajectory (overrides the scenario)"
+    add_campaign_options(parser, samples_help="calibration flights per [[calibration]] "
+                                              "trajectory (overrides the scenario)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,15 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from ..residual_study import run_residual
 
     summary = run_residual(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
-    if args.json:
-        import json
-
-        json.dump(summary, sys.stdout, indent=2)
-        print()
-    elif not args.quiet:
-        print_table(summary)
-        print(f"wrote {args.out}/summary.json and figures", file=sys.stderr)
-    return 0
+    return report_summary(args, summary, print_table)
 
 
 def print_table(summary: dict) -> None:

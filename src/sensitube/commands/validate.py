@@ -14,7 +14,7 @@ import argparse
 import sys
 
 from ..scenario import Field, TableList, load_scenario
-from .common import add_campaign_options, add_output_options
+from .common import add_campaign_options, add_output_options, report_summary
 
 #: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing.
 DEFAULT_CASES = (
@@ -54,15 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from ..validation import run_validation
 
     summary = run_validation(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
-    if args.json:
-        import json
-
-        json.dump(summary, sys.stdout, indent=2)
-        print()
-    elif not args.quiet:
-        print_table(summary)
-        print(f"wrote {args.out}/summary.json and figures", file=sys.stderr)
-    return 0
+    return report_summary(args, summary, print_table)
 
 
 def print_table(summary: dict) -> None:
