@@ -1,0 +1,112 @@
+"""``sensitube plan``: robust trajectory optimisation with sensitivity tubes (Sect. VI, Fig. 5).
+
+Without ``--scenario`` it plans the default rest-to-rest flight past a spherical
+obstacle twice, without tubes (the nominal TO of Fig. 5b) and with them (the robust TO
+of Fig. 5a, eqs. 25-27), re-evaluates both plans at dt = 0.01 s and flies each 500
+times on the nonlinear simulator (and on the truth model of
+:mod:`sensitube.robots.truth` when it is installed) with perturbations drawn from the
+same uncertainty set.
+
+The default uncertainty is that of the experiments: +-0.15 kg on the mass, the
+W_residual bounds of :func:`sensitube.residual_study.identify_residual_bounds` (or the
+scenario's ``residual_wrench``) and +-5 mm on each initial-position component. Why
+5 mm: at t = 0 the input tube comes from the initial-state bound alone
+(``Phi(0) = dh/dq0``: the controller's immediate reaction to a position error,
+about 1.4e4 rad^2/s^2 per mm per propeller for the default gains), and no plan can change
+it; above about 8 mm it leaves [u_min, u_max] at hover and the robust problem is
+infeasible. 5 mm is also a position error a motion-capture-controlled hover keeps.
+``set = "physical"`` uses the parameter bounds of Sect. V-A instead (10 % on m, k_f,
+k_tau, alpha_tilt, 0.01 m on r_c) with the same initial-position bound (the 0.15 m of
+Sect. V-A makes the input tube at t = 0 about six times u_max).
+
+The default geometry puts the obstacle beside the straight line, close enough that the
+minimum-jerk straight-line reference would hit it, so the nominal plan grazes it
+(margin 0 without tubes) and the robust plan must keep clear by the tube width. The
+sphere's radius (0.5 m) exceeds what the six-point robot model could straddle: with
+r_obs >= 0.42 m no pose keeps all six propellers clear while the body centre is inside
+the sphere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..scenario import Field, load_scenario
+from .common import add_campaign_options, add_output_options, report_summary
+
+POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
+SCHEMA = {
+    "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
+    "dt": Field("float", 0.03, minimum=0.0, exclusive=True,
+                help="RK4 step of the optimisation grid (s)"),
+    "verification_dt": Field("float", 0.01, minimum=0.0, exclusive=True,
+                             help="RK4 step of the re-evaluation and the Monte Carlo runs (s)"),
+    "samples": Field("int", 500, minimum=1, help="perturbed runs per plan and simulator"),
+    "seed": Field("int", 2024, minimum=0),
+    "batch_size": Field("int", 250, minimum=1, help="simulations per compiled call"),
+    "start": Field("vector", [0.0, 0.0, 1.5, 0.0, 0.0, 0.0], length=6, help=POSE.help),
+    "goal": Field("vector", [2.5, 0.0, 1.5, 0.0, 0.0, 0.4], length=6, help=POSE.help),
+    "propeller_radius": Field("float", 0.1524, minimum=0.0, exclusive=True,
+                              help="r_props in m (12-inch propellers)"),
+    "obstacle": {
+        "centre": Field("vector", [1.25, 0.8, 1.5], length=3, help="sphere centre, world (m)"),
+        "radius": Field("float", 0.5, minimum=0.0, exclusive=True, help="r_obs in m"),
+    },
+    "uncertainty": {
+        "set": Field("str", "experiment", choices=("experiment", "physical"),
+                     help="experiment: mass, W_residual, initial position; physical: Sect. V-A"),
+        "mass_bound_kg": Field("float", 0.15, minimum=0.0, help="experiment set: +-kg on m"),
+        "initial_position": Field("float", 0.005, minimum=0.0, help="m, each component"),
+        "residual_wrench": Field("vector", None, length=6, minimum=0.0,
+                                 help="experiment set: W_residual bounds (N, N m); "
+                                      "default: identify_residual_bounds(seed)"),
+    },
+    "solver": {
+        "tol": Field("float", 1e-5, minimum=0.0, exclusive=True, help="IPOPT tol"),
+        "max_iter": Field("int", 200, minimum=1, help="IPOPT max_iter"),
+        "warm_start": Field("str", "nominal", choices=("nominal", "straight_line"),
+                            help="initial guess of the robust solve"),
+    },
+}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """The options of ``sensitube plan``."""
+    add_output_options(parser, "plan")
+    add_campaign_options(parser, "perturbed runs per plan and simulator (overrides the scenario)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Resolve the scenario, run :func:`sensitube.planning.run_plan`, print a table."""
+    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    from ..planning import run_plan
+
+    summary = run_plan(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
+    return report_summary(args, summary, print_table)
+
+
+def print_table(summary: dict) -> None:
+    """The two plans side by side (stderr)."""
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title="Robust vs nominal trajectory optimisation (Sect. VI, Fig. 5)")
+    rows = [
+        ("converged", lambda e: str(e["converged"])),
+        ("iterations", lambda e: str(e["iterations"])),
+        ("setup / solve [s]", lambda e: f"{e['setup_s']:.1f} / {e['solve_time_s']:.1f}"),
+        ("cost [J]", lambda e: f"{e['cost']:.2f}"),
+        ("min margin with tubes [mm]", lambda e: f"{1e3 * e['min_margin_m']:.3f}"),
+        ("min clearance, no tubes [mm]", lambda e: f"{1e3 * e['min_clearance_m']:.3f}"),
+        ("violations, simulator", lambda e: f"{e['mc']['violations']} / {e['mc']['samples']}"),
+        ("violations, truth model", lambda e: "-" if e["mc_truth"] is None else
+         f"{e['mc_truth']['violations']} / {e['mc_truth']['samples']}"),
+    ]
+    table.add_column("")
+    for name in ("robust", "nominal"):
+        table.add_column(name, justify="right")
+    for label, cell in rows:
+        table.add_row(escape(label), cell(summary["robust"]), cell(summary["nominal"]))
+    Console(file=sys.stderr).print(table)

@@ -1,0 +1,213 @@
+"""Fig. 5: propeller-obstacle distances with their tubes, paths in 3D, inputs with tubes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+__all__ = ["plot_distances", "plot_inputs", "plot_paths"]
+
+_PLANS = {"robust": "robust TO, with tubes (Fig. 5a)", "nominal": "nominal TO, no tubes (Fig. 5b)"}
+_RUNS = {"mc": ("nominal simulator", "tab:blue"), "mc_truth": ("truth model", "tab:green")}
+_SHOWN = 60
+#: The zoom shows the times where the clearance is within this many tube radii of its minimum.
+_ZOOM_TUBES = 6.0
+_COLOURS = plt.get_cmap("tab10")
+
+
+def _title(name: str, entry: dict) -> str:
+    counts = [f"{entry[key]['violations']}/{entry[key]['samples']} runs violate ({label})"
+              for key, (label, _) in _RUNS.items() if entry.get(key)]
+    return f"{_PLANS[name]}\n" + "; ".join(counts)
+
+
+def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: Path) -> None:
+    """Fig. 5: ``d_{p_i}(t)`` of both plans with tubes, the constraint line and the runs.
+
+    Top row: the six distances over the whole flight (nominal, tubes as red bands, first
+    runs in grey, ``r_obs + r_props`` in black); tubes narrower than the line width are
+    not visible there. Bottom row: a zoom on the propeller and time of the smallest
+    tube-tightened margin, in mm above the constraint line, with the Monte Carlo runs of
+    each simulator (runs that cross the line in red), over the times where the clearance
+    is within a few tube radii of its minimum.
+    """
+    safe = problem.safe_distance
+    figure, axes = plt.subplots(2, len(evaluations), figsize=(6.2 * len(evaluations), 8.6))
+    zoom_limits = []
+    for column, (name, evaluation) in enumerate(evaluations.items()):
+        t = evaluation.trajectory.t
+        top, bottom = axes[0, column], axes[1, column]
+        for key in runs[name]:
+            for run in runs[name][key][:_SHOWN // len(runs[name])]:
+                top.plot(t, run, color="0.6", lw=0.4, alpha=0.4)
+        for i in range(6):
+            d, alpha = evaluation.distances[:, i], evaluation.distance_tubes[:, i]
+            top.fill_between(t, d - alpha, d + alpha, color="tab:red", alpha=0.35, lw=0)
+            top.plot(t, d, color=_COLOURS(i), lw=1.3, label=f"$d_{{p_{i + 1}}}$")
+        top.axhline(safe, color="k", lw=1.4, label="$r_{obs} + r_{props}$")
+        top.fill_between([], [], [], color="tab:red", alpha=0.35, lw=0, label="tube $\\pm\\alpha_{d}$")
+        top.plot([], [], color="0.6", lw=0.8, label="perturbed runs (a few)")
+        top.set_title(_title(name, summary[name]), fontsize=10)
+        low, high = top.get_ylim()
+        top.set_ylim(low, high + 0.3 * (high - low))
+        top.set_xlabel("t [s]")
+        top.set_ylabel("propeller-obstacle distance $d_{p_i}$ [m]")
+        top.grid(alpha=0.3)
+        top.legend(fontsize=7, ncol=5, loc="upper center")
+
+        k, i = np.unravel_index(np.argmin(evaluation.margins), evaluation.margins.shape)
+        clearance_i = evaluation.distances[:, i] - safe
+        scale = max(evaluation.distance_tubes[k, i], abs(clearance_i[k]), 1e-5)
+        window = np.abs(clearance_i - clearance_i[k]) <= _ZOOM_TUBES * scale
+        window |= np.abs(np.arange(t.size) - k) <= 3
+        centre = 1e3 * clearance_i[window]
+        alpha = 1e3 * evaluation.distance_tubes[window, i]
+        for key, (label, colour) in _RUNS.items():
+            if key not in runs[name]:
+                continue
+            clearance = 1e3 * (runs[name][key][:, window, i] - safe)
+            crossing = clearance.min(axis=1) < 0
+            for run, bad in list(zip(clearance, crossing))[:_SHOWN]:
+                bottom.plot(t[window], run, color="tab:red" if bad else colour,
+                            lw=0.6, alpha=0.35)
+            bottom.plot([], [], color=colour, lw=0.8,
+                        label=f"{label}: first {min(_SHOWN, len(clearance))} runs")
+        bottom.plot(t[window], centre, color="tab:purple", lw=2.0,
+                    label=f"nominal $d_{{p_{i + 1}}} - (r_{{obs}} + r_{{props}})$")
+        bottom.plot(t[window], centre + alpha, "--", color="tab:red", lw=1.4,
+                    label="tube $\\pm\\alpha_d$")
+        bottom.plot(t[window], centre - alpha, "--", color="tab:red", lw=1.4)
+        bottom.axhline(0.0, color="k", lw=2.0, label="constraint (eq. 26)")
+        bottom.plot([], [], color="tab:red", lw=0.8, label="runs that cross it")
+        bottom.set_title(f"zoom: propeller {i + 1} near t = {t[k]:.2f} s; min margin with tube "
+                         f"{1e3 * evaluation.margins[k, i]:.3f} mm", fontsize=10)
+        bottom.set_xlabel("t [s]")
+        bottom.set_ylabel("clearance above $r_{obs} + r_{props}$ [mm]")
+        bottom.grid(alpha=0.3)
+        bottom.legend(fontsize=7, loc="upper center")
+        zoom_limits.append(bottom.get_ylim())
+    low = min(lim[0] for lim in zoom_limits)
+    high = max(lim[1] for lim in zoom_limits)
+    for column in range(len(evaluations)):
+        axes[1, column].set_ylim(low, high)
+    figure.suptitle("Propeller-obstacle distances, sensitivity tubes and perturbed runs (Sect. VI)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def _sphere(axis, centre, radius):
+    u, v = np.mgrid[0:2 * np.pi:40j, 0:np.pi:20j]
+    axis.plot_surface(centre[0] + radius * np.cos(u) * np.sin(v),
+                      centre[1] + radius * np.sin(u) * np.sin(v),
+                      centre[2] + radius * np.cos(v), color="0.55", alpha=0.35, linewidth=0)
+
+
+def _paths(evaluation):
+    """Body-centre path (N+1, 3), closest propeller's path (N+1, 3), its index, the
+    propellers (3, 6) at the closest approach."""
+    from ..robots import tilthex
+
+    q = evaluation.trajectory.q
+    k, i = np.unravel_index(np.argmin(evaluation.margins), evaluation.margins.shape)
+    propeller = np.array([tilthex.propeller_positions(state)[:, i] for state in q])
+    return q[:, :3], propeller, int(i), tilthex.propeller_positions(q[k])
+
+
+_STYLES = {"robust": ("tab:green", "-"), "nominal": ("tab:purple", "--"),
+           "straight line": ("0.35", ":")}
+
+
+def plot_paths(problem, evaluations: dict, path: Path, straight_line=None) -> None:
+    """The obstacle and each plan's body path and closest propeller's path: a 3D view, a
+    top view (x-y) and a side view (x-z), with the six propellers at the closest
+    approach. ``straight_line``, an optional evaluation of the free = 0 reference, is
+    drawn dotted. In the projections the sphere is the circle of radius ``r_obs`` (grey)
+    and ``r_obs + r_props`` (dashed)."""
+    figure = plt.figure(figsize=(15.5, 5.6))
+    axis = figure.add_subplot(1, 3, 1, projection="3d")
+    top, side = figure.add_subplot(1, 3, 2), figure.add_subplot(1, 3, 3)
+    obstacle = problem.obstacle
+    _sphere(axis, obstacle.centre, obstacle.radius)
+    shown = dict(evaluations)
+    if straight_line is not None:
+        shown["straight line"] = straight_line
+    points = [obstacle.centre - obstacle.radius, obstacle.centre + obstacle.radius]
+    for name, evaluation in shown.items():
+        colour, style = _STYLES.get(name, ("k", "-"))
+        body, propeller, i, ring = _paths(evaluation)
+        closed = np.hstack([ring, ring[:, :1]])
+        axis.plot(*body.T, style, color=colour, lw=2, label=f"{name}: body centre")
+        axis.plot(*propeller.T, style, color=colour, lw=0.9, alpha=0.8)
+        axis.plot(*closed, "o-", color=colour, ms=3, lw=0.8)
+        for view, (a, b) in ((top, (0, 1)), (side, (0, 2))):
+            view.plot(body[:, a], body[:, b], style, color=colour, lw=2,
+                      label=f"{name}: body centre")
+            view.plot(propeller[:, a], propeller[:, b], style, color=colour, lw=0.9, alpha=0.8,
+                      label=f"{name}: propeller {i + 1}")
+            view.plot(closed[a], closed[b], "o-", color=colour, ms=3, lw=0.7)
+        points += [body.min(axis=0), body.max(axis=0)]
+    axis.scatter(*problem.start[:3], color="k", marker="^", s=40, label="start")
+    axis.scatter(*problem.goal[:3], color="k", marker="*", s=60, label="goal")
+    low, high = np.min(points, axis=0) - 0.45, np.max(points, axis=0) + 0.45
+    middle, half = 0.5 * (low + high), 0.5 * np.max(high - low)
+    for setter, j in ((axis.set_xlim, 0), (axis.set_ylim, 1), (axis.set_zlim, 2)):
+        setter(middle[j] - half, middle[j] + half)
+    axis.set_box_aspect((1, 1, 1))
+    axis.set_xlabel("x [m]")
+    axis.set_ylabel("y [m]")
+    axis.set_zlabel("z [m]")
+    axis.view_init(elev=30, azim=-65)
+    axis.legend(fontsize=7, loc="upper left")
+    axis.set_title("3D view; hexagons: the propellers at the closest approach", fontsize=10)
+    for view, (a, b), title in ((top, (0, 1), "top view"), (side, (0, 2), "side view")):
+        centre = (obstacle.centre[a], obstacle.centre[b])
+        view.add_patch(plt.Circle(centre, obstacle.radius, color="0.6", alpha=0.5,
+                                  label=f"obstacle, r_obs = {obstacle.radius:g} m"))
+        view.add_patch(plt.Circle(centre, problem.safe_distance, fill=False, ls="--",
+                                  color="0.3", label="r_obs + r_props"))
+        view.plot(*problem.start[[a, b]], "k^", label="start")
+        view.plot(*problem.goal[[a, b]], "k*", ms=9, label="goal")
+        view.set_aspect("equal")
+        view.set_xlabel("xyz"[a] + " [m]")
+        view.set_ylabel("xyz"[b] + " [m]")
+        view.set_title(title, fontsize=10)
+        view.grid(alpha=0.3)
+    side.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    figure.suptitle("Paths past the obstacle (Sect. VI); the robust and nominal plans differ "
+                    "by the tube width (sub-mm here)")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def plot_inputs(evaluations: dict, path: Path) -> None:
+    """Squared propeller speeds of both plans with their input tubes and the bounds."""
+    from ..robots import tilthex
+
+    u_min, u_max = tilthex.input_bounds()
+    figure, axes = plt.subplots(1, len(evaluations), figsize=(6.2 * len(evaluations), 4.3),
+                                sharey=True)
+    for axis, (name, evaluation) in zip(np.atleast_1d(axes), evaluations.items()):
+        t, u, alpha = evaluation.trajectory.t, evaluation.trajectory.u, evaluation.input_tubes
+        for i in range(6):
+            axis.plot(t, u[:, i], color=_COLOURS(i), lw=1.2, label=f"$u_{i + 1}$")
+            axis.plot(t, u[:, i] + alpha[:, i], ":", color=_COLOURS(i), lw=0.8)
+            axis.plot(t, u[:, i] - alpha[:, i], ":", color=_COLOURS(i), lw=0.8)
+        axis.axhline(u_min[0], color="k", lw=1.2, label="$u_{min}$, $u_{max}$")
+        axis.axhline(u_max[0], color="k", lw=1.2)
+        axis.plot([], [], ":", color="k", lw=0.8, label="tube $\\pm\\alpha_u$")
+        axis.set_title(f"{_PLANS[name]}: min input margin "
+                       f"{evaluation.summary['min_input_margin']:.3g} rad²/s²", fontsize=9)
+        axis.set_xlabel("t [s]")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7, ncol=4, loc="upper right")
+    np.atleast_1d(axes)[0].set_ylabel("$u_i = \\omega_{p_i}^2$ [rad²/s²]")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
