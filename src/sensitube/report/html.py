@@ -41,8 +41,8 @@ body { font-family: system-ui, sans-serif; margin: 2rem auto; max-width: 1200px;
 h1 { margin-bottom: 0.2rem; } .meta { color: #666; font-size: 0.9rem; }
 section { margin: 2.5rem 0; } img { max-width: 100%; border: 1px solid #ddd; margin: 0.5rem 0; }
 table { border-collapse: collapse; margin: 0.8rem 0; font-size: 0.92rem; }
-th, td { border: 1px solid #ccc; padding: 0.3rem 0.6rem; text-align: right; }
-th { background: #f3f3f3; } td:first-child, th:first-child { text-align: left; }
+th, td { border: 1px solid #ccc; padding: 0.3rem 0.6rem; text-align: left; }
+th { background: #f3f3f3; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
 .plot { width: 100%; height: 640px; border: 1px solid #ddd; }
 nav a { margin-right: 1rem; }
 """
@@ -89,11 +89,20 @@ def _image(path: Path) -> str:
     return f'<img alt="{html.escape(Path(path).stem)}" src="data:image/png;base64,{data}">'
 
 
+def _cell(value) -> str:
+    text = str(value)
+    try:
+        float(text.split("/")[0])
+        numeric = ' class="num"'
+    except ValueError:
+        numeric = ""
+    return f"<td{numeric}>{html.escape(text)}</td>"
+
+
 def _table(rows: list[list]) -> str:
     header, *body = rows
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
-    lines = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>"
-                    for row in body)
+    lines = "".join("<tr>" + "".join(_cell(c) for c in row) + "</tr>" for row in body)
     return f"<table><thead><tr>{head}</tr></thead><tbody>{lines}</tbody></table>"
 
 

@@ -20,13 +20,16 @@ _LABELS = {
 }
 _AXES = ("x", "y", "z")
 _SHOWN_RUNS = 150
+#: Deviations below this (m) are drawn linearly, above it logarithmically: the tubes
+#: span 0.15 m at t = 0 down to tenths of a millimetre once the initial error has decayed.
+_LINEAR_BELOW_M = 1e-4
 
 
 def plot_case(result, path: Path, title: str = "") -> None:
     """3 x 4 panels: rows are the position axes, columns the tube kinds.
 
     Each panel shows the deviation of the runs from the nominal, ``q_i(t) - q_{n,i}(t)``,
-    with the tube ``±α_i(t)``; runs that leave the tube are drawn in red.
+    with the tube ``±α_i(t)``, on a symmetric-log axis; runs that leave the tube are red.
     """
     t = result.nominal.t
     centre = result.nominal.q[:, : len(_AXES)]
@@ -48,8 +51,9 @@ def plot_case(result, path: Path, title: str = "") -> None:
                 inside = sum(
                     np.all(np.abs(deviation) <= radius * (1 + 1e-9) + 1e-12, axis=(1, 2)))
                 axis.set_title(f"{_LABELS[kind]}\n{inside}/{len(deviation)} runs inside")
+            axis.set_yscale("symlog", linthresh=_LINEAR_BELOW_M)
             if column == 0:
-                axis.set_ylabel(f"{name} − {name}$_n$ [m]")
+                axis.set_ylabel(f"{name} − {name}$_n$ [m] (symlog)")
             if row == 2:
                 axis.set_xlabel("t [s]")
             axis.grid(alpha=0.3)

@@ -1,0 +1,135 @@
+"""The report of ``sensitube demo``: one page over the three studies' folders."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+
+from .html import Section, write_report
+from .plan3d import plan_figure
+
+__all__ = ["write_demo_report", "plan_views"]
+
+
+def _fmt(value, digits: int = 3) -> str:
+    return f"{value:.{digits}g}" if isinstance(value, float) else str(value)
+
+
+def _validation_section(folder: Path, summary: dict) -> Section:
+    rows = [["case", "kind", "inside", "worst_ratio (linear worst case)", "sampled_worst_ratio"]]
+    for i, case in enumerate(summary["cases"]):
+        for kind in case["inside"]:
+            rows.append([i, kind, f"{case['inside'][kind]}/{case['samples']}",
+                         _fmt(case["worst_ratio"][kind]), _fmt(case["sampled_worst_ratio"][kind])])
+    totals = summary["totals"]
+    text = [
+        "Perturbed nonlinear Tilthex flights (Δp, Δq0 uniform in the ellipsoid of Sect. V-A) "
+        "against the position tubes: proposed Π + Ψ (Fig. 2a), without Ψ (Fig. 2b), the "
+        "legacy radius of [11] on the whole-state ellipsoid (Fig. 2c), and the legacy radius "
+        "on the position-only ellipsoid (a diagnostic, not in the paper).",
+        f"In total {totals['inside']['proposed']} of {totals['samples']} runs stay inside the "
+        "proposed tubes. worst_ratio is the actual deviation under the linear worst-case "
+        "perturbation σ* divided by each tube's radius: near 1 means the first-order tube is "
+        "accurate, above 1 that the tube underestimates.",
+    ]
+    images = sorted(folder.glob("case*.png"))
+    return Section("Validation (Sect. V-A, Fig. 2)", text, rows, images)
+
+
+def _residual_section(folder: Path, summary: dict) -> Section:
+    names = [f"{n} [{u}]" for n, u in zip(summary["residual_bound_names"],
+                                          summary["residual_bound_units"])]
+    rows = [["mass offset in the controller [g]", "inside with W (3a)", "worst ratio with W",
+             "inside without W (3b)", "inside, time-varying W (diagnostic)", "max |dev| [mm]"]]
+    for f in summary["flights"]:
+        rows.append([f"{1000 * f['mass_offset_kg']:+.0f}", f["inside_with_residual"],
+                     _fmt(f["worst_ratio_with_residual"]), f["inside_without_residual"],
+                     f["inside_time_varying_residual"], _fmt(1000 * max(f["max_abs_deviation_m"]))])
+    bounds = ", ".join(f"{n} = {b:.3g}" for n, b in zip(names, summary["residual_bounds"]))
+    text = [
+        "W_residual bounds from a momentum observer run on calibration flights of the truth "
+        f"model (motor lag, drag, constant disturbance): {bounds}.",
+        "Five flights of a rest-to-rest trajectory on the truth model, each with the "
+        "controller's mass offset as in Sect. V-B, against the tubes with and without W_residual.",
+    ]
+    images = [p for p in (folder / "residual_calibration.png", folder / "fig3_tubes.png",
+                          folder / "fig3_flights.png") if p.exists()]
+    return Section("Residual dynamics (Sect. V-B, Fig. 3)", text, rows, images)
+
+
+def plan_views(scenario: dict, summary: dict) -> dict:
+    """Per plan: body path, per-axis position tube and propeller centres on the
+    verification grid, recomputed from the plans' free coefficients in ``summary``."""
+    from .. import planning
+    from ..robots import tilthex
+
+    resolved = copy.deepcopy(scenario)
+    if summary["uncertainty"].get("residual_wrench") is not None:
+        resolved["uncertainty"]["residual_wrench"] = summary["uncertainty"]["residual_wrench"]
+    uncertainty, _ = planning.uncertainty_from(resolved)
+    problem = planning.problem_from(resolved)
+    views = {}
+    for name in ("robust", "nominal"):
+        reference = problem.reference(np.asarray(summary[name]["free"], dtype=float))
+        evaluation = planning.evaluate_plan(problem, reference, uncertainty,
+                                            scenario["verification_dt"])
+        q = evaluation.trajectory.q
+        views[f"{name} plan"] = {
+            "position": q[:, :3],
+            "tube": uncertainty.state_tubes(evaluation.trajectory)[:, :3] if name == "robust" else None,
+            "propellers": np.stack([tilthex.propeller_positions(state) for state in q]),
+        }
+    return views
+
+
+def _plan_section(folder: Path, scenario: dict, summary: dict) -> Section:
+    rows = [["plan", "converged", "setup [s]", "solve [s]", "iterations", "cost",
+             "min margin [m]", "violations (nominal simulator)", "violations (truth model)"]]
+    for name in ("robust", "nominal"):
+        entry = summary[name]
+        truth = entry.get("mc_truth")
+        rows.append([name, entry["converged"], _fmt(entry["setup_s"]), _fmt(entry["solve_time_s"]),
+                     entry["iterations"], _fmt(entry["cost"], 5), _fmt(entry["min_margin_m"]),
+                     f"{entry['mc']['violations']}/{entry['mc']['samples']}",
+                     f"{truth['violations']}/{truth['samples']}" if truth else "not run"])
+    problem = summary["problem"]
+    text = [
+        "Robust trajectory optimisation (problem 25): the 7th-order full-pose reference with "
+        "its boundary conditions eliminated, power cost, input bounds tightened by the input "
+        "tubes and propeller-obstacle clearance tightened by the distance tubes (eqs. 26-27); "
+        "the nominal plan is the same problem without tubes (Fig. 5b).",
+        f"Obstacle: sphere at {problem['obstacle']['centre']} m of radius "
+        f"{problem['obstacle']['radius_m']} m; r_props = {problem['propeller_radius_m']} m. "
+        "A run violates when any propeller centre comes closer than r_obs + r_props.",
+    ]
+    views = plan_views(scenario, summary)
+    figure = plan_figure(views, problem["obstacle"]["centre"], problem["obstacle"]["radius_m"],
+                         problem["propeller_radius_m"])
+    images = [p for p in (folder / "distances.png", folder / "paths.png", folder / "inputs.png")
+              if p.exists()]
+    return Section("Robust planning (Sect. VI, Fig. 5)", text, rows, images, figure)
+
+
+def write_demo_report(folder: Path, scenarios: dict, validation: dict, residual: dict,
+                      plan: dict) -> None:
+    """``folder/index.html`` over ``folder/{validate,residual,plan}``."""
+    from .. import __version__
+
+    timings = [["study", "wall time [s]"]] + [
+        [name, _fmt(sum(summary["timing_s"].values()))]
+        for name, summary in (("validate", validation), ("residual", residual), ("plan", plan))]
+    overview = Section("About this report", [
+        "sensitube reproduces the closed-loop state sensitivity framework of Afifi et al., "
+        "RA-L 2024, on the Tilthex: tubes from the sensitivities Π, Ψ, Θ, Φ, checked against "
+        "perturbed nonlinear simulations, and used in a robust trajectory optimisation.",
+        "Every number below is read from the studies' summary.json files in this folder "
+        "(validate/, residual/, plan/), which also record the resolved scenarios and seeds.",
+    ], timings)
+    sections = [overview,
+                _validation_section(folder / "validate", validation),
+                _residual_section(folder / "residual", residual),
+                _plan_section(folder / "plan", scenarios["plan"], plan)]
+    write_report(folder / "index.html", "sensitube demo report", sections,
+                 meta=f"sensitube {__version__}")
