@@ -70,9 +70,14 @@ def test_constraint_and_objective_gradients_match_finite_differences(system):
                                atol=1e-7 * np.abs(gradient).max())
 
 
-def test_tube_rows_match_the_engine_tubes(system):
-    """The kept-column propagation gives the tubes of the full propagation (eq. 17, 27)."""
-    problem = small_problem()
+@pytest.mark.parametrize("dt, sensitivity_dt, early, late",
+                         [(0.05, None, 1e-9, 1e-9), (0.025, 0.05, 5e-4, 2e-5)])
+def test_tube_rows_match_the_engine_tubes(system, dt, sensitivity_dt, early, late):
+    """The kept-column propagation gives the tubes of the full propagation (eqs. 17, 27);
+    on a coarser sensitivity grid, up to the linear interpolation of the output
+    sensitivities (largest in the first tenths of a second, where the initial-state
+    sensitivities change fastest)."""
+    problem = small_problem(dt=dt, sensitivity_dt=sensitivity_dt)
     uncertainty = experiment_set()
     strategy = pl.TubeConstraints(uncertainty, epsilon_distance=1e-12, epsilon_input=1e-9)
     optimisation = pl.TrajectoryOptimisation(problem, strategy, system=system)
@@ -80,10 +85,16 @@ def test_tube_rows_match_the_engine_tubes(system):
     g = np.array(optimisation.constraint_function(free.reshape(-1, order="F"))).reshape(-1, 18)
     evaluation = pl.evaluate_plan(problem, problem.reference(free), uncertainty, problem.dt,
                                   system=system)
-    np.testing.assert_allclose(0.1 * g[:, 12:], evaluation.margins[1:], atol=1e-9)
-    u_max = th.input_bounds()[1][0]
-    lower = evaluation.trajectory.u - evaluation.input_tubes - th.input_bounds()[0]
-    np.testing.assert_allclose(u_max * g[:, :6], lower[1:], rtol=1e-9, atol=1e-6)
+    error = np.abs(0.1 * g[:, 12:] - evaluation.margins[1:]).max(axis=1)
+    later = evaluation.trajectory.t[1:] > 0.5
+    assert error.max() < early and error[later].max() < late
+    if sensitivity_dt is not None:  # the sensitivities really were interpolated
+        assert error.max() > 1e-9
+    u_min, u_max = th.input_bounds()
+    lower = evaluation.trajectory.u - evaluation.input_tubes - u_min
+    relative = (np.abs(u_max[0] * g[:, :6] - lower[1:]) / evaluation.input_tubes[1:]).max(axis=1)
+    assert relative.max() < (0.1 if sensitivity_dt else 1e-9)
+    assert relative[later].max() < (1e-2 if sensitivity_dt else 1e-9)
 
 
 def test_both_plans_converge_and_meet_the_boundary_conditions(solved):
@@ -128,6 +139,8 @@ def test_a_too_large_initial_position_bound_is_reported(system):
 def test_problem_and_strategies_check_their_arguments():
     with pytest.raises(ValueError, match="whole number of steps"):
         small_problem(dt=0.07)
+    with pytest.raises(ValueError, match="whole multiple of dt"):
+        small_problem(dt=0.04, sensitivity_dt=0.05)
     with pytest.raises(ValueError, match="start must have length 6"):
         small_problem(start=[0.0, 0.0, 1.0])
     with pytest.raises(ValueError, match="obstacle radius"):
@@ -157,6 +170,7 @@ def test_count_violations():
 SCENARIO = """
 duration = 2.0
 dt = 0.05
+sensitivity_dt = 0.05
 verification_dt = 0.025
 samples = 6
 start = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]

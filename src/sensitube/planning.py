@@ -12,8 +12,9 @@ and every iterate meets the boundary conditions. Along the nominal closed loop
 
 .. math::
 
-    \min_c\ E(c) = \Delta t \sum_{k=0}^{N} \sum_{i=1}^{6} k_{\tau,i}\, \omega_{p_i}^3(t_k)
-    \qquad (\omega_{p_i}^3 = u_i^{3/2})
+    \min_c\ E(c) = \sum_{k=0}^{N} w_k\, \Delta t \sum_{i=1}^{6} k_{\tau,i}\,
+    \omega_{p_i}^3(t_k) \qquad (\omega_{p_i}^3 = u_i^{3/2},\ w_0 = w_N = \tfrac12,\
+    w_k = 1 \text{ otherwise})
 
     \text{s.t.}\quad u_{\min} \le u_i(t_k) - \alpha_{u_i}(t_k), \qquad
     u_i(t_k) + \alpha_{u_i}(t_k) \le u_{\max},
@@ -22,11 +23,11 @@ and every iterate meets the boundary conditions. Along the nominal closed loop
     \quad (\text{eqs. 26-27}), \qquad k = 1, \dots, N,\ i = 1, \dots, 6,
 
 with :math:`d_{p_i} = \|p + R\, p_i - p_{obs}\|` the distance of propeller ``i`` to the
-obstacle centre. :math:`E` is the paper's power sum times :math:`\Delta t`, an energy
-in joules that does not depend on the grid. At :math:`t_0` the state, the reference and
-the sensitivities are fixed by the boundary conditions, so those constraints do not
-depend on ``c``; :class:`TrajectoryOptimisation` checks them once before solving and
-leaves them out of the NLP.
+obstacle centre. :math:`E` is the paper's power sum integrated in time (trapezoidal
+rule), an energy in joules that does not depend on the grid. At :math:`t_0` the
+state, the reference and the sensitivities are fixed by the boundary conditions, so
+those constraints do not depend on ``c``; :class:`TrajectoryOptimisation` checks them
+once and leaves them out of the NLP.
 
 Tubes (eqs. 17, 27)
 -------------------
@@ -51,23 +52,35 @@ CasADi prunes, giving the exact RK4 sensitivities of the kept columns at a fract
 the cost (10 of 46 columns for the experiment set). When the engine functions cannot
 be called with ``SX`` (e.g. compiled), it falls back to the full ``MX`` evaluation.
 
+Two grids
+---------
+The nominal closed loop and all constraints live on the grid ``dt`` (default 0.01 s,
+the grid of the verification and of the Monte Carlo runs): between grid points a
+grazing distance dips by up to :math:`\tfrac{h^2}{8}\max|\ddot d|`, about 0.3 mm for
+h = 0.03 s at this speed, more than the tubes themselves, so the constraints must be
+on the fine grid. The sensitivities, the expensive part (a ``24 x 10`` matrix per step
+against the state's 24), are propagated with the coarser step ``sensitivity_dt``
+(default 0.03 s); the output sensitivities :math:`[\Theta\ \Phi]` and
+:math:`\Gamma_d` (smooth in time, unlike the radii, which have a kink wherever a
+sensitivity crosses zero) are interpolated linearly onto the ``dt`` grid and the radii
+computed there. :func:`evaluate_plan` recomputes every tube on the fine grid from the
+full propagation, and ``sensitube plan`` reports both margins.
+
 Derivatives and solver
 ----------------------
 IPOPT (bundled with CasADi). First derivatives are exact: CasADi differentiates the
-objective and the constraints, tubes included, through the RK4 sensitivity recursion
-(``mapaccum`` of the step; forward mode, one direction per free coefficient). The
-Hessian of the Lagrangian is IPOPT's limited-memory BFGS approximation
+objective and the constraints, tubes included, through the RK4 recursion of the
+closed loop and of its sensitivities (``mapaccum``; forward mode, one direction per
+free coefficient, the 12 directions split over the cores). The Hessian of the
+Lagrangian is IPOPT's limited-memory BFGS approximation
 (``hessian_approximation = limited-memory``) with a history of 30 pairs, more than the
-12 variables, so it is a full quasi-Newton Hessian. An exact Hessian would need the
-second derivatives of the tubes, i.e. third derivatives of the closed loop through the
-whole propagation, at a cost of more than one Jacobian per iteration and a much longer
-symbolic setup. Scaling: the objective is :math:`E/E_{hover}` (the energy of hovering
-for ``T``), input constraints are in units of :math:`u_{\max}` and distance constraints
-in units of 0.1 m, so everything IPOPT sees is O(1).
-
-The constraints are imposed on the optimisation grid (``PlanningProblem.dt``, default
-0.03 s); :func:`evaluate_plan` re-evaluates a plan, tubes included, on any finer grid
-(0.01 s in ``sensitube plan``), where the Monte Carlo verification runs too.
+12 variables, so it is a full quasi-Newton Hessian. An exact Hessian needs second
+derivatives of the tubes, i.e. third derivatives of the closed loop through the whole
+propagation: tried on the 0.03 s grid it took 11 s to build and 3.9 s per evaluation
+(23 iterations, 104 s) against 0.3-0.5 s per Jacobian. Scaling: the objective is
+:math:`E/E_{hover}` (the energy of hovering for ``T``), input constraints are in units
+of :math:`u_{\max}` and distance constraints in units of 0.1 m, so everything IPOPT
+sees is O(1).
 """
 
 from __future__ import annotations
@@ -141,7 +154,7 @@ class Obstacle:
 
 @dataclass(frozen=True)
 class PlanningProblem:
-    """Problem (25) for the Tilthex: boundary poses, horizon, grid and obstacle.
+    """Problem (25) for the Tilthex: boundary poses, horizon, grids and obstacle.
 
     Parameters
     ----------
@@ -152,7 +165,11 @@ class PlanningProblem:
     duration : float
         ``T`` in s.
     dt : float
-        RK4 step of the optimisation grid (s); ``T / dt`` must be a whole number.
+        RK4 step of the nominal closed loop and the grid of the constraints (s).
+    sensitivity_dt : float, optional
+        RK4 step of the sensitivities behind the tube radii (s), a whole multiple of
+        ``dt`` (default ``dt``); the radii are interpolated linearly onto the ``dt`` grid
+        (see the module docstring).
     propeller_radius : float
         ``r_props`` (m), the sphere around each propeller centre.
     """
@@ -161,7 +178,8 @@ class PlanningProblem:
     goal: np.ndarray
     obstacle: Obstacle
     duration: float = 3.0
-    dt: float = 0.03
+    dt: float = 0.01
+    sensitivity_dt: float | None = None
     propeller_radius: float = tilthex.NOMINAL_MODEL.propeller_radius
 
     def __post_init__(self):
@@ -171,14 +189,25 @@ class PlanningProblem:
             raise TypeError(f"obstacle must be an Obstacle, got {type(self.obstacle).__name__}")
         object.__setattr__(self, "duration", as_positive_float("duration", self.duration))
         object.__setattr__(self, "dt", as_positive_float("dt", self.dt))
+        coarse = self.dt if self.sensitivity_dt is None else self.sensitivity_dt
+        object.__setattr__(self, "sensitivity_dt", as_positive_float("sensitivity_dt", coarse))
         object.__setattr__(self, "propeller_radius",
                            as_positive_float("propeller_radius", self.propeller_radius))
         steps_of(self.duration, self.dt)
+        steps_of(self.duration, self.sensitivity_dt, "sensitivity_dt")
+        if self.n_steps % self.n_sensitivity_steps:
+            raise ValueError(f"sensitivity_dt = {self.sensitivity_dt} s must be a whole multiple "
+                             f"of dt = {self.dt} s")
 
     @property
     def n_steps(self) -> int:
-        """Steps of the optimisation grid."""
+        """Steps of the nominal closed loop and the constraint grid."""
         return steps_of(self.duration, self.dt)
+
+    @property
+    def n_sensitivity_steps(self) -> int:
+        """Steps of the sensitivity propagation."""
+        return steps_of(self.duration, self.sensitivity_dt, "sensitivity_dt")
 
     @property
     def safe_distance(self) -> float:
@@ -196,11 +225,12 @@ class PlanningProblem:
         return rest_to_rest(self.start, self.goal, self.duration, free)
 
 
-def steps_of(duration: float, dt: float) -> int:
-    """``duration / dt`` as a whole number of steps, or ``ValueError``."""
+def steps_of(duration: float, dt: float, name: str = "dt") -> int:
+    """``duration / dt`` as a whole number of steps, or ``ValueError`` naming ``name``."""
     n_steps = int(round(duration / dt))
     if n_steps < 1 or abs(n_steps * dt - duration) > 1e-9 * duration:
-        raise ValueError(f"duration {duration} s must be a whole number of steps dt = {dt} s")
+        raise ValueError(f"duration {duration} s must be a whole number of steps "
+                         f"{name} = {dt} s")
     return n_steps
 
 
@@ -314,6 +344,19 @@ def _kept_column_functions(system: ClosedLoopSystem, columns: np.ndarray):
     raise AssertionError("unreachable")
 
 
+def _interpolation(n_coarse: int, n_fine: int) -> np.ndarray:
+    """``(n_coarse+1, n_fine+1)`` weights of linear interpolation from a coarse uniform grid
+    to a fine one with the same ends (``n_fine`` a multiple of ``n_coarse``)."""
+    ratio = n_fine // n_coarse
+    weights = np.zeros((n_coarse + 1, n_fine + 1))
+    fine = np.arange(n_fine + 1)
+    below, fraction = np.minimum(fine // ratio, n_coarse - 1), (fine % ratio) / ratio
+    fraction[-1] = 1.0
+    weights[below, fine] = 1.0 - fraction
+    weights[below + 1, fine] += fraction
+    return weights
+
+
 def _jacobian_threads() -> int:
     cores = min(os.cpu_count() or 1, 4)
     return max(n for n in (1, 2, 3, 4) if n <= cores and N_FREE % n == 0)
@@ -416,46 +459,64 @@ class TrajectoryOptimisation:
         problem, system = self.problem, self.system
         N, dt, T = problem.n_steps, problem.dt, problem.duration
         p = self.nominal_parameters
-        columns = self.constraints.columns(system.n_gamma)
-        m = len(columns)
-        self.columns = columns
+        self.columns = columns = self.constraints.columns(system.n_gamma)
 
         # Reference stages as functions of the free coefficients.
         t_sym, free_sym = ca.SX.sym("t"), ca.SX.sym("free", 6, 2)
         reference = ca.Function("reference", [t_sym, free_sym],
                                 [problem.reference(free_sym)(t_sym)])
-        grid, mid = stage_times(dt, N)
         z = ca.MX.sym("c", N_FREE)
         free = ca.reshape(z, 6, 2)
-        r_grid = reference.map(N + 1)(ca.DM(grid).T, free)
-        r_mid = reference.map(N)(ca.DM(mid).T, free)
-        RR = ca.vertcat(r_grid[:, :N], r_mid, r_grid[:, 1:])
 
-        q0 = problem.initial_state
-        x0 = np.concatenate([q0, np.zeros(system.n_xi)])
-        S0 = np.zeros((system.n_x, system.n_gamma))
-        S0[: system.n_q, system.n_p:] = np.eye(system.n_q)
-        S0 = S0[:, columns]
+        def stages(step: float, n: int):
+            grid, mid = stage_times(step, n)
+            on_grid = reference.map(n + 1)(ca.DM(grid).T, free)
+            at_mid = reference.map(n)(ca.DM(mid).T, free)
+            return on_grid, ca.vertcat(on_grid[:, :n], at_mid, on_grid[:, 1:])
 
-        # Nominal closed loop and the kept sensitivity columns (eqs. 5, 8-12).
-        step, inputs = _kept_column_functions(system, columns)
-        X, S = step.mapaccum("propagate_kept", N, 2)(x0, S0, RR, p, dt)
-
-        # Constraints at one grid time.
-        x_s, S_s = ca.SX.sym("x", system.n_x), ca.SX.sym("S", system.n_x, m)
-        r_s = ca.SX.sym("r", system.n_r)
-        stage = self._stage_constraints(inputs, x_s, S_s, r_s, columns)
-        stage_function = ca.Function("stage_constraints", [x_s, S_s, r_s], [stage])
+        x0 = np.concatenate([problem.initial_state, np.zeros(system.n_xi)])
         r0 = np.array(reference(0.0, np.zeros((6, 2))))  # fixed by the boundary conditions
-        self._check_initial_constraints(stage_function, x0, S0, r0)
-        g = ca.vec(stage_function.map(N)(X, S, r_grid[:, 1:]))
 
-        # Objective: energy on the nominal closed loop (states only, cheap to differentiate).
-        X_nominal = system.step_function.mapaccum("simulate", N)(x0, RR, p, p, dt)
-        u = system.control_law.map(N + 1)(ca.horzcat(x0, X_nominal), r_grid, p)
+        # The nominal closed loop on the constraint grid: inputs, distances (eq. 26).
+        r_grid, RR = stages(dt, N)
+        X = ca.horzcat(x0, system.step_function.mapaccum("simulate", N)(x0, RR, p, p, dt))
+        u = system.control_law.map(N + 1)(X, r_grid, p)
+        q = ca.SX.sym("q", tilthex.N_STATES)
+        distances = ca.Function("distances", [q], [propeller_distances(q, problem.obstacle)])
+        d = distances.map(N + 1)(X[: tilthex.N_STATES, :])
+
+        # Tube radii from the kept sensitivity columns (eqs. 5, 8-12, 17, 27).
+        alpha_u = alpha_d = 0.0
+        alpha0 = np.zeros(12)
+        if self.constraints.tubes:
+            sensitivities, alpha = self._tube_functions(columns)
+            S0 = np.zeros((system.n_x, system.n_gamma))
+            S0[: system.n_q, system.n_p:] = np.eye(system.n_q)
+            S0 = S0[:, columns]
+            alpha0 = np.array(alpha(sensitivities(x0, S0, r0))).reshape(-1)
+            n_s, dt_s = problem.n_sensitivity_steps, problem.sensitivity_dt
+            r_coarse, RR_coarse = stages(dt_s, n_s)
+            step, _ = _kept_column_functions(system, columns)
+            X_s, S = step.mapaccum("propagate_kept", n_s, 2)(x0, S0, RR_coarse, p, dt_s)
+            rows = sensitivities.map(n_s + 1)(ca.horzcat(x0, X_s), ca.horzcat(ca.DM(S0), S),
+                                              r_coarse)
+            rows = ca.mtimes(rows, ca.DM(_interpolation(n_s, N)))  # onto the constraint grid
+            radii = alpha.map(N + 1)(rows)
+            alpha_u, alpha_d = radii[:6, :], radii[6:, :]
+
+        u_min, u_max = (ca.DM(b) for b in tilthex.input_bounds())
+        scale = float(u_max[0])
+        stacked = ca.vertcat((u - alpha_u - ca.repmat(u_min, 1, N + 1)) / scale,
+                             (ca.repmat(u_max, 1, N + 1) - u - alpha_u) / scale,
+                             (d - alpha_d - problem.safe_distance) / _DISTANCE_SCALE)
+        initial = ca.Function("initial_constraints", [z], [stacked[:, 0]])
+        self._check_initial_constraints(np.array(initial(np.zeros(N_FREE))).reshape(-1), alpha0)
+        g = ca.vec(stacked[:, 1:])
+
+        # Objective: energy on the nominal closed loop (trapezoidal rule).
         k_tau = ca.DM(p[tilthex.PARAMETER_SLICES["drag_coefficients"]])
         power = ca.sum1(ca.fmax(u, 0.0) ** 1.5 * ca.repmat(k_tau, 1, N + 1))  # 1 x (N+1), W
-        energy = dt * (ca.sum2(power) - 0.5 * (power[0] + power[N]))  # trapezoidal rule
+        energy = dt * (ca.sum2(power) - 0.5 * (power[0] + power[N]))
         self.hover_energy = float(T * np.sum(p[tilthex.PARAMETER_SLICES["drag_coefficients"]])
                                   * tilthex.NOMINAL_MODEL.hover_speed**3)
         objective = energy / self.hover_energy
@@ -463,6 +524,28 @@ class TrajectoryOptimisation:
         self.objective_function = ca.Function("objective", [z], [objective], ["c"], ["E_rel"])
         self.constraint_function = ca.Function("constraints", [z], [g], ["c"], ["g"])
         self._nlp = {"x": z, "f": objective, "g": g}
+
+    def _tube_functions(self, columns) -> tuple[ca.Function, ca.Function]:
+        """``(x, S, r) -> G = [vec [Theta Phi]; vec Gamma_d]`` (the output sensitivities at
+        one time, ``S`` the kept columns) and ``G -> [alpha_u (6); alpha_d (6)]``."""
+        system, strategy = self.system, self.constraints
+        m = len(columns)
+        x, S = ca.SX.sym("x", system.n_x), ca.SX.sym("S", system.n_x, m)
+        r = ca.SX.sym("r", system.n_r)
+        _, inputs = _kept_column_functions(system, columns)
+        _, dU = inputs(x, S, r, self.nominal_parameters)  # [Theta Phi], eqs. (5, 10)
+        q = ca.SX.sym("q", tilthex.N_STATES)
+        dd_dq = ca.Function("dd_dq", [q], [ca.jacobian(
+            propeller_distances(q, self.problem.obstacle), q)])
+        G_d = ca.mtimes(dd_dq(x[: tilthex.N_STATES]), S[: tilthex.N_STATES, :])  # eq. (27)
+        sensitivities = ca.Function("output_sensitivities", [x, S, r],
+                                    [ca.vertcat(ca.vec(dU), ca.vec(G_d))])
+        G = ca.SX.sym("G", 12 * m)
+        weights = strategy.uncertainty.semi_axes[columns] ** 2
+        radii = ca.Function("tube_radii", [G], [ca.vertcat(
+            _tube(ca.reshape(G[: 6 * m], 6, m), weights, strategy.epsilon_input),
+            _tube(ca.reshape(G[6 * m:], 6, m), weights, strategy.epsilon_distance))])
+        return sensitivities, radii
 
     def _parallel_jacobian(self, threads: int) -> ca.Function:
         """``(x, p) -> (g, dg/dx)`` with the 12 forward directions split over ``threads``
@@ -475,38 +558,18 @@ class TrajectoryOptimisation:
         return ca.Function("nlp_jac_g", [z, ca.MX.sym("p", 0)], [g, jacobian], ["x", "p"],
                            ["g", "jac_g_x"])
 
-    def _stage_constraints(self, inputs, x, S, r, columns):
-        """Scaled ``[u - a_u - u_min; u_max - u - a_u; d - a_d - r_obs - r_props]`` (18)."""
-        problem, strategy = self.problem, self.constraints
-        u, dU = inputs(x, S, r, self.nominal_parameters)
-        u_min, u_max = tilthex.input_bounds()
-        d = propeller_distances(x[: tilthex.N_STATES], problem.obstacle)
-        if strategy.tubes:
-            weights = strategy.uncertainty.semi_axes[columns] ** 2
-            q = ca.SX.sym("q", tilthex.N_STATES)
-            dd_dq = ca.Function("dd_dq", [q], [ca.jacobian(propeller_distances(q, problem.obstacle),
-                                                           q)])
-            G_d = ca.mtimes(dd_dq(x[: tilthex.N_STATES]), S[: tilthex.N_STATES, :])  # eq. (27)
-            alpha_u = _tube(dU, weights, strategy.epsilon_input)
-            alpha_d = _tube(G_d, weights, strategy.epsilon_distance)
-        else:
-            alpha_u, alpha_d = 0.0, 0.0
-        scale = float(u_max[0])
-        return ca.vertcat((u - alpha_u - ca.DM(u_min)) / scale,
-                          (ca.DM(u_max) - u - alpha_u) / scale,
-                          (d - alpha_d - problem.safe_distance) / _DISTANCE_SCALE)
-
-    def _check_initial_constraints(self, stage_function, x0, S0, r0):
-        values = np.array(stage_function(x0, S0, r0)).reshape(-1)
+    def _check_initial_constraints(self, values: np.ndarray, alpha0: np.ndarray):
+        """The constraints at ``t = 0`` (scaled, 18), which no plan can change."""
         if np.all(values >= 0):
             return
         worst = int(np.argmin(values))
         if worst < 12:
             raise ValueError(
                 f"the input constraint of propeller {worst % 6 + 1} is violated at t = 0 "
-                f"(margin {values[worst] * tilthex.input_bounds()[1][0]:.4g} rad^2/s^2), where "
-                "no plan can change it: the input tube there comes from the initial-state "
-                "bound alone (Phi(0)); reduce uncertainty.initial_position")
+                f"(margin {values[worst] * tilthex.input_bounds()[1][0]:.4g} rad^2/s^2, input "
+                f"tube {alpha0[worst % 6]:.4g} rad^2/s^2), where no plan can change it: the "
+                "input tube there comes from the initial-state bound alone (Phi(0)); reduce "
+                "uncertainty.initial_position")
         raise ValueError(
             f"propeller {worst - 11} is within r_obs + r_props (+ tube) of the obstacle at t = 0 "
             f"(margin {values[worst] * _DISTANCE_SCALE:.4g} m): move start or the obstacle")
@@ -571,7 +634,7 @@ def evaluate_plan(problem: PlanningProblem, reference: PoseReference, uncertaint
     tubes of ``uncertainty`` (eq. 17 without the epsilon)."""
     system = system or tilthex.make_system(residual_wrench=True)
     p = tilthex.nominal_parameters(system.n_p > tilthex.N_PARAMETERS)
-    n_steps = steps_of(problem.duration, dt)
+    n_steps = steps_of(problem.duration, dt, "verification_dt")
     trajectory = system.propagate(problem.initial_state, p, reference, dt, n_steps)
     output = output_sensitivity(trajectory, lambda q, _: propeller_distances(q, problem.obstacle))
     tubes = uncertainty.output_tubes(output)
@@ -677,6 +740,7 @@ def problem_from(scenario: dict) -> PlanningProblem:
     obstacle = Obstacle(scenario["obstacle"]["centre"], scenario["obstacle"]["radius"])
     return PlanningProblem(start=scenario["start"], goal=scenario["goal"], obstacle=obstacle,
                            duration=scenario["duration"], dt=scenario["dt"],
+                           sensitivity_dt=scenario["sensitivity_dt"],
                            propeller_radius=scenario["propeller_radius"])
 
 
@@ -694,7 +758,7 @@ def _truth_model():
     return make_truth_system, truth_initial_state
 
 
-def _plan_summary(plan: Plan, evaluation: PlanEvaluation, opt_margin: float) -> dict:
+def _plan_summary(plan: Plan, evaluation: PlanEvaluation, nlp_margin: float) -> dict:
     return {
         "converged": plan.converged,
         "status": plan.status,
@@ -704,7 +768,7 @@ def _plan_summary(plan: Plan, evaluation: PlanEvaluation, opt_margin: float) -> 
         "initial_guess": plan.initial_guess,
         "objective": plan.objective,
         **evaluation.summary,
-        "min_margin_opt_grid_m": opt_margin,
+        "min_margin_nlp_m": nlp_margin,
         "free": plan.free,
     }
 
@@ -762,7 +826,7 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     with watch("evaluate"):
         evaluations = {name: evaluate_plan(problem, plan.reference, uncertainty, dt, system=system)
                        for name, (plan, _) in plans.items()}
-    opt_margins = {name: float(np.array(to.constraint_function(plan.free.reshape(-1, order="F"))
+    nlp_margins = {name: float(np.array(to.constraint_function(plan.free.reshape(-1, order="F"))
                                         ).reshape(-1, 18)[:, 12:].min() * _DISTANCE_SCALE)
                    for name, (plan, to) in plans.items()}
 
@@ -790,14 +854,14 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
 
     summary = {}
     for name, (plan, _) in plans.items():
-        entry = _plan_summary(plan, evaluations[name], opt_margins[name])
+        entry = _plan_summary(plan, evaluations[name], nlp_margins[name])
         for key in ("mc", "mc_truth"):
             entry[key] = (count_violations(distances[name, key], evaluations[name], problem)
                           if (name, key) in distances else None)
         summary[name] = entry
     summary["problem"] = {
         "start": problem.start, "goal": problem.goal, "duration_s": problem.duration,
-        "optimisation_dt_s": problem.dt, "verification_dt_s": dt,
+        "dt_s": problem.dt, "sensitivity_dt_s": problem.sensitivity_dt, "verification_dt_s": dt,
         "obstacle": {"centre": problem.obstacle.centre, "radius_m": problem.obstacle.radius},
         "propeller_radius_m": problem.propeller_radius, "safe_distance_m": problem.safe_distance,
         "hessian": "IPOPT limited-memory BFGS (history 30)",

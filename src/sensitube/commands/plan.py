@@ -2,10 +2,11 @@
 
 Without ``--scenario`` it plans the default rest-to-rest flight past a spherical
 obstacle twice, without tubes (the nominal TO of Fig. 5b) and with them (the robust TO
-of Fig. 5a, eqs. 25-27), re-evaluates both plans at dt = 0.01 s and flies each 500
-times on the nonlinear simulator (and on the truth model of
-:mod:`sensitube.robots.truth` when it is installed) with perturbations drawn from the
-same uncertainty set.
+of Fig. 5a, eqs. 25-27), with the constraints on the 0.01 s grid and the sensitivities
+behind the tubes on a 0.03 s grid (see :mod:`sensitube.planning`); then re-evaluates
+both plans with full tubes at 0.01 s and flies each 500 times on the nonlinear
+simulator (and on the truth model of :mod:`sensitube.robots.truth` when it is
+installed) with perturbations drawn from the same uncertainty set.
 
 The default uncertainty is that of the experiments: +-0.15 kg on the mass, the
 W_residual bounds of :func:`sensitube.residual_study.identify_residual_bounds` (or the
@@ -38,8 +39,11 @@ from .common import add_campaign_options, add_output_options, report_summary
 POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
 SCHEMA = {
     "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
-    "dt": Field("float", 0.03, minimum=0.0, exclusive=True,
-                help="RK4 step of the optimisation grid (s)"),
+    "dt": Field("float", 0.01, minimum=0.0, exclusive=True,
+                help="RK4 step of the nominal closed loop and grid of the constraints (s)"),
+    "sensitivity_dt": Field("float", 0.03, minimum=0.0, exclusive=True,
+                            help="RK4 step of the sensitivities behind the tubes (s), "
+                                 "a multiple of dt"),
     "verification_dt": Field("float", 0.01, minimum=0.0, exclusive=True,
                              help="RK4 step of the re-evaluation and the Monte Carlo runs (s)"),
     "samples": Field("int", 500, minimum=1, help="perturbed runs per plan and simulator"),
@@ -98,8 +102,9 @@ def print_table(summary: dict) -> None:
         ("iterations", lambda e: str(e["iterations"])),
         ("setup / solve [s]", lambda e: f"{e['setup_s']:.1f} / {e['solve_time_s']:.1f}"),
         ("cost [J]", lambda e: f"{e['cost']:.2f}"),
-        ("min margin with tubes [mm]", lambda e: f"{1e3 * e['min_margin_m']:.3f}"),
-        ("min clearance, no tubes [mm]", lambda e: f"{1e3 * e['min_clearance_m']:.3f}"),
+        ("min margin with tubes [µm]", lambda e: f"{1e6 * e['min_margin_m']:.2f}"),
+        ("min clearance, no tubes [µm]", lambda e: f"{1e6 * e['min_clearance_m']:.2f}"),
+        ("tube there [µm]", lambda e: f"{1e6 * e['tube_at_min_margin_m']:.1f}"),
         ("violations, simulator", lambda e: f"{e['mc']['violations']} / {e['mc']['samples']}"),
         ("violations, truth model", lambda e: "-" if e["mc_truth"] is None else
          f"{e['mc_truth']['violations']} / {e['mc_truth']['samples']}"),

@@ -66,6 +66,7 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
         window = np.abs(clearance_i - clearance_i[k]) <= _ZOOM_TUBES * scale
         window |= np.abs(np.arange(t.size) - k) <= 3
         centre = 1e3 * clearance_i[window]
+        alpha_k = evaluation.distance_tubes[k, i]
         alpha = 1e3 * evaluation.distance_tubes[window, i]
         for key, (label, colour) in _RUNS.items():
             if key not in runs[name]:
@@ -85,7 +86,8 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
         bottom.axhline(0.0, color="k", lw=2.0, label="constraint (eq. 26)")
         bottom.plot([], [], color="tab:red", lw=0.8, label="runs that cross it")
         bottom.set_title(f"zoom: propeller {i + 1} near t = {t[k]:.2f} s; min margin with tube "
-                         f"{1e3 * evaluation.margins[k, i]:.3f} mm", fontsize=10)
+                         f"{1e6 * evaluation.margins[k, i]:.2f} µm (tube {1e6 * alpha_k:.0f} µm)",
+                         fontsize=10)
         bottom.set_xlabel("t [s]")
         bottom.set_ylabel("clearance above $r_{obs} + r_{props}$ [mm]")
         bottom.grid(alpha=0.3)
