@@ -37,11 +37,25 @@ round-off), not an approximation of them.
 The reference enters at the RK4 stage times :math:`t_k, t_k + dt/2, t_k + dt`. A
 callable reference is evaluated exactly there; a sampled reference ``(N+1, n_r)`` is
 interpolated linearly between samples for the midpoint stages.
+
+Evaluation
+----------
+:meth:`ClosedLoopSystem.propagate` and :meth:`ClosedLoopSystem.simulate` run, by
+default, through C kernels generated from the traced closed loop and compiled once
+(cached by content hash, see :mod:`sensitube._codegen`): one call per trajectory or
+batch, parameter-only work hoisted out of the time loop, forward-mode sensitivities
+vectorised over the tracked columns, simulations vectorised over samples. They compute
+the same RK4 maps as the CasADi functions below (:attr:`step_function`,
+:meth:`propagation_function`, ...), which stay symbolic so that they can be embedded
+in CasADi graphs and differentiated. Without a C compiler, or for closed loops that
+only trace with ``MX``, the evaluation falls back to those CasADi functions.
 """
 
 from __future__ import annotations
 
+import math
 import os
+import warnings
 from collections.abc import Callable
 from functools import cached_property
 
@@ -129,9 +143,13 @@ class ClosedLoopSystem:
     state_names, input_names, parameter_names : sequence of str, optional
         Names used in figures and error messages.
     compile : bool, optional
-        Evaluate through generated C compiled once and cached by content hash
-        (see :mod:`sensitube._codegen`). Defaults to the environment variable
-        ``SENSITUBE_COMPILE`` (``1`` to enable), else off.
+        How :meth:`propagate` and :meth:`simulate` evaluate: ``True`` through generated
+        C kernels, compiled once and cached by content hash (see
+        :mod:`sensitube._codegen`; an error if that is impossible), ``False`` through
+        CasADi's virtual machine. ``None`` (default) takes ``SENSITUBE_COMPILE``
+        (``1`` or ``0``) from the environment, else uses the kernels when a C compiler
+        is found and the closed loop traces with ``SX``, and CasADi otherwise.
+        The CasADi functions (:attr:`step_function`, ...) are never replaced.
 
     Notes
     -----
@@ -170,8 +188,9 @@ class ClosedLoopSystem:
         self.input_names = check_names("input_names", input_names, self.n_u, "u")
         self.parameter_names = check_names("parameter_names", parameter_names, self.n_p, "p")
         if compile is None:
-            compile = os.environ.get("SENSITUBE_COMPILE", "0") == "1"
-        self.compile = bool(compile)
+            compile = {"1": True, "0": False}.get(os.environ.get("SENSITUBE_COMPILE", "").strip())
+        #: ``True``, ``False`` or ``None`` (automatic), as requested (see above).
+        self.compile = None if compile is None else bool(compile)
         try:
             self._build(dynamics, control, controller_dynamics, ca.SX)
         except (TypeError, ValueError):
@@ -275,9 +294,61 @@ class ClosedLoopSystem:
                                         [u, ca.mtimes(du_dx, S)]))
 
     def _finish(self, function: ca.Function) -> ca.Function:
-        if self._kind is ca.SX:
-            function = function.expand() if not function.is_a("SXFunction") else function
-        return _codegen.compiled(function) if self.compile else function
+        if self._kind is ca.SX and not function.is_a("SXFunction"):
+            function = function.expand()
+        return function
+
+    # ------------------------------------------------------------------ kernels
+    _TRANSIENT = ("step_function", "sensitivity_step_function", "input_function",
+                  "_program", "_simulation_kernel", "_sensitivity_kernels", "_kernel_error")
+
+    def __getstate__(self):
+        """Picklable (for dask): the traced CasADi functions and sizes; cached and
+        compiled evaluators are rebuilt (or loaded from the cache) where unpickled."""
+        return {key: value for key, value in self.__dict__.items()
+                if key not in self._TRANSIENT}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    @property
+    def uses_kernels(self) -> bool:
+        """Whether :meth:`propagate` and :meth:`simulate` run through the C kernels
+        (builds them on first use; see ``compile``)."""
+        return self._kernel_program() is not None
+
+    def _kernel_program(self):
+        """The instruction list of the closed loop for the kernels, or ``None``."""
+        if "_program" in self.__dict__:
+            return self._program
+        program = None
+        if self.compile is not False:
+            try:
+                if self._kind is not ca.SX:
+                    raise _codegen.KernelUnavailable("the closed loop only traces with MX")
+                if not _codegen.compiler_available():
+                    _codegen._compiler()  # raises with the reason
+                program = _codegen.StageProgram.from_closed_loop(
+                    self.closed_loop, self.control_law, self.n_x, self.n_r, self.n_p, self.n_u)
+                # Compile the simulation kernel now, so a failure falls back here.
+                self._simulation_kernel = _codegen.SimulationKernel(program)
+            except _codegen.KernelUnavailable as error:
+                if self.compile:
+                    raise RuntimeError(f"compile=True: {error}") from error
+                if "failed" in str(error):  # a compiler that does not work is news
+                    warnings.warn(f"sensitube: evaluating through CasADi: {error}",
+                                  RuntimeWarning, stacklevel=3)
+                self._kernel_error = str(error)
+                program = None
+        self._program = program
+        return program
+
+    def _sensitivity_kernel(self, columns: int, parameter_columns: int):
+        kernels = self.__dict__.setdefault("_sensitivity_kernels", {})
+        key = (columns, parameter_columns)
+        if key not in kernels:
+            kernels[key] = _codegen.SensitivityKernel(self._program, self.n_q, *key)
+        return kernels[key]
 
     def simulation_function(self, n_steps: int) -> ca.Function:
         """``(x0, RR, p, p_n, dt) -> X``: ``n_steps`` RK4 steps, ``X`` is ``n_x x N``.
@@ -307,10 +378,17 @@ class ClosedLoopSystem:
     def reference_stages(self, reference, dt: float, n_steps: int) -> np.ndarray:
         """Stage references ``(N, 3 n_r)``: rows ``[r(t_k), r(t_k + dt/2), r(t_k + dt)]``.
 
-        ``reference`` is a callable ``r(t)`` (CasADi or float in, length-``n_r`` out)
-        or an ``(N+1, n_r)`` array of samples, linearly interpolated at midpoints.
+        ``reference`` is a callable ``r(t)`` (CasADi or float in, length-``n_r`` out),
+        an ``(N+1, n_r)`` array of samples, linearly interpolated at midpoints, or an
+        ``(N, 3 n_r)`` array of stage references (the result of this method), returned
+        as it is. :meth:`propagate` and :meth:`simulate` take all three; evaluating a
+        callable once and passing its stages saves that time in repeated calls.
         """
         grid, mid = stage_times(dt, n_steps)
+        if not callable(reference):
+            array = np.asarray(reference)
+            if array.shape == (n_steps, 3 * self.n_r) and array.shape != (n_steps + 1, self.n_r):
+                return np.ascontiguousarray(as_finite_array("reference", array))
         if callable(reference):
             values = self._evaluate_reference(reference, np.concatenate([grid, mid]))
             on_grid, at_mid = values[: n_steps + 1], values[n_steps + 1 :]
@@ -321,10 +399,11 @@ class ClosedLoopSystem:
             if on_grid.shape != (n_steps + 1, self.n_r):
                 raise ValueError(
                     f"reference samples must have shape (n_steps+1, n_r) = "
-                    f"({n_steps + 1}, {self.n_r}), got {on_grid.shape}"
+                    f"({n_steps + 1}, {self.n_r}), or stage references (n_steps, 3 n_r) = "
+                    f"({n_steps}, {3 * self.n_r}), got {on_grid.shape}"
                 )
             at_mid = 0.5 * (on_grid[:-1] + on_grid[1:])
-        return np.hstack([on_grid[:-1], at_mid, on_grid[1:]])
+        return np.ascontiguousarray(np.hstack([on_grid[:-1], at_mid, on_grid[1:]]))
 
     def _evaluate_reference(self, reference, times: np.ndarray) -> np.ndarray:
         t = ca.SX.sym("t")
@@ -357,7 +436,25 @@ class ClosedLoopSystem:
         raise DivergenceError(int(step), float(step * dt), int(sample) if states.shape[0] > 1
                               else None)
 
-    def propagate(self, q0, p, reference, dt: float, n_steps: int) -> Trajectory:
+    def _selection(self, name: str, value, size: int) -> np.ndarray:
+        """Indices ``0 <= i < size`` from ``None`` (all), a boolean mask or indices."""
+        if value is None:
+            return np.arange(size)
+        array = np.asarray(value)
+        if array.dtype == bool:
+            if array.shape != (size,):
+                raise ValueError(f"{name} as a mask must have shape ({size},), got {array.shape}")
+            return np.flatnonzero(array)
+        if array.size and not np.issubdtype(array.dtype, np.integer):
+            raise TypeError(f"{name} must be None, a boolean mask of length {size} or "
+                            f"indices, got {array.dtype} values")
+        indices = np.unique(array.astype(int).reshape(-1))
+        if indices.size and (indices[0] < 0 or indices[-1] >= size):
+            raise ValueError(f"{name} indices must lie in [0, {size}), got {indices.tolist()}")
+        return indices
+
+    def propagate(self, q0, p, reference, dt: float, n_steps: int, *, parameters=None,
+                  initial_states=None) -> Trajectory:
         """Integrate the nominal closed loop and all its sensitivities (eqs. 5, 8-12).
 
         Parameters
@@ -366,46 +463,96 @@ class ClosedLoopSystem:
             Nominal initial state; the controller state starts at zero.
         p : array (n_p,)
             Nominal parameters, used by both the plant and the controller.
-        reference : callable or array (N+1, n_r)
-            The reference ``r(t)``.
+        reference : callable, array (N+1, n_r) or stage array (N, 3 n_r)
+            The reference ``r(t)`` (see :meth:`reference_stages`).
         dt : float
             RK4 step in seconds.
         n_steps : int
             Number of steps ``N``.
+        parameters, initial_states : boolean mask, indices or None, keyword-only
+            Which columns of ``Pi`` (parameters) and ``Psi`` (initial-state
+            components) to compute; ``None`` (default) means all. The other columns of
+            ``Pi, Pi_xi, Theta`` and ``Psi, Psi_xi, Phi`` are returned as zeros
+            (including ``Psi(0)``). Tubes over bounds that are zero outside the tracked
+            columns are unchanged, so ``parameters=bounds_p > 0`` and
+            ``initial_states=bounds_q0 > 0`` make a tube computation cheaper.
 
         Returns
         -------
         Trajectory
             With ``Pi (N+1, n_q, n_p)``, ``Psi (N+1, n_q, n_q)``, ``Theta (N+1, n_u, n_p)``,
             ``Phi (N+1, n_u, n_q)``, ``Pi_xi``, ``Psi_xi``; ``Pi(0) = 0``, ``Psi(0) = I``.
+
+        Raises
+        ------
+        DivergenceError
+            When the state or a tracked sensitivity becomes non-finite.
         """
         dt, n_steps = self._check_horizon(dt, n_steps)
         q0 = as_vector("q0", q0, self.n_q)
         p = as_vector("p", p, self.n_p)
+        columns_p = self._selection("parameters", parameters, self.n_p)
+        columns_q = self._selection("initial_states", initial_states, self.n_q)
         stages = self.reference_stages(reference, dt, n_steps)
         x0 = np.concatenate([q0, np.zeros(self.n_xi)])
+        if self._kernel_program() is not None:
+            fields = self._propagate_kernel(x0, p, stages, dt, n_steps, columns_p, columns_q)
+        else:
+            fields = self._propagate_casadi(x0, p, stages, dt, n_steps, columns_p, columns_q)
+        return Trajectory(
+            t=dt * np.arange(n_steps + 1), p=p, p_controller=p,
+            state_names=self.state_names, input_names=self.input_names,
+            parameter_names=self.parameter_names, **fields,
+        )
+
+    def _propagate_kernel(self, x0, p, stages, dt, n_steps, columns_p, columns_q) -> dict:
+        n_q, n_p, n_xi, n_u, n_x = self.n_q, self.n_p, self.n_xi, self.n_u, self.n_x
+        count = columns_p.size + columns_q.size
+        kernel = self._sensitivity_kernel(count, columns_p.size)
+        S0 = np.zeros((n_x, count))
+        S0[columns_q, columns_p.size + np.arange(columns_q.size)] = 1.0
+        seeds = np.zeros((n_p, count))
+        seeds[columns_p, np.arange(columns_p.size)] = 1.0
+        steps = n_steps + 1
+        outputs = dict(
+            q=np.empty((steps, n_x)), u=np.empty((steps, n_u)),
+            Pi=np.empty((steps, n_q, n_p)), Psi=np.empty((steps, n_q, n_q)),
+            Pi_xi=np.empty((steps, n_xi, n_p)), Psi_xi=np.empty((steps, n_xi, n_q)),
+            Theta=np.empty((steps, n_u, n_p)), Phi=np.empty((steps, n_u, n_q)),
+        )
+        columns = np.concatenate([columns_p, columns_q]).astype(np.int32)
+        bad = kernel.run(x0, S0, stages, p, seeds, dt, n_steps, columns, columns_p.size,
+                         tuple(outputs.values()))
+        if bad == -2:
+            raise MemoryError("propagate: the kernel could not allocate its work space")
+        if bad >= 0:
+            raise DivergenceError(bad, bad * dt)
+        x = outputs.pop("q")
+        outputs.update(q=x[:, :n_q], xi=x[:, n_q:])
+        return outputs
+
+    def _propagate_casadi(self, x0, p, stages, dt, n_steps, columns_p, columns_q) -> dict:
+        n_q, n_p = self.n_q, self.n_p
         S0 = np.zeros((self.n_x, self.n_gamma))
-        S0[: self.n_q, self.n_p :] = np.eye(self.n_q)
+        S0[columns_q, n_p + columns_q] = 1.0
         X, S = self.propagation_function(n_steps)(x0, S0, stages.T, p, dt)
         x = np.vstack([x0, np.array(X).T])
         S = np.concatenate(
             [S0[None], np.array(S).reshape(self.n_x, n_steps, self.n_gamma).transpose(1, 0, 2)]
         )
+        kept = np.zeros(self.n_gamma, dtype=bool)
+        kept[columns_p] = kept[n_p + columns_q] = True
+        S[:, :, ~kept] = 0.0
         self._check_divergence(np.concatenate([x[None], S.reshape(1, n_steps + 1, -1)], 2), dt)
         grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
         inputs = self.input_function.map(n_steps + 1)
         U, dU = inputs(x.T, ca.DM(S.transpose(1, 0, 2).reshape(self.n_x, -1)), grid_refs.T, p)
-        u = np.array(U).T
         dU = np.array(dU).reshape(self.n_u, n_steps + 1, self.n_gamma).transpose(1, 0, 2)
-        n_p, n_q = self.n_p, self.n_q
-        return Trajectory(
-            t=dt * np.arange(n_steps + 1), q=x[:, :n_q], xi=x[:, n_q:], u=u,
-            p=p, p_controller=p,
+        return dict(
+            q=x[:, :n_q], xi=x[:, n_q:], u=np.array(U).T,
             Pi=S[:, :n_q, :n_p], Psi=S[:, :n_q, n_p:],
             Pi_xi=S[:, n_q:, :n_p], Psi_xi=S[:, n_q:, n_p:],
             Theta=dU[:, :, :n_p], Phi=dU[:, :, n_p:],
-            state_names=self.state_names, input_names=self.input_names,
-            parameter_names=self.parameter_names,
         )
 
     def simulate(self, q0, p, reference, dt: float, n_steps: int, p_controller=None,
@@ -414,8 +561,10 @@ class ClosedLoopSystem:
 
         ``q0 (n_q,)`` or ``(B, n_q)`` and ``p (n_p,)`` or ``(B, n_p)`` (likewise
         ``p_controller``, default ``p``) give a batch of ``B`` simulations, evaluated in
-        one compiled CasADi call (mapped over samples, ``mapaccum`` over time). Batched
-        results carry a leading batch axis: ``q (B, N+1, n_q)``, ``u (B, N+1, n_u)``.
+        one call (vectorised over samples, over threads for large batches; see
+        ``SENSITUBE_THREADS``). Batched results carry a leading batch axis:
+        ``q (B, N+1, n_q)``, ``u (B, N+1, n_u)``. ``reference`` is as in
+        :meth:`propagate`.
 
         Raises
         ------
@@ -438,8 +587,44 @@ class ClosedLoopSystem:
         stages = self.reference_stages(reference, dt, n_steps)
         x0 = np.hstack([np.broadcast_to(q0, (batch, self.n_q)),
                         np.broadcast_to(xi_0, (batch, self.n_xi))])
-        P = np.broadcast_to(p, (batch, self.n_p))
-        P_c = np.broadcast_to(p_c, (batch, self.n_p))
+        P = np.ascontiguousarray(np.broadcast_to(p, (batch, self.n_p)))
+        P_c = np.ascontiguousarray(np.broadcast_to(p_c, (batch, self.n_p)))
+        x, u = self.simulate_stages(x0, P, P_c, stages, dt, n_steps)
+        result = dict(q=x[..., : self.n_q], xi=x[..., self.n_q :], u=u, p=P, p_controller=P_c)
+        if not batched:
+            result = {key: value[0] for key, value in result.items()}
+        return Trajectory(t=dt * np.arange(n_steps + 1), state_names=self.state_names,
+                          input_names=self.input_names, parameter_names=self.parameter_names,
+                          **result)
+
+    def simulate_stages(self, x0, p, p_controller, stages, dt: float, n_steps: int):
+        """The batch core of :meth:`simulate`: ``x (B, N+1, n_x)`` and ``u (B, N+1, n_u)``.
+
+        ``x0 (B, n_x)`` (controller states included), ``p`` and ``p_controller``
+        ``(B, n_p)`` and the stage references ``(N, 3 n_r)`` of :meth:`reference_stages`;
+        no broadcasting. Campaigns call it to ship arrays, not reference objects.
+        """
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        P = np.ascontiguousarray(p, dtype=float)
+        P_c = np.ascontiguousarray(p_controller, dtype=float)
+        stages = np.ascontiguousarray(stages, dtype=float)
+        batch = x0.shape[0]
+        if x0.shape != (batch, self.n_x) or P.shape != (batch, self.n_p) \
+                or P_c.shape != (batch, self.n_p) or stages.shape != (n_steps, 3 * self.n_r):
+            raise ValueError(
+                f"simulate_stages needs x0 (B, {self.n_x}), p and p_controller (B, {self.n_p}) "
+                f"and stages ({n_steps}, {3 * self.n_r}); got {x0.shape}, {P.shape}, "
+                f"{P_c.shape}, {stages.shape}")
+        if batch == 0:
+            return np.zeros((0, n_steps + 1, self.n_x)), np.zeros((0, n_steps + 1, self.n_u))
+        if self._kernel_program() is not None:
+            x, u, bad = self._simulation_kernel.run(x0, stages, P, P_c, dt, n_steps)
+            diverged = bad >= 0
+            if diverged.any():
+                step = int(bad[diverged].min())
+                sample = int(np.flatnonzero(bad == step)[0])
+                raise DivergenceError(step, step * dt, sample if batch > 1 else None)
+            return x, u
         simulation = self.simulation_function(n_steps)
         if batch > 1:
             simulation = simulation.map(batch, "thread", os.cpu_count() or 1)
@@ -451,10 +636,4 @@ class ClosedLoopSystem:
         controls = self.control_law.map((n_steps + 1) * batch)
         U = np.array(controls(x.reshape(-1, self.n_x).T, np.tile(grid_refs.T, (1, batch)),
                               np.repeat(P_c, n_steps + 1, axis=0).T)).T
-        u = U.reshape(batch, n_steps + 1, self.n_u)
-        result = dict(q=x[..., : self.n_q], xi=x[..., self.n_q :], u=u, p=P, p_controller=P_c)
-        if not batched:
-            result = {key: value[0] for key, value in result.items()}
-        return Trajectory(t=dt * np.arange(n_steps + 1), state_names=self.state_names,
-                          input_names=self.input_names, parameter_names=self.parameter_names,
-                          **result)
+        return x, U.reshape(batch, n_steps + 1, self.n_u)
