@@ -340,6 +340,15 @@ def _vee(S):
     return ca.vertcat(S[2, 1], S[0, 2], S[1, 0])
 
 
+def _gram_defect(R):
+    """:math:`R^T R - I` with its six distinct entries computed once."""
+    entries = {}
+    for i in range(3):
+        for j in range(i, 3):
+            entries[i, j] = entries[j, i] = ca.dot(R[:, i], R[:, j]) - (1.0 if i == j else 0.0)
+    return ca.vertcat(*(ca.horzcat(*(entries[i, j] for j in range(3))) for i in range(3)))
+
+
 def _split_state(q):
     q = _as_casadi(q, N_STATES, "q")
     return q[0:3], ca.reshape(q[3:12], 3, 3), q[12:15], q[15:18]
@@ -477,15 +486,16 @@ def dynamics(q, u, p, *, model: TilthexModel = NOMINAL_MODEL):
         moment = moment + residual[3:6]
     dw = (moment - ca.cross(r_c, force)) / ca.DM(model.inertia)
     acceleration = ca.mtimes(R, force / m + ca.cross(r_c, dw))
-    k = model.orthonormalisation_gain
-    dR = ca.mtimes(R, _skew(w)) - 0.5 * k * ca.mtimes(R, ca.mtimes(Rt, R) - ca.DM.eye(3))
+    # R [w]x - k/2 R (R^T R - I) as one product R M (the Gram matrix is symmetric).
+    dR = ca.mtimes(R, _skew(w) - 0.5 * model.orthonormalisation_gain * _gram_defect(R))
     return ca.vertcat(v, ca.reshape(dR, 9, 1), acceleration, dw)
 
 
 def attitude_error(R, R_r):
     r""":math:`e_R = \tfrac12 \mathrm{vee}(R_r^T R - R^T R_r)` (CasADi 3x1); :math:`\approx \theta`
     for :math:`R = R_r \exp([\theta]_\times)` with small :math:`\theta`."""
-    return 0.5 * _vee(ca.mtimes(R_r.T, R) - ca.mtimes(R.T, R_r))
+    A = ca.mtimes(R_r.T, R)  # R^T R_r = A^T entry by entry (the same products and sums)
+    return 0.5 * _vee(A - A.T)
 
 
 def _split_reference(r):
@@ -499,7 +509,7 @@ def _errors(q, xi, r):
     R_r = rpy_to_rotation(rpy_r)
     if isinstance(R_r, np.ndarray):
         R_r = ca.DM(R_r)
-    relative = ca.mtimes(R.T, R_r)
+    relative = ca.mtimes(R_r.T, R).T  # R^T R_r, sharing its entries with e_R
     w_ref_body = ca.mtimes(relative, w_r)
     return dict(
         e_p=pos - p_r, e_v=v - v_r, a_r=a_r,
@@ -526,10 +536,21 @@ def control(q, xi, r, p, *, model: TilthexModel = NOMINAL_MODEL,
     Uses :math:`F^{-1} = F_c^{-1} \mathrm{blockdiag}(R^T, I_3)`; a residual wrench in
     ``p`` is ignored (the controller assumes it is zero, Sect. V-B).
     """
-    _, R, _, _ = _split_state(q)
+    _, R, _, w = _split_state(q)
     nu = virtual_input(q, xi, r, gains=gains)
-    wrench = ca.mtimes(mass_matrix(q, p, model=model), nu) + bias_wrench(q, p, model=model)
-    body = ca.vertcat(ca.mtimes(R.T, wrench[0:3]), wrench[3:6])
+    m, r_c, *_ = _split_parameters(p)
+    _, I_O = _inertia_matrices(model, m, r_c)
+    g = model.gravity
+    linear, angular = nu[0:3], nu[3:6]
+    # M nu + h (mass_matrix, bias_wrench) as matrix-free products: the force row is
+    # m a + m R (w x (w x r_c) - r_c x dw) + m g e_3, the moment row
+    # m r_c x R^T a + I_O dw + w x I_O w + m g r_c x R^T e_3.
+    force = m * linear + m * ca.mtimes(R, ca.cross(w, ca.cross(w, r_c)) - ca.cross(r_c, angular))
+    force = force + m * g * _E3
+    up_body = R[2, :].T  # R^T e_3
+    moment = (m * ca.cross(r_c, ca.mtimes(R.T, linear)) + ca.mtimes(I_O, angular)
+              + ca.cross(w, ca.mtimes(I_O, w)) + m * g * ca.cross(r_c, up_body))
+    body = ca.vertcat(ca.mtimes(R.T, force), moment)
     return ca.solve(allocation(p, model=model), body)
 
 
