@@ -184,12 +184,18 @@ residual_wrench = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1]
 
 
 @pytest.mark.slow
-def test_plan_command_writes_the_summary_and_figures(tmp_path):
+@pytest.mark.parametrize("truth", [True, False])
+def test_plan_command_writes_the_summary_and_figures(tmp_path, monkeypatch, truth):
+    if not truth:  # as when sensitube.robots.truth is not installed
+        monkeypatch.setattr(pl, "_truth_model", lambda: None)
     scenario = tmp_path / "plan.toml"
     scenario.write_text(SCENARIO)
     out = tmp_path / "out"
     assert main(["plan", "--scenario", str(scenario), "--out", str(out), "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
+    assert (summary["robust"]["mc_truth"] is None) is not truth
+    if truth:
+        assert summary["robust"]["mc_truth"]["samples"] == 6
     for name in ("robust", "nominal"):
         entry = summary[name]
         for key in ("converged", "setup_s", "solve_time_s", "iterations", "cost", "min_margin_m"):
@@ -208,3 +214,25 @@ def test_plan_command_rejects_unknown_keys(tmp_path, capsys):
     scenario.write_text("[obstacle]\ncenter = [0.0, 0.0, 0.0]\n")
     assert main(["plan", "--scenario", str(scenario), "--out", str(tmp_path / "o")]) == 2
     assert "unknown key 'obstacle.center'" in capsys.readouterr().err
+
+
+def test_uncertainty_sets_of_the_scenario():
+    from sensitube.commands.plan import SCHEMA
+    from sensitube.scenario import resolve
+
+    experiment, info = pl.uncertainty_from(resolve(
+        {"uncertainty": {"residual_wrench": RESIDUAL, "initial_position": 0.004}}, SCHEMA, "t"))
+    bounds = experiment.semi_axes
+    assert bounds.size == 28 + 18
+    assert bounds[0] == pytest.approx(0.15) and np.all(bounds[1:22] == 0)
+    np.testing.assert_allclose(bounds[22:28], RESIDUAL)
+    np.testing.assert_allclose(bounds[28:31], 0.004)
+    assert np.all(bounds[31:] == 0) and info["residual_wrench_source"] == "scenario"
+    physical, info = pl.uncertainty_from(resolve({"uncertainty": {"set": "physical"}}, SCHEMA, "t"))
+    bounds = physical.semi_axes
+    nominal = th.nominal_parameters()
+    np.testing.assert_allclose(bounds[0], 0.1 * nominal[0])
+    np.testing.assert_allclose(bounds[1:4], 0.01)
+    np.testing.assert_allclose(bounds[4:22], 0.1 * nominal[4:22])
+    assert np.all(bounds[22:28] == 0) and np.all(bounds[28:31] == 0.005)
+    assert info["set"] == "physical"

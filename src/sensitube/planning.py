@@ -135,6 +135,7 @@ DEFAULT_SOLVER_OPTIONS = {
     "limited_memory_max_history": 30,
     "tol": 1e-5,
     "acceptable_tol": 1e-4,
+    "constr_viol_tol": 1e-6,
     "max_iter": 200,
 }
 
@@ -374,7 +375,7 @@ def _tube(G, weights, epsilon: float):
 class Plan:
     """A solved problem (25): the free coefficients and how the solve went.
 
-    ``objective`` is the scaled objective :math:`E/E_{hover}` on the optimisation grid;
+    ``objective`` is the scaled objective :math:`E/E_{hover}` on the constraint grid;
     ``multipliers`` are IPOPT's constraint multipliers (for warm starts).
     """
 
@@ -489,14 +490,14 @@ class TrajectoryOptimisation:
         alpha_u = alpha_d = 0.0
         alpha0 = np.zeros(12)
         if self.constraints.tubes:
-            sensitivities, alpha = self._tube_functions(columns)
+            step, inputs = _kept_column_functions(system, columns)
+            sensitivities, alpha = self._tube_functions(inputs, columns)
             S0 = np.zeros((system.n_x, system.n_gamma))
             S0[: system.n_q, system.n_p:] = np.eye(system.n_q)
             S0 = S0[:, columns]
             alpha0 = np.array(alpha(sensitivities(x0, S0, r0))).reshape(-1)
             n_s, dt_s = problem.n_sensitivity_steps, problem.sensitivity_dt
             r_coarse, RR_coarse = stages(dt_s, n_s)
-            step, _ = _kept_column_functions(system, columns)
             X_s, S = step.mapaccum("propagate_kept", n_s, 2)(x0, S0, RR_coarse, p, dt_s)
             rows = sensitivities.map(n_s + 1)(ca.horzcat(x0, X_s), ca.horzcat(ca.DM(S0), S),
                                               r_coarse)
@@ -525,14 +526,13 @@ class TrajectoryOptimisation:
         self.constraint_function = ca.Function("constraints", [z], [g], ["c"], ["g"])
         self._nlp = {"x": z, "f": objective, "g": g}
 
-    def _tube_functions(self, columns) -> tuple[ca.Function, ca.Function]:
+    def _tube_functions(self, inputs: ca.Function, columns) -> tuple[ca.Function, ca.Function]:
         """``(x, S, r) -> G = [vec [Theta Phi]; vec Gamma_d]`` (the output sensitivities at
         one time, ``S`` the kept columns) and ``G -> [alpha_u (6); alpha_d (6)]``."""
         system, strategy = self.system, self.constraints
         m = len(columns)
         x, S = ca.SX.sym("x", system.n_x), ca.SX.sym("S", system.n_x, m)
         r = ca.SX.sym("r", system.n_r)
-        _, inputs = _kept_column_functions(system, columns)
         _, dU = inputs(x, S, r, self.nominal_parameters)  # [Theta Phi], eqs. (5, 10)
         q = ca.SX.sym("q", tilthex.N_STATES)
         dd_dq = ca.Function("dd_dq", [q], [ca.jacobian(

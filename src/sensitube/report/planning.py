@@ -85,8 +85,8 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
         bottom.plot(t[window], centre - alpha, "--", color="tab:red", lw=1.4)
         bottom.axhline(0.0, color="k", lw=2.0, label="constraint (eq. 26)")
         bottom.plot([], [], color="tab:red", lw=0.8, label="runs that cross it")
-        bottom.set_title(f"zoom: propeller {i + 1} near t = {t[k]:.2f} s; min margin with tube "
-                         f"{1e6 * evaluation.margins[k, i]:.2f} µm (tube {1e6 * alpha_k:.0f} µm)",
+        bottom.set_title(f"zoom, propeller {i + 1} at t = {t[k]:.2f} s: margin with tube "
+                         f"{1e6 * evaluation.margins[k, i]:.2f} µm, tube {1e6 * alpha_k:.0f} µm",
                          fontsize=10)
         bottom.set_xlabel("t [s]")
         bottom.set_ylabel("clearance above $r_{obs} + r_{props}$ [mm]")
