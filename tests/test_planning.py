@@ -49,14 +49,16 @@ def central_differences(function, z, h=1e-6):
     return np.column_stack(columns)
 
 
-def test_constraint_and_objective_gradients_match_finite_differences(system):
-    optimisation = pl.TrajectoryOptimisation(small_problem(), pl.TubeConstraints(experiment_set()),
+@pytest.mark.parametrize("dt, sensitivity_dt", [(0.05, None), (0.025, 0.05)])
+def test_constraint_and_objective_gradients_match_finite_differences(system, dt, sensitivity_dt):
+    problem = small_problem(dt=dt, sensitivity_dt=sensitivity_dt)
+    optimisation = pl.TrajectoryOptimisation(problem, pl.TubeConstraints(experiment_set()),
                                              system=system, threads=2)
     z = np.random.default_rng(3).uniform(-0.05, 0.05, pl.N_FREE)
     g = optimisation.constraint_function
     exact = np.array(g.jacobian()(z, 0))
     numeric = central_differences(g, z)
-    assert exact.shape == (18 * small_problem().n_steps, pl.N_FREE)
+    assert exact.shape == (18 * problem.n_steps, pl.N_FREE)
     scale = np.abs(exact).max()
     np.testing.assert_allclose(exact, numeric, rtol=1e-4, atol=1e-6 * scale)
     # the rows that hold the tubes are not trivially zero
