@@ -102,7 +102,6 @@ from .tubes import Uncertainty
 
 __all__ = [
     "DEFAULT_SOLVER_OPTIONS",
-    "FALLBACK_RESIDUAL_BOUNDS",
     "N_FREE",
     "NominalConstraints",
     "Obstacle",
@@ -657,7 +656,7 @@ def evaluate_plan(problem: PlanningProblem, reference: PoseReference, uncertaint
         "min_clearance_m": float((output.y - problem.safe_distance).min()),
         "min_input_margin": float(input_margin.min()),
         "body_clearance_m": float((body - problem.obstacle.radius).min()),
-        "max_roll_pitch_rad": float(np.abs(reference.rpy(trajectory.t)[:, :2]).max()),
+        "max_reference_roll_pitch_rad": float(np.abs(reference.rpy(trajectory.t)[:, :2]).max()),
     }
     return PlanEvaluation(trajectory, output.y, tubes, input_tubes, margins, cost, summary)
 
@@ -695,11 +694,6 @@ def count_violations(distances: np.ndarray, evaluation: PlanEvaluation,
 
 
 # --------------------------------------------------------------------------- the study
-#: W_residual bounds (N, N, N, N m, N m, N m) used only when the scenario gives none and
-#: :mod:`sensitube.residual_study` is not installed; the summary then says so.
-FALLBACK_RESIDUAL_BOUNDS = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1)
-
-
 def uncertainty_from(scenario: dict) -> tuple[Uncertainty, dict]:
     """The uncertainty set of a resolved ``plan`` scenario, in the 28 + 18 layout of
     ``tilthex.make_system(residual_wrench=True)``, and a description for the summary.
@@ -719,14 +713,10 @@ def uncertainty_from(scenario: dict) -> tuple[Uncertainty, dict]:
                              "parameters": "10 % of m, k_f, k_tau, alpha_tilt; 0.01 m on r_c"}
     bounds, source = settings["residual_wrench"], "scenario"
     if bounds is None:
-        try:
-            from .residual_study import identify_residual_bounds
-        except ImportError:
-            bounds, source = list(FALLBACK_RESIDUAL_BOUNDS), \
-                "fallback constant: sensitube.residual_study is not installed"
-        else:
-            bounds = identify_residual_bounds(seed=scenario["seed"]).tolist()
-            source = f"sensitube.residual_study.identify_residual_bounds(seed={scenario['seed']})"
+        from .residual_study import identify_residual_bounds
+
+        bounds = identify_residual_bounds(seed=scenario["seed"]).tolist()
+        source = f"sensitube.residual_study.identify_residual_bounds(seed={scenario['seed']})"
     mass = settings["mass_bound_kg"]
     uncertainty = tilthex.uncertainty(mass=mass / tilthex.NOMINAL_MODEL.mass,
                                       initial_position=initial, residual_wrench=bounds)
