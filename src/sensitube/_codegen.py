@@ -73,6 +73,7 @@ __all__ = [
     "cache_dir",
     "compiled",
     "compiler_available",
+    "find_compiler",
     "lanes",
 ]
 
@@ -110,7 +111,9 @@ def compiler_available() -> bool:
     return shutil.which(_compiler_name()) is not None
 
 
-def _compiler() -> str:
+def find_compiler() -> str:
+    """The C compiler's command (``$CC``, else ``cc``); :class:`KernelUnavailable` if it
+    is not on the ``PATH``."""
     compiler = _compiler_name()
     if shutil.which(compiler) is None:
         raise KernelUnavailable(
@@ -152,8 +155,8 @@ def lanes() -> int:
     if os.environ.get("SENSITUBE_LANES"):
         return int(os.environ["SENSITUBE_LANES"])
     try:
-        result = subprocess.run([_compiler(), *_kernel_flags(), "-dM", "-E", "-x", "c", os.devnull],
-                                capture_output=True, text=True, timeout=60)
+        command = [find_compiler(), *_kernel_flags(), "-dM", "-E", "-x", "c", os.devnull]
+        result = subprocess.run(command, capture_output=True, text=True, timeout=60)
         macros = result.stdout
     except (KernelUnavailable, OSError, subprocess.SubprocessError):
         macros = ""
@@ -166,7 +169,7 @@ def lanes() -> int:
 
 def _build(name: str, source: str, flags: tuple[str, ...], libraries=("-lm",)) -> Path:
     """Compile ``source`` into ``<cache>/<name>-<hash>.so`` unless it is cached; the path."""
-    compiler = _compiler()
+    compiler = find_compiler()
     digest = hashlib.sha256("\0".join(
         (source, compiler, *flags, *libraries, _cpu_fingerprint(), ca.__version__)
     ).encode()).hexdigest()[:16]

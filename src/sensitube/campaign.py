@@ -1,10 +1,13 @@
 """Perturbed nonlinear simulations in batches: in-process, or on a dask cluster.
 
 A campaign is a list of perturbations ``(q0, p, p_controller)`` simulated along one
-reference. :func:`simulate_batches` cuts it into batches, runs each through
-:meth:`ClosedLoopSystem.simulate` (one compiled call per batch) and stacks the results
-in the original order, so the outcome does not depend on the batch size or on where
-the batches ran.
+reference. :func:`simulate_batches` evaluates the reference once at the RK4 stage
+times, cuts the runs into batches, simulates each batch in one call
+(:meth:`ClosedLoopSystem.simulate_stages`) and stacks the results in the original
+order. Each run is computed on its own (batches only group calls), so the outcome does
+not depend on the batch size or on where the batches ran: with ``scheduler`` set, the
+batches go to the workers of a dask.distributed cluster (see
+:mod:`sensitube._distributed` and ``docs/performance.md``) and come back identical.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .system import ClosedLoopSystem
+from .system import ClosedLoopSystem, DivergenceError
 
 __all__ = ["Perturbations", "simulate_batches"]
 
@@ -54,36 +57,53 @@ def simulate_batches(
     dt: float,
     n_steps: int,
     batch_size: int = 250,
-    scheduler: str | None = None,
+    scheduler=None,
     advance: Callable[[int], None] = lambda n: None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Simulate every run; returns ``q (B, N+1, n_q)`` and ``u (B, N+1, n_u)``.
 
-    ``scheduler`` is the address of a dask.distributed scheduler; ``None`` runs here.
-    ``advance(n)`` is called as batches finish (for progress bars).
+    ``reference`` is anything :meth:`ClosedLoopSystem.reference_stages` takes; it is
+    evaluated here, once, and only the stage array travels. ``scheduler`` is the
+    address of a dask.distributed scheduler (``"tcp://host:8786"``) or a
+    ``distributed.Client``; ``None`` runs in this process. ``advance(n)`` is called as
+    batches finish (for progress bars).
+
+    Raises
+    ------
+    DivergenceError
+        For the first diverging batch; ``sample`` is the run's index in
+        ``perturbations``.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    stages = system.reference_stages(reference, dt, n_steps)
     bounds = [(i, min(i + batch_size, len(perturbations)))
               for i in range(0, len(perturbations), batch_size)]
     if scheduler:
         from ._distributed import map_batches
 
-        results = map_batches(system, perturbations, bounds, reference, dt, n_steps, advance,
+        results = map_batches(system, perturbations, bounds, stages, dt, n_steps, advance,
                               scheduler)
     else:
         results = []
         for start, stop in bounds:
-            results.append(simulate_rows(system, perturbations.rows(start, stop), reference,
-                                         dt, n_steps))
+            runs = perturbations.rows(start, stop)
+            results.append(simulate_rows(system, runs.q0, runs.p, runs.p_controller, stages,
+                                         dt, n_steps, start))
             advance(stop - start)
     q = np.concatenate([r[0] for r in results]) if results else np.zeros((0, n_steps + 1, system.n_q))
     u = np.concatenate([r[1] for r in results]) if results else np.zeros((0, n_steps + 1, system.n_u))
     return q, u
 
 
-def simulate_rows(system: ClosedLoopSystem, runs: Perturbations, reference, dt, n_steps):
-    """One batch: ``q (b, N+1, n_q)``, ``u (b, N+1, n_u)`` (2-D inputs keep the batch axis)."""
-    trajectory = system.simulate(runs.q0, runs.p, reference, dt, n_steps,
-                                 p_controller=runs.p_controller)
-    return trajectory.q, trajectory.u
+def simulate_rows(system: ClosedLoopSystem, q0, p, p_controller, stages, dt, n_steps,
+                  offset: int = 0):
+    """One batch: ``q (b, N+1, n_q)``, ``u (b, N+1, n_u)`` from arrays only (this is what
+    a dask worker runs). A divergence names the run as ``offset`` + its row."""
+    q0 = np.atleast_2d(q0)
+    x0 = np.hstack([q0, np.zeros((q0.shape[0], system.n_xi))])
+    try:
+        x, u = system.simulate_stages(x0, p, p_controller, stages, dt, n_steps)
+    except DivergenceError as error:
+        raise DivergenceError(error.step, error.time, offset + (error.sample or 0)) from None
+    return np.ascontiguousarray(x[..., : system.n_q]), u

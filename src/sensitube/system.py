@@ -53,8 +53,8 @@ only trace with ``MX``, the evaluation falls back to those CasADi functions.
 
 from __future__ import annotations
 
-import math
 import os
+import threading
 import warnings
 from collections.abc import Callable
 from functools import cached_property
@@ -74,6 +74,9 @@ from ._validation import (
 from .trajectory import Trajectory
 
 __all__ = ["ClosedLoopSystem", "DivergenceError", "stage_times"]
+
+#: Serialises building and loading kernels (dask workers call from several threads).
+_KERNEL_LOCK = threading.RLock()
 
 
 class DivergenceError(RuntimeError):
@@ -95,6 +98,9 @@ class DivergenceError(RuntimeError):
         super().__init__(
             f"closed loop diverged{where}: non-finite state at step {step} (t = {time:.4g} s)"
         )
+
+    def __reduce__(self):  # picklable, e.g. raised on a dask worker
+        return type(self), (self.step, self.time, self.sample)
 
 
 def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -227,15 +233,30 @@ class ClosedLoopSystem:
                                        ["x", "r", "p", "p_n"], ["xdot"])
         #: ``h(x, r, p_n) -> u``: the control law.
         self.control_law = ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"], ["u"])
-        self._control_jacobian = ca.Function("control_jacobian", [x, r, p_n],
-                                             [u, ca.jacobian(u, x)])
-        # Variational right-hand side dS/dt = F_x S + F_p [I 0] (eqs. 5, 8, 12).
-        S = kind.sym("S", self.n_x, self.n_gamma)
+        self._kind = kind
+
+    def _symbols(self):
+        kind = self._kind
+        return (kind.sym("x", self.n_x), kind.sym("r", self.n_r), kind.sym("p", self.n_p),
+                kind.sym("p_n", self.n_p))
+
+    @cached_property
+    def _control_jacobian(self) -> ca.Function:
+        """``(x, r, p_n) -> (u, du/dx)``."""
+        x, r, _, p_n = self._symbols()
+        u = self.control_law(x, r, p_n)
+        return ca.Function("control_jacobian", [x, r, p_n], [u, ca.jacobian(u, x)])
+
+    @cached_property
+    def _variational(self) -> ca.Function:
+        """``(x, S, r, p, p_n) -> (dx/dt, dS/dt)``: dS/dt = F_x S + F_p [I 0] (eqs. 5, 8, 12)."""
+        x, r, p, p_n = self._symbols()
+        rhs = self.closed_loop(x, r, p, p_n)
+        S = self._kind.sym("S", self.n_x, self.n_gamma)
         dS = ca.mtimes(ca.jacobian(rhs, x), S)
         if self.n_p:
             dS[:, : self.n_p] += ca.jacobian(rhs, p)
-        self._variational = ca.Function("variational", [x, S, r, p, p_n], [rhs, dS])
-        self._kind = kind
+        return ca.Function("variational", [x, S, r, p, p_n], [rhs, dS])
 
     def _rk4(self, rhs, state, stage_refs, dt):
         """One classical RK4 step of ``rhs(state, r)`` with the given stage references."""
@@ -300,11 +321,13 @@ class ClosedLoopSystem:
 
     # ------------------------------------------------------------------ kernels
     _TRANSIENT = ("step_function", "sensitivity_step_function", "input_function",
-                  "_program", "_simulation_kernel", "_sensitivity_kernels", "_kernel_error")
+                  "_control_jacobian", "_variational", "_program", "_simulation_kernel",
+                  "_sensitivity_kernels", "_kernel_error")
 
     def __getstate__(self):
-        """Picklable (for dask): the traced CasADi functions and sizes; cached and
-        compiled evaluators are rebuilt (or loaded from the cache) where unpickled."""
+        """Picklable (for dask): sizes, names and the traced ``closed_loop`` and
+        ``control_law``; derived and compiled evaluators are rebuilt (kernels loaded
+        from the cache, or compiled) where the object is unpickled."""
         return {key: value for key, value in self.__dict__.items()
                 if key not in self._TRANSIENT}
 
@@ -321,13 +344,18 @@ class ClosedLoopSystem:
         """The instruction list of the closed loop for the kernels, or ``None``."""
         if "_program" in self.__dict__:
             return self._program
+        with _KERNEL_LOCK:
+            if "_program" not in self.__dict__:
+                self._program = self._build_kernels()
+        return self._program
+
+    def _build_kernels(self):
         program = None
         if self.compile is not False:
             try:
                 if self._kind is not ca.SX:
                     raise _codegen.KernelUnavailable("the closed loop only traces with MX")
-                if not _codegen.compiler_available():
-                    _codegen._compiler()  # raises with the reason
+                _codegen.find_compiler()  # raises when there is none
                 program = _codegen.StageProgram.from_closed_loop(
                     self.closed_loop, self.control_law, self.n_x, self.n_r, self.n_p, self.n_u)
                 # Compile the simulation kernel now, so a failure falls back here.
@@ -340,14 +368,24 @@ class ClosedLoopSystem:
                                   RuntimeWarning, stacklevel=3)
                 self._kernel_error = str(error)
                 program = None
-        self._program = program
         return program
 
     def _sensitivity_kernel(self, columns: int, parameter_columns: int):
+        """The kernel for this column layout, or ``None`` (then CasADi evaluates)."""
         kernels = self.__dict__.setdefault("_sensitivity_kernels", {})
         key = (columns, parameter_columns)
         if key not in kernels:
-            kernels[key] = _codegen.SensitivityKernel(self._program, self.n_q, *key)
+            with _KERNEL_LOCK:
+                if key not in kernels:
+                    try:
+                        kernels[key] = _codegen.SensitivityKernel(self._program, self.n_q, *key)
+                    except _codegen.KernelUnavailable as error:
+                        if self.compile:
+                            raise RuntimeError(f"compile=True: {error}") from error
+                        if "failed" in str(error):
+                            warnings.warn(f"sensitube: propagating through CasADi: {error}",
+                                          RuntimeWarning, stacklevel=4)
+                        kernels[key] = None
         return kernels[key]
 
     def simulation_function(self, n_steps: int) -> ca.Function:
@@ -495,8 +533,12 @@ class ClosedLoopSystem:
         columns_q = self._selection("initial_states", initial_states, self.n_q)
         stages = self.reference_stages(reference, dt, n_steps)
         x0 = np.concatenate([q0, np.zeros(self.n_xi)])
+        kernel = None
         if self._kernel_program() is not None:
-            fields = self._propagate_kernel(x0, p, stages, dt, n_steps, columns_p, columns_q)
+            kernel = self._sensitivity_kernel(columns_p.size + columns_q.size, columns_p.size)
+        if kernel is not None:
+            fields = self._propagate_kernel(kernel, x0, p, stages, dt, n_steps, columns_p,
+                                            columns_q)
         else:
             fields = self._propagate_casadi(x0, p, stages, dt, n_steps, columns_p, columns_q)
         return Trajectory(
@@ -505,21 +547,25 @@ class ClosedLoopSystem:
             parameter_names=self.parameter_names, **fields,
         )
 
-    def _propagate_kernel(self, x0, p, stages, dt, n_steps, columns_p, columns_q) -> dict:
+    def _propagate_kernel(self, kernel, x0, p, stages, dt, n_steps, columns_p,
+                          columns_q) -> dict:
         n_q, n_p, n_xi, n_u, n_x = self.n_q, self.n_p, self.n_xi, self.n_u, self.n_x
         count = columns_p.size + columns_q.size
-        kernel = self._sensitivity_kernel(count, columns_p.size)
         S0 = np.zeros((n_x, count))
         S0[columns_q, columns_p.size + np.arange(columns_q.size)] = 1.0
         seeds = np.zeros((n_p, count))
         seeds[columns_p, np.arange(columns_p.size)] = 1.0
         steps = n_steps + 1
-        outputs = dict(
-            q=np.empty((steps, n_x)), u=np.empty((steps, n_u)),
-            Pi=np.empty((steps, n_q, n_p)), Psi=np.empty((steps, n_q, n_q)),
-            Pi_xi=np.empty((steps, n_xi, n_p)), Psi_xi=np.empty((steps, n_xi, n_q)),
-            Theta=np.empty((steps, n_u, n_p)), Phi=np.empty((steps, n_u, n_q)),
-        )
+        shapes = dict(q=(steps, n_x), u=(steps, n_u), Pi=(steps, n_q, n_p),
+                      Psi=(steps, n_q, n_q), Pi_xi=(steps, n_xi, n_p), Psi_xi=(steps, n_xi, n_q),
+                      Theta=(steps, n_u, n_p), Phi=(steps, n_u, n_q))
+        # One allocation for all outputs: repeated calls reuse the same block of memory
+        # instead of faulting in fresh pages for eight arrays each time.
+        sizes = [int(np.prod(shape)) for shape in shapes.values()]
+        block = np.empty(sum(sizes))
+        offsets = np.cumsum([0] + sizes)
+        outputs = {name: block[a:b].reshape(shape) for (name, shape), a, b
+                   in zip(shapes.items(), offsets[:-1], offsets[1:])}
         columns = np.concatenate([columns_p, columns_q]).astype(np.int32)
         bad = kernel.run(x0, S0, stages, p, seeds, dt, n_steps, columns, columns_p.size,
                          tuple(outputs.values()))
