@@ -1,0 +1,289 @@
+"""The generated C kernels compute what CasADi computes, and are cached by content hash."""
+
+import pickle
+import shutil
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import sensitube as st
+from sensitube import _codegen
+from conftest import DT, N_STEPS, msd_control, msd_dynamics, msd_integrator, sine_reference
+
+needs_compiler = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
+                                    reason="no C compiler")
+
+FIELDS = ("q", "xi", "u", "Pi", "Psi", "Pi_xi", "Psi_xi", "Theta", "Phi")
+
+
+def many_ops_dynamics(q, u, p):
+    """A plant that uses most operations the kernels translate (p = (a, b))."""
+    x, v = q[0], q[1]
+    smooth = (0.1 * ca.tanh(v) + 0.05 * ca.atan2(x, 1 + v * v) + 0.02 * ca.sqrt(1 + x * x)
+              + 0.01 * ca.exp(-x * x) + 0.01 * ca.log(2 + ca.cos(v)) + 0.01 * ca.sinh(0.3 * v)
+              + 0.01 * (1.5 + ca.sin(x)) ** p[1] + 0.01 * ca.fabs(x - 3.0)
+              + 0.01 * ca.fmin(x, 2.0) + 0.01 * ca.fmax(v, -3.0) + 0.001 * x ** 3
+              + 0.01 * ca.if_else(x > -5.0, x, -x) + 0.01 * ca.asinh(v) + 0.01 * ca.erf(0.2 * x)
+              + 0.01 * x / (2 + ca.cos(x)) + 0.01 * ca.hypot(x, 1.0))
+    return ca.vertcat(v, -p[0] * ca.sin(x) + u[0] + smooth)
+
+
+def many_ops_control(q, xi, r, p):
+    return ca.vertcat(p[0] * ca.sin(q[0]) + 9.0 * (r[0] - q[0]) + 6.0 * (r[1] - q[1])
+                      + 4.0 * xi[0] + 0.1 * ca.floor(0.0 * q[0]))
+
+
+def many_ops_integrator(q, xi, r, p):
+    return ca.vertcat(r[0] - q[0])
+
+
+def many_ops_reference(t):
+    return ca.vertcat(0.4 * ca.sin(1.3 * t), 0.52 * ca.cos(1.3 * t))
+
+
+def build(kind, compile):
+    if kind == "msd":
+        system = st.ClosedLoopSystem(msd_dynamics, msd_control, n_q=2, n_u=1, n_p=3, n_r=3,
+                                     controller_dynamics=msd_integrator, n_xi=1,
+                                     compile=compile)
+        return system, np.array([0.1, -0.2]), np.array([1.0, 4.0, 0.6]), sine_reference
+    system = st.ClosedLoopSystem(many_ops_dynamics, many_ops_control, n_q=2, n_u=1, n_p=2,
+                                 n_r=2, controller_dynamics=many_ops_integrator, n_xi=1,
+                                 compile=compile)
+    return system, np.array([0.3, 0.1]), np.array([2.0, 1.7]), many_ops_reference
+
+
+@pytest.fixture(scope="module", params=["msd", "many_ops"])
+def pair(request):
+    """The same closed loop through the kernels and through CasADi."""
+    fast, q0, p, reference = build(request.param, None)
+    if not fast.uses_kernels:
+        pytest.skip("no C compiler: the kernels are not used")
+    slow, *_ = build(request.param, False)
+    return fast, slow, q0, p, reference
+
+
+@needs_compiler
+def test_propagate_matches_casadi(pair):
+    fast, slow, q0, p, reference = pair
+    a = fast.propagate(q0, p, reference, DT, N_STEPS)
+    b = slow.propagate(q0, p, reference, DT, N_STEPS)
+    for field in FIELDS:
+        expected = getattr(b, field)
+        scale = max(1.0, np.abs(expected).max())
+        np.testing.assert_allclose(getattr(a, field), expected, rtol=0, atol=1e-12 * scale,
+                                   err_msg=field)
+
+
+@needs_compiler
+def test_simulate_matches_casadi_for_batches(pair):
+    fast, slow, q0, p, reference = pair
+    rng = np.random.default_rng(3)
+    Q0 = q0 + 0.05 * rng.standard_normal((11, q0.size))
+    P = p * (1 + 0.05 * rng.standard_normal((11, p.size)))
+    xi0 = 0.01 * rng.standard_normal((11, 1))
+    a = fast.simulate(Q0, P, reference, DT, N_STEPS, p_controller=p, xi0=xi0)
+    b = slow.simulate(Q0, P, reference, DT, N_STEPS, p_controller=p, xi0=xi0)
+    for field in ("q", "xi", "u"):
+        np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=0, atol=1e-12)
+
+
+@needs_compiler
+def test_a_run_does_not_depend_on_its_batch(pair):
+    fast, _, q0, p, reference = pair
+    Q0 = q0 + 0.01 * np.arange(13)[:, None]
+    batch = fast.simulate(Q0, p, reference, DT, N_STEPS)
+    for i in (0, 7, 12):
+        alone = fast.simulate(Q0[i], p, reference, DT, N_STEPS)
+        np.testing.assert_array_equal(batch.q[i], alone.q)
+        np.testing.assert_array_equal(batch.u[i], alone.u)
+
+
+@needs_compiler
+def test_the_nominal_of_propagate_is_bitwise_the_simulation(pair):
+    fast, _, q0, p, reference = pair
+    propagated = fast.propagate(q0, p, reference, DT, N_STEPS)
+    simulated = fast.simulate(q0, p, reference, DT, N_STEPS)
+    np.testing.assert_array_equal(propagated.q, simulated.q)
+    np.testing.assert_array_equal(propagated.u, simulated.u)
+
+
+def test_many_ops_sensitivities_match_finite_differences():
+    system, q0, p, reference = build("many_ops", None)
+    trajectory = system.propagate(q0, p, reference, DT, N_STEPS)
+    step = 1e-6
+    for j in range(p.size):
+        plus, minus = p.copy(), p.copy()
+        plus[j] += step
+        minus[j] -= step
+        fd = (system.simulate(q0, plus, reference, DT, N_STEPS, p_controller=p).q
+              - system.simulate(q0, minus, reference, DT, N_STEPS, p_controller=p).q) / (2 * step)
+        np.testing.assert_allclose(trajectory.Pi[:, :, j], fd, rtol=0,
+                                   atol=1e-6 * max(1.0, np.abs(fd).max()))
+    for j in range(q0.size):
+        plus, minus = q0.copy(), q0.copy()
+        plus[j] += step
+        minus[j] -= step
+        fd = (system.simulate(plus, p, reference, DT, N_STEPS).u
+              - system.simulate(minus, p, reference, DT, N_STEPS).u) / (2 * step)
+        np.testing.assert_allclose(trajectory.Phi[:, :, j], fd, rtol=0,
+                                   atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+# ----------------------------------------------------------------------- tracked columns
+@pytest.mark.parametrize("compile", [None, False])
+@pytest.mark.parametrize("parameters, initial_states", [
+    ([1], [0]), (np.array([True, False, True]), None), ([], [1]), ([0, 2], []),
+])
+def test_tracked_columns_are_the_full_columns_and_the_rest_zeros(compile, parameters,
+                                                                 initial_states):
+    system, q0, p, reference = build("msd", compile)
+    full = system.propagate(q0, p, reference, DT, N_STEPS)
+    part = system.propagate(q0, p, reference, DT, N_STEPS, parameters=parameters,
+                            initial_states=initial_states)
+    kept_p = np.zeros(3, bool)
+    kept_p[np.flatnonzero(parameters) if np.asarray(parameters).dtype == bool
+           else parameters] = True
+    kept_q = np.ones(2, bool) if initial_states is None else np.zeros(2, bool)
+    if initial_states is not None:
+        kept_q[initial_states] = True
+    for field, kept in (("Pi", kept_p), ("Pi_xi", kept_p), ("Theta", kept_p),
+                        ("Psi", kept_q), ("Psi_xi", kept_q), ("Phi", kept_q)):
+        a, b = getattr(part, field), getattr(full, field)
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a[..., kept], b[..., kept], rtol=0, atol=1e-13, err_msg=field)
+        np.testing.assert_array_equal(a[..., ~kept], 0.0, err_msg=field)
+    np.testing.assert_array_equal(part.q, full.q)
+
+
+def test_tracked_columns_give_the_same_tubes_for_zero_bounds():
+    from sensitube.robots import tilthex
+    from sensitube.references import rest_to_rest
+
+    system = tilthex.make_system()
+    uncertainty = tilthex.physical_uncertainty()
+    reference = rest_to_rest([0, 0, 1, 0, 0, 0], [1.0, 0.5, 1.5, 0, 0, 0.3], 1.0)
+    q0, p = tilthex.hover_state([0, 0, 1]), tilthex.nominal_parameters()
+    full = system.propagate(q0, p, reference, 0.02, 50)
+    part = system.propagate(q0, p, reference, 0.02, 50,
+                            parameters=uncertainty.parameter_bounds > 0,
+                            initial_states=uncertainty.initial_state_bounds > 0)
+    np.testing.assert_allclose(uncertainty.state_tubes(part), uncertainty.state_tubes(full),
+                               rtol=1e-12, atol=0)
+    np.testing.assert_allclose(uncertainty.input_tubes(part), uncertainty.input_tubes(full),
+                               rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("bad, message", [
+    ([3], r"indices must lie in \[0, 3\)"), (np.array([True, False]), "mask must have shape"),
+    ([0.5], "must be None, a boolean mask"),
+])
+def test_tracked_columns_are_checked(bad, message):
+    system, q0, p, reference = build("msd", False)
+    with pytest.raises((ValueError, TypeError), match=message):
+        system.propagate(q0, p, reference, DT, 5, parameters=bad)
+
+
+def test_stage_references_are_accepted_as_they_are():
+    system, q0, p, reference = build("msd", None)
+    stages = system.reference_stages(reference, DT, N_STEPS)
+    assert stages.shape == (N_STEPS, 9)
+    np.testing.assert_array_equal(system.reference_stages(stages, DT, N_STEPS), stages)
+    a = system.propagate(q0, p, reference, DT, N_STEPS)
+    b = system.propagate(q0, p, stages, DT, N_STEPS)
+    np.testing.assert_array_equal(a.Psi, b.Psi)
+
+
+# ----------------------------------------------------------------------- divergence
+@pytest.mark.parametrize("compile", [None, False])
+def test_divergence_names_the_step_and_the_sample(compile):
+    system, q0, p, reference = build("msd", compile)
+    P = np.tile(p, (5, 1))
+    P[3, 0] = 0.0  # zero mass
+    with pytest.raises(st.DivergenceError) as raised:
+        system.simulate(np.tile(q0, (5, 1)), P, reference, DT, N_STEPS, p_controller=p)
+    assert (raised.value.sample, raised.value.step) == (3, 1)
+    with pytest.raises(st.DivergenceError) as raised:
+        system.propagate(q0, P[3], reference, DT, N_STEPS)
+    assert raised.value.sample is None and raised.value.step == 1
+
+
+# ----------------------------------------------------------------------- fallbacks
+def mx_only_dynamics(q, u, p):
+    if isinstance(q, ca.SX):
+        raise RuntimeError("this model only traces with MX")
+    return ca.vertcat(q[1], u[0] - p[0] * q[0])
+
+
+def test_an_mx_only_model_falls_back_to_casadi():
+    control = lambda q, xi, r, p: ca.vertcat(-2.0 * q[1])  # noqa: E731
+    system = st.ClosedLoopSystem(mx_only_dynamics, control, n_q=2, n_u=1, n_p=1, n_r=0)
+    assert not system.uses_kernels
+    trajectory = system.propagate([1.0, 0.0], [3.0], np.zeros((41, 0)), 0.01, 40)
+    assert np.isfinite(trajectory.Psi).all()
+    strict = st.ClosedLoopSystem(mx_only_dynamics, control, n_q=2, n_u=1, n_p=1, n_r=0,
+                                 compile=True)
+    with pytest.raises(RuntimeError, match="only traces with MX"):
+        strict.simulate([1.0, 0.0], [3.0], np.zeros((41, 0)), 0.01, 40)
+
+
+def test_without_a_compiler_it_falls_back_or_says_why(monkeypatch):
+    monkeypatch.setenv("CC", "no-such-compiler-sensitube")
+    system, q0, p, reference = build("msd", None)
+    assert not system.uses_kernels
+    assert system.simulate(q0, p, reference, DT, 5).q.shape == (6, 2)
+    strict, *_ = build("msd", True)
+    with pytest.raises(RuntimeError, match="needs a C compiler"):
+        strict.propagate(q0, p, reference, DT, 5)
+
+
+def test_the_environment_picks_the_default(monkeypatch):
+    monkeypatch.setenv("SENSITUBE_COMPILE", "0")
+    system, q0, p, reference = build("msd", None)
+    assert system.compile is False and not system.uses_kernels
+
+
+# ----------------------------------------------------------------------- cache
+@needs_compiler
+def test_libraries_are_compiled_once_and_cached_by_content(monkeypatch, tmp_path):
+    monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))
+    compiles = []
+    original = _codegen.subprocess.run
+
+    def counting(command, *args, **kwargs):
+        if "-shared" in command:
+            compiles.append(command)
+        return original(command, *args, **kwargs)
+
+    monkeypatch.setattr(_codegen.subprocess, "run", counting)
+    system, q0, p, reference = build("msd", None)
+    system.propagate(q0, p, reference, DT, 5)
+    first = sorted(path.name for path in tmp_path.glob("*.so"))
+    assert len(compiles) == 2 and len(first) == 2  # simulation and sensitivity kernels
+    again, *_ = build("msd", None)  # a new process would do the same: hash, find, load
+    again.propagate(q0, p, reference, DT, 5)
+    assert len(compiles) == 2
+    assert sorted(path.name for path in tmp_path.glob("*.so")) == first
+    assert not list(tmp_path.glob(".*.tmp"))
+    other, *_ = build("many_ops", None)  # other model, other code, other files
+    other.simulate([0.3, 0.1], [2.0, 1.7], many_ops_reference, DT, 5)
+    assert len(compiles) == 3
+
+
+def test_a_pickled_system_rebuilds_its_evaluators():
+    system, q0, p, reference = build("msd", None)
+    before = system.propagate(q0, p, reference, DT, N_STEPS)
+    copy = pickle.loads(pickle.dumps(system))
+    assert "_program" not in copy.__dict__ and "step_function" not in copy.__dict__
+    after = copy.propagate(q0, p, reference, DT, N_STEPS)
+    np.testing.assert_array_equal(before.Pi, after.Pi)
+    assert isinstance(copy.propagation_function(3), ca.Function)
+
+
+def test_the_casadi_functions_stay_symbolic():
+    system, *_ = build("msd", True)
+    x = ca.MX.sym("x", 3)
+    S = ca.MX.sym("S", 3, 5)
+    out = system.propagation_function(4)(x, S, ca.MX.zeros(9, 4), ca.MX.sym("p", 3), 0.01)
+    assert ca.jacobian(out[1], x).shape == (60, 3)  # differentiable: no external call
