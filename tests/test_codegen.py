@@ -1,5 +1,6 @@
 """The generated C kernels compute what CasADi computes, and are cached by content hash."""
 
+import json
 import pickle
 import shutil
 
@@ -287,3 +288,24 @@ def test_the_casadi_functions_stay_symbolic():
     S = ca.MX.sym("S", 3, 5)
     out = system.propagation_function(4)(x, S, ca.MX.zeros(9, 4), ca.MX.sym("p", 3), 0.01)
     assert ca.jacobian(out[1], x).shape == (60, 3)  # differentiable: no external call
+
+
+# ----------------------------------------------------------------------- the bench verb
+def test_bench_prints_exactly_its_keys(capsys):
+    from sensitube.cli import main
+
+    assert main(["bench", "--json", "--no-plan", "--runs", "30"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert list(figures) == ["propagate_tubes_ms", "build_s", "monte_carlo_1500_s",
+                             "plan_solve_s", "machine"]
+    assert figures["plan_solve_s"] is None  # --no-plan
+    for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s"):
+        assert figures[key] > 0  # figures, not pass/fail criteria
+    assert {"cpu", "cores", "casadi", "evaluation", "date"} <= set(figures["machine"])
+
+
+def test_bench_wants_a_median_of_at_least_30_runs(capsys):
+    from sensitube.cli import main
+
+    assert main(["bench", "--runs", "5", "--no-plan"]) == 2
+    assert "--runs must be >= 30" in capsys.readouterr().err

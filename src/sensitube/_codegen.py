@@ -659,6 +659,29 @@ class _Emitter:
                     users[a].discard(v)
                 changed = True
 
+    def _dot(self, edges, fma, fnma, where) -> str:
+        """``sum factor * tangent`` over ``edges``: FMA chains, long sums split in chains."""
+        chains = 1 if len(edges) <= _CHAIN else min(_CHAINS, -(-len(edges) // _CHAIN))
+        partial = []
+        for c in range(chains):
+            expression = ""
+            for source, factor in edges[c::chains]:
+                t = self._ref(source, where)
+                if not expression:
+                    expression = t if factor.name is None else f"{factor.name} * {t}"
+                    if factor.negative:
+                        expression = f"-({expression})"
+                elif factor.name is None:
+                    expression = f"{expression} {'-' if factor.negative else '+'} {t}"
+                else:
+                    fused = fnma if factor.negative else fma
+                    expression = f"{fused}({factor.name}, {t}, {expression})"
+            partial.append(expression)
+        while len(partial) > 1:  # add the chains pairwise
+            partial = [f"({a}) + ({b})" if b else a
+                       for a, b in zip(partial[::2], partial[1::2] + [""])]
+        return partial[0]
+
     def _vector_program(self, states_only: bool, where: str) -> list[str]:
         """Tangent statements of the (eliminated) graph, one block at a time.
 
@@ -674,32 +697,16 @@ class _Emitter:
             zeros = {k for k, name in self._names.items()
                      if name[0] == "array" and name[1] == "H->t"}
         lines = []
+        live = {}
         for k in sorted(self._graph):
             edges = [(source, factor) for source, factor in self._graph[k].items()
                      if source not in zeros]
-            if not edges:
+            if edges:
+                live[k] = edges
+            else:
                 zeros.add(k)
-                continue
-            chains = 1 if len(edges) <= _CHAIN else min(_CHAINS, -(-len(edges) // _CHAIN))
-            partial = []
-            for c in range(chains):
-                expression = ""
-                for source, factor in edges[c::chains]:
-                    t = self._ref(source, where)
-                    if not expression:
-                        expression = t if factor.name is None else f"{factor.name} * {t}"
-                        if factor.negative:
-                            expression = f"-({expression})"
-                    elif factor.name is None:
-                        expression = f"{expression} {'-' if factor.negative else '+'} {t}"
-                    else:
-                        fused = fnma if factor.negative else fma
-                        expression = f"{fused}({factor.name}, {t}, {expression})"
-                partial.append(expression)
-            while len(partial) > 1:  # add the chains pairwise
-                partial = [f"({a}) + ({b})" if b else a
-                           for a, b in zip(partial[::2], partial[1::2] + [""])]
-            lines.append(f"const {kind} t{k} = {partial[0]};")
+        for k, edges in live.items():
+            lines.append(f"const {kind} t{k} = {self._dot(edges, fma, fnma, where)};")
         if self._phase == "stage":
             n_x = self.program.n_x
             for row in range(n_x + self.program.n_u):
@@ -819,18 +826,12 @@ static inline void copy_row(double* dst, const double* src, int n) {
   for (; c < n; c++) dst[c] = src[c];
 }
 
-static inline void zero_row(double* dst, int n) {
-  const vec zero = {0};
-  int c = 0;
-  for (; c + LANES <= n; c += LANES) __builtin_memcpy(dst + c, &zero, sizeof(vec));
-  for (; c < n; c++) dst[c] = 0.0;
-}
-
 /* Grid point k: the state, the inputs and the sensitivities, written as whole rows of
    Pi/Psi (state rows), Pi_xi/Psi_xi (controller rows) and Theta/Phi (inputs):
-   tracked column c < ncp is parameter column[c], the others initial state column[c];
-   untracked columns are zeros. prefix says whether column[] counts 0, 1, ... within
-   each kind (then rows are copied whole). Returns whether x and S are finite. */
+   tracked column c < ncp is parameter column[c], the others initial state column[c]
+   (untracked columns were zeroed up front). prefix says whether column[] counts
+   0, 1, ... within each kind (then rows are copied whole). Returns whether x and S are
+   finite. */
 static int grid_point(int k, const double* x, const vec* S, const double* u, const vec* du,
     const int* column, int ncp, int ncols, int prefix, double* X, double* U, double* Pi,
     double* Psi, double* Pi_xi, double* Psi_xi, double* Theta, double* Phi) {
@@ -863,12 +864,8 @@ static int grid_point(int k, const double* x, const vec* S, const double* u, con
     }
     if (prefix) {
       copy_row(P, row, ncp);
-      zero_row(P + ncp, NP - ncp);
       copy_row(Q, row + ncp, ncq);
-      zero_row(Q + ncq, NQ - ncq);
     } else {
-      zero_row(P, NP);
-      zero_row(Q, NQ);
       for (c = 0; c < ncp; c++) P[column[c]] = row[c];
       for (c = ncp; c < ncols; c++) Q[column[c]] = row[c];
     }
@@ -895,6 +892,16 @@ int sensitube_propagate(const double* x0, const double* S0, const double* RR, co
   size_t i, j;
   int k, bad = -1, prefix = 1;
   for (k = 0; k < ncols; k++) prefix &= column[k] == (k < ncp ? k : k - ncp);
+  if (ncp < NP) {  /* untracked columns are zeros: one pass over each array */
+    memset(Pi, 0, sizeof(double) * (size_t)(N + 1) * NQ * NP);
+    memset(Pi_xi, 0, sizeof(double) * (size_t)(N + 1) * (NX - NQ) * NP);
+    memset(Theta, 0, sizeof(double) * (size_t)(N + 1) * NU * NP);
+  }
+  if (ncols - ncp < NQ) {
+    memset(Psi, 0, sizeof(double) * (size_t)(N + 1) * NQ * NQ);
+    memset(Psi_xi, 0, sizeof(double) * (size_t)(N + 1) * (NX - NQ) * NQ);
+    memset(Phi, 0, sizeof(double) * (size_t)(N + 1) * NU * NQ);
+  }
   for (i = 0; i < NX; i++) {
     x[i] = x0[i];
     for (j = 0; j < (size_t)ncols; j++) ((double*)(S + i * NV))[j] = S0[i * ncols + j];

@@ -684,11 +684,14 @@ def orthonormality_error(q) -> np.ndarray:
 
 # --------------------------------------------------------------------------- factory
 def make_system(residual_wrench: bool = False, *, model: TilthexModel = NOMINAL_MODEL,
-                gains: TilthexGains = DEFAULT_GAINS) -> ClosedLoopSystem:
+                gains: TilthexGains = DEFAULT_GAINS,
+                compile: bool | None = None) -> ClosedLoopSystem:
     """The Tilthex in closed loop with the controller of eq. (23).
 
     ``n_q = 18``, ``n_u = 6``, ``n_xi = 6``, ``n_r = 18`` (:mod:`sensitube.references`),
     ``n_p = 22`` or 28 with ``residual_wrench=True`` (plant-only ``W_residual``).
+    ``compile`` is passed to :class:`~sensitube.ClosedLoopSystem` (default: the
+    generated C kernels when a compiler is found).
     """
     if not isinstance(model, TilthexModel):
         raise TypeError(f"model must be a TilthexModel, got {type(model).__name__}")
@@ -703,4 +706,5 @@ def make_system(residual_wrench: bool = False, *, model: TilthexModel = NOMINAL_
                                                                     gains=gains),
         n_xi=N_CONTROLLER_STATES,
         state_names=STATE_NAMES, input_names=INPUT_NAMES, parameter_names=names,
+        compile=compile,
     )
