@@ -93,6 +93,10 @@ def linear_worst_case(G, W, n) -> WorstCase:
     if root.shape != (G.shape[1],) * 2:
         raise ValueError(f"W must be a length-{G.shape[1]} vector or square matrix, got {W.shape}")
     gradient = root @ G.T @ n
-    norm = np.linalg.norm(gradient)
-    sigma = gradient / norm if norm > 0 else np.zeros_like(gradient)
+    scale = np.abs(gradient).max(initial=0.0)
+    if scale > 0:  # normalise the scaled vector: its square cannot underflow
+        gradient = gradient / scale
+        sigma = gradient / np.linalg.norm(gradient)
+    else:
+        sigma = np.zeros_like(gradient)
     return WorstCase(sigma=sigma, delta=root @ sigma)
