@@ -67,6 +67,7 @@ import numpy as np
 
 __all__ = [
     "KernelUnavailable",
+    "Seeds",
     "SensitivityKernel",
     "SimulationKernel",
     "StageProgram",
@@ -1063,6 +1064,33 @@ def _threads(requested: int | None) -> int:
     return max(int(env), 1) if env else max(os.cpu_count() or 1, 1)
 
 
+def _checked(*arrays, dtype=np.float64) -> list[int]:
+    """The data pointers of C-contiguous arrays of ``dtype`` (a TypeError otherwise)."""
+    for array in arrays:
+        if array.dtype != dtype or not array.flags.c_contiguous:
+            raise TypeError(f"kernel arrays must be C-contiguous {np.dtype(dtype).name}")
+    return [array.ctypes.data for array in arrays]
+
+
+class Seeds:
+    """The tracked columns of one :class:`SensitivityKernel` call, built once per layout.
+
+    ``parameters`` and ``initial_states`` are the tracked indices; ``S0 (n_x, c)`` has a
+    1 in row ``initial_states[k]`` of column ``n + k`` and ``pseed (n_p, c)`` a 1 in row
+    ``parameters[k]`` of column ``k`` (``n`` parameter columns first).
+    """
+
+    def __init__(self, parameters: np.ndarray, initial_states: np.ndarray, n_x: int, n_p: int):
+        n, count = parameters.size, parameters.size + initial_states.size
+        self.parameter_columns, self.columns = n, count
+        self.S0 = np.zeros((n_x, count))
+        self.S0[initial_states, n + np.arange(initial_states.size)] = 1.0
+        self.pseed = np.zeros((n_p, count))
+        self.pseed[parameters, np.arange(n)] = 1.0
+        self.indices = np.concatenate([parameters, initial_states]).astype(np.int32)
+        self.pointers = _checked(self.S0, self.pseed) + _checked(self.indices, dtype=np.int32)
+
+
 class SensitivityKernel:
     """``propagate`` in one C call: the nominal, ``columns`` tracked sensitivity
     columns (the first ``parameter_columns`` of them parameters) and the inputs."""
@@ -1079,22 +1107,18 @@ class SensitivityKernel:
                                                 ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 8
         self._run = run
 
-    def run(self, x0, S0, stages, p, pseed, dt, n_steps, columns, n_parameter_columns,
-            outputs) -> int:
-        """Fill ``outputs = (X, U, Pi, Psi, Pi_xi, Psi_xi, Theta, Phi)`` (time-major).
-
-        ``S0 (n_x, c)`` and ``pseed (n_p, c)`` seed the ``c`` tracked columns: the
-        first ``n_parameter_columns`` are the parameters ``columns[:n]``, the others the
-        initial states ``columns[n:]``; untracked columns are written as zeros. Returns
-        the first grid step with a non-finite value, or -1.
-        """
-        arrays = (x0, S0, stages, p, pseed, columns, *outputs)
-        for array, dtype in zip(arrays, (np.float64,) * 5 + (np.int32,) + (np.float64,) * 8):
-            if array.dtype != dtype or not array.flags.c_contiguous:
-                raise TypeError("kernel arrays must be C-contiguous float64 (int32 lanes)")
-        pointers = [a.ctypes.data for a in arrays]
-        return self._run(*pointers[:5], float(dt), int(n_steps), pointers[5],
-                         int(n_parameter_columns), S0.shape[1], *pointers[6:])
+    def run(self, x0, stages, p, dt, n_steps, seeds: Seeds, block, offsets) -> int:
+        """Fill the float64 ``block`` with ``X, U, Pi, Psi, Pi_xi, Psi_xi, Theta, Phi``
+        (time-major, C order) starting at ``offsets`` (in doubles); untracked columns are
+        written as zeros. Returns the first grid step with a non-finite value, -1 if none,
+        -2 when the kernel could not allocate its work space."""
+        if seeds.columns != self.columns or seeds.parameter_columns != self.parameter_columns:
+            raise ValueError("these seeds are for another kernel")
+        x0, stages, p, base = _checked(x0, stages, p, block)
+        S0, pseed, indices = seeds.pointers
+        return self._run(x0, S0, stages, p, pseed, float(dt), int(n_steps), indices,
+                         seeds.parameter_columns, seeds.columns,
+                         *(base + 8 * int(offset) for offset in offsets))
 
 
 class SimulationKernel:

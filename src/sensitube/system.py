@@ -53,6 +53,7 @@ only trace with ``MX``, the evaluation falls back to those CasADi functions.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import warnings
@@ -322,7 +323,7 @@ class ClosedLoopSystem:
     # ------------------------------------------------------------------ kernels
     _TRANSIENT = ("step_function", "sensitivity_step_function", "input_function",
                   "_control_jacobian", "_variational", "_program", "_simulation_kernel",
-                  "_sensitivity_kernels", "_kernel_error")
+                  "_sensitivity_kernels", "_seeds", "_kernel_error")
 
     def __getstate__(self):
         """Picklable (for dask): sizes, names and the traced ``closed_loop`` and
@@ -550,29 +551,27 @@ class ClosedLoopSystem:
     def _propagate_kernel(self, kernel, x0, p, stages, dt, n_steps, columns_p,
                           columns_q) -> dict:
         n_q, n_p, n_xi, n_u, n_x = self.n_q, self.n_p, self.n_xi, self.n_u, self.n_x
-        count = columns_p.size + columns_q.size
-        S0 = np.zeros((n_x, count))
-        S0[columns_q, columns_p.size + np.arange(columns_q.size)] = 1.0
-        seeds = np.zeros((n_p, count))
-        seeds[columns_p, np.arange(columns_p.size)] = 1.0
+        key = (columns_p.tobytes(), columns_q.tobytes())
+        seeds = self.__dict__.setdefault("_seeds", {}).get(key)
+        if seeds is None:
+            seeds = self._seeds[key] = _codegen.Seeds(columns_p, columns_q, n_x, n_p)
         steps = n_steps + 1
         shapes = dict(q=(steps, n_x), u=(steps, n_u), Pi=(steps, n_q, n_p),
                       Psi=(steps, n_q, n_q), Pi_xi=(steps, n_xi, n_p), Psi_xi=(steps, n_xi, n_q),
                       Theta=(steps, n_u, n_p), Phi=(steps, n_u, n_q))
         # One allocation for all outputs: repeated calls reuse the same block of memory
         # instead of faulting in fresh pages for eight arrays each time.
-        sizes = [int(np.prod(shape)) for shape in shapes.values()]
-        block = np.empty(sum(sizes))
-        offsets = np.cumsum([0] + sizes)
-        outputs = {name: block[a:b].reshape(shape) for (name, shape), a, b
-                   in zip(shapes.items(), offsets[:-1], offsets[1:])}
-        columns = np.concatenate([columns_p, columns_q]).astype(np.int32)
-        bad = kernel.run(x0, S0, stages, p, seeds, dt, n_steps, columns, columns_p.size,
-                         tuple(outputs.values()))
+        offsets = [0]
+        for shape in shapes.values():
+            offsets.append(offsets[-1] + math.prod(shape))
+        block = np.empty(offsets[-1])
+        bad = kernel.run(x0, stages, p, dt, n_steps, seeds, block, offsets[:-1])
         if bad == -2:
             raise MemoryError("propagate: the kernel could not allocate its work space")
         if bad >= 0:
             raise DivergenceError(bad, bad * dt)
+        outputs = {name: block[a:b].reshape(shape) for (name, shape), a, b
+                   in zip(shapes.items(), offsets[:-1], offsets[1:])}
         x = outputs.pop("q")
         outputs.update(q=x[:, :n_q], xi=x[:, n_q:])
         return outputs

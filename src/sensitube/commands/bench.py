@@ -52,7 +52,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="skip the robust trajectory optimisation (tens of seconds)")
 
 
-def _median(function, runs: int) -> float:
+def median(function, runs: int) -> float:
+    """Median wall time (s) of ``runs`` calls of ``function`` after one warm-up call."""
     function()  # warm-up
     times = []
     for _ in range(runs):
@@ -136,10 +137,10 @@ def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
         nominal = system.propagate(q0, p, stages, DT, n_steps, **columns)
         return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
 
-    propagate_tubes_ms = 1e3 * _median(propagate_and_tubes, runs)
+    propagate_tubes_ms = 1e3 * median(propagate_and_tubes, runs)
     d_p, d_q0 = uncertainty.sample(np.random.default_rng(SEED), SAMPLES)
     perturbations = Perturbations.around(q0, p, d_q0, d_p)
-    monte_carlo_s = _median(lambda: simulate_batches(system, perturbations, stages, DT, n_steps),
+    monte_carlo_s = median(lambda: simulate_batches(system, perturbations, stages, DT, n_steps),
                             3)
     plan_solve_s, plan_note = _plan_solve_s(not plan)
     figures = dict(propagate_tubes_ms=propagate_tubes_ms, build_s=build_s,
