@@ -489,6 +489,8 @@ class _Emitter:
         name = self._names[k]
         if name[0] == "temp":
             return f"t{k}"
+        if name[0] == "seed":
+            return f"s{name[1]}"
         if where == "tail":
             return f"TAIL({name[1]}, {name[2]})"
         return f"{name[1]}[{name[2]} * NV + j]"
@@ -516,7 +518,7 @@ class _Emitter:
                 which, nz = operands
                 scalar.append(f"const {kind} a{k} = {inputs[which]}[{nz}];")
                 if self.tangent[k]:
-                    self._names[k] = ("array", "S" if which == 0 else "pseed", nz)
+                    self._names[k] = ("seed", nz) if which == 0 else ("array", "pseed", nz)
                 continue
             args = [self._value(i, phase) for i in operands]
             scalar.append(f"const {kind} a{k} = {self._expression(op, operands, args)};")
@@ -706,6 +708,12 @@ class _Emitter:
                 live[k] = edges
             else:
                 zeros.add(k)
+        seeds = sorted({self._names[source][1] for edges in live.values() for source, _ in edges
+                        if self._names[source][0] == "seed"})
+        for n in seeds:  # the stage's input S + h K, formed as it is read
+            lines.append(f"const {kind} s{n} = " + (f"TAIL(Sb, {n}) + hK * TAIL(Kp, {n});"
+                                                    if where == "tail" else
+                                                    f"Sb[{n} * NV + j] + hK * Kp[{n} * NV + j];"))
         for k, edges in live.items():
             lines.append(f"const {kind} t{k} = {self._dot(edges, fma, fnma, where)};")
         if self._phase == "stage":
@@ -791,22 +799,14 @@ static void prepare(const double* p, const double* pc, const vec* pseed, hoist_t
   %(prepare)s
 }
 
-static __attribute__((noinline)) void stage(const double* x, const vec* S, const double* r,
-    const hoist_t* H, double* f, vec* dS, double* u, vec* du) {
-  (void)x; (void)S; (void)r; (void)H;
+/* One RK4 stage at x with tangent input Sb + hK Kp (formed as it is read). */
+static __attribute__((noinline)) void stage(const double* x, const vec* Sb, const vec* Kp,
+    double hK, const double* r, const hoist_t* H, double* f, vec* dS, double* u, vec* du) {
+  (void)x; (void)Sb; (void)Kp; (void)hK; (void)r; (void)H;
   %(stage)s
 }
 
 /* The used lanes of a tangent row: NVF whole vectors, then the TW-lane tail. */
-static inline void rows_axpy(vec* out, const vec* a, double h, const vec* b) {
-  for (size_t i = 0; i < NX; i++) {
-    for (size_t j = 0; j < NVF; j++) out[i * NV + j] = a[i * NV + j] + h * b[i * NV + j];
-#if TW
-    TAIL(out, i) = TAIL(a, i) + h * TAIL(b, i);
-#endif
-  }
-}
-
 static inline void rows_rk4(vec* S, double h6, const vec* K1, const vec* K2, const vec* K3,
                             const vec* K4) {
   for (size_t i = 0; i < NX; i++) {
@@ -829,9 +829,9 @@ static inline void copy_row(double* dst, const double* src, int n) {
 
 /* Grid point k: the state, the inputs and the sensitivities, written as whole rows of
    Pi/Psi (state rows), Pi_xi/Psi_xi (controller rows) and Theta/Phi (inputs):
-   tracked column c < ncp is parameter column[c], the others initial state column[c]
-   (untracked columns were zeroed up front). prefix says whether column[] counts
-   0, 1, ... within each kind (then rows are copied whole). Returns whether x and S are
+   tracked column c < ncp is parameter column[c], the others initial state column[c];
+   untracked columns are zeros. prefix says whether column[] counts 0, 1, ... within
+   each kind (then complete rows are copied as they are). Returns whether x and S are
    finite. */
 static int grid_point(int k, const double* x, const vec* S, const double* u, const vec* du,
     const int* column, int ncp, int ncols, int prefix, double* X, double* U, double* Pi,
@@ -863,12 +863,21 @@ static int grid_point(int k, const double* x, const vec* S, const double* u, con
       P = Theta + ((size_t)k * NU + (i - NX)) * NP;
       Q = Phi + ((size_t)k * NU + (i - NX)) * NQ;
     }
-    if (prefix) {
-      copy_row(P, row, ncp);
-      copy_row(Q, row + ncp, ncq);
+    if (prefix && ncp == NP) {
+      copy_row(P, row, NP);
+    } else {  /* whole rows, zeros in the untracked columns: each line written once */
+      vec full[(NP + LANES - 1) / LANES + 1] = {{0}};
+      double* line = (double*)full;
+      for (c = 0; c < ncp; c++) line[column[c]] = row[c];
+      copy_row(P, line, NP);
+    }
+    if (prefix && ncq == NQ) {
+      copy_row(Q, row + ncp, NQ);
     } else {
-      for (c = 0; c < ncp; c++) P[column[c]] = row[c];
-      for (c = ncp; c < ncols; c++) Q[column[c]] = row[c];
+      vec full[(NQ + LANES - 1) / LANES + 1] = {{0}};
+      double* line = (double*)full;
+      for (c = ncp; c < ncols; c++) line[column[c]] = row[c];
+      copy_row(Q, line, NQ);
     }
   }
   for (c = 0; c < LANES; c++) check_tail += check[c];
@@ -886,23 +895,13 @@ int sensitube_propagate(const double* x0, const double* S0, const double* RR, co
   vec* buffer = (vec*)st_alloc(sizeof(vec) * (NS * 6 + (size_t)NP * NV + (size_t)NU * NV));
   double* scalars = (double*)st_alloc(sizeof(double) * (NX * 6 + NU));
   if (!H || !buffer || !scalars) { free(H); free(buffer); free(scalars); return -2; }
-  vec *S = buffer, *Ss = S + NS, *K1 = Ss + NS, *K2 = K1 + NS, *K3 = K2 + NS, *K4 = K3 + NS;
+  vec *S = buffer, *Z = S + NS, *K1 = Z + NS, *K2 = K1 + NS, *K3 = K2 + NS, *K4 = K3 + NS;
   vec *pseed = K4 + NS, *du = pseed + (size_t)NP * NV;
   double *x = scalars, *xs = x + NX, *k1 = xs + NX, *k2 = k1 + NX, *k3 = k2 + NX,
          *k4 = k3 + NX, *u = k4 + NX;
   size_t i, j;
   int k, bad = -1, prefix = 1;
   for (k = 0; k < ncols; k++) prefix &= column[k] == (k < ncp ? k : k - ncp);
-  if (ncp < NP) {  /* untracked columns are zeros: one pass over each array */
-    memset(Pi, 0, sizeof(double) * (size_t)(N + 1) * NQ * NP);
-    memset(Pi_xi, 0, sizeof(double) * (size_t)(N + 1) * (NX - NQ) * NP);
-    memset(Theta, 0, sizeof(double) * (size_t)(N + 1) * NU * NP);
-  }
-  if (ncols - ncp < NQ) {
-    memset(Psi, 0, sizeof(double) * (size_t)(N + 1) * NQ * NQ);
-    memset(Psi_xi, 0, sizeof(double) * (size_t)(N + 1) * (NX - NQ) * NQ);
-    memset(Phi, 0, sizeof(double) * (size_t)(N + 1) * NU * NQ);
-  }
   for (i = 0; i < NX; i++) {
     x[i] = x0[i];
     for (j = 0; j < (size_t)ncols; j++) ((double*)(S + i * NV))[j] = S0[i * ncols + j];
@@ -913,27 +912,24 @@ int sensitube_propagate(const double* x0, const double* S0, const double* RR, co
   const double h2 = 0.5 * dt, h6 = dt / 6.0;
   for (k = 0; k < N; k++) {
     const double* r0 = RR + (size_t)k * 3 * NR;
-    stage(x, S, r0, H, k1, K1, u, du);
+    stage(x, S, Z, 0.0, r0, H, k1, K1, u, du);
     if (!grid_point(k, x, S, u, du, column, ncp, ncols, prefix, X, U, Pi, Psi, Pi_xi, Psi_xi,
                     Theta, Phi)) {
       bad = k;
       break;
     }
     for (i = 0; i < NX; i++) xs[i] = x[i] + h2 * k1[i];
-    rows_axpy(Ss, S, h2, K1);
-    stage(xs, Ss, r0 + NR, H, k2, K2, 0, 0);
+    stage(xs, S, K1, h2, r0 + NR, H, k2, K2, 0, 0);
     for (i = 0; i < NX; i++) xs[i] = x[i] + h2 * k2[i];
-    rows_axpy(Ss, S, h2, K2);
-    stage(xs, Ss, r0 + NR, H, k3, K3, 0, 0);
+    stage(xs, S, K2, h2, r0 + NR, H, k3, K3, 0, 0);
     for (i = 0; i < NX; i++) xs[i] = x[i] + dt * k3[i];
-    rows_axpy(Ss, S, dt, K3);
-    stage(xs, Ss, r0 + 2 * NR, H, k4, K4, 0, 0);
+    stage(xs, S, K3, dt, r0 + 2 * NR, H, k4, K4, 0, 0);
     for (i = 0; i < NX; i++) x[i] = x[i] + h6 * (((k1[i] + 2.0 * k2[i]) + 2.0 * k3[i]) + k4[i]);
     rows_rk4(S, h6, K1, K2, K3, K4);
   }
   if (bad < 0) {
     const double* rN = N > 0 ? RR + (size_t)(N - 1) * 3 * NR + 2 * NR : RR;
-    stage(x, S, rN, H, k1, K1, u, du);
+    stage(x, S, Z, 0.0, rN, H, k1, K1, u, du);
     if (!grid_point(N, x, S, u, du, column, ncp, ncols, prefix, X, U, Pi, Psi, Pi_xi, Psi_xi,
                     Theta, Phi))
       bad = N;
