@@ -21,20 +21,21 @@ constant allocation matrix out of the time loop.
 propagates the tracked columns of :math:`S = \partial x/\partial\gamma` through the
 instructions of ``G`` as tangents (forward mode with the columns of ``S`` as seeds,
 plus unit seeds on the plant parameters), so each RK4 stage computes
-:math:`F_x S + F_p E` and :math:`h_x S` directly. Tangents are GNU C vectors of
-:func:`lanes` doubles; the ``n_c`` tracked columns take ``ceil(n_c / LANES)`` of
-them. This is the
-exact derivative of the same RK4 map as the nominal, stage by stage.
+:math:`F_x S + F_p E` and :math:`h_x S` directly: the exact derivative of the same RK4
+map as the nominal, stage by stage. The linearised instructions are first reduced by
+cross-country elimination (see :class:`_Emitter`); tangents are GNU C vectors of
+:func:`lanes` doubles, the tracked columns filling whole vectors and a narrower tail.
 
 *Batched simulations.* The simulation kernel runs :func:`lanes` samples in the lanes
 of the same vectors; values that do not depend on the sample (the reference, ``dt``)
 stay scalars. Lanes never interact, so a sample's result does not depend on which
 other samples share its batch.
 
-The generated code uses only element-wise IEEE operations and libm, and is compiled
-with ``-ffp-contract=off``: a kernel gives bit-identical results wherever it runs
-(scalar or vector lanes, one thread or many, in-process or on a dask worker with
-the same compiler and libm).
+The generated code uses element-wise IEEE operations, libm and correctly rounded
+fused multiply-adds (in the tangents only), and is compiled with
+``-ffp-contract=off``: a kernel gives bit-identical results wherever it runs (scalar or
+vector lanes, one thread or many, in-process or on a dask worker with the same
+compiler and libm), and the nominal of ``propagate`` is bitwise the ``simulate`` run.
 
 Cache
 -----
@@ -81,7 +82,7 @@ __all__ = [
 
 _SHARED = ("-fPIC", "-shared")
 #: Optimisation flags of the kernels. ``-O1`` compiles the large straight-line stage
-#: functions several times faster than ``-O3`` and runs as fast (measured, see
+#: functions about 2x faster than ``-O3`` and runs faster here (measured, see
 #: docs/performance.md); ``-ffp-contract=off`` keeps results bit-reproducible.
 _KERNEL_FLAGS = ("-O1", "-march=native", "-fno-math-errno", "-ffp-contract=off",
                  "-fno-strict-aliasing")
@@ -362,7 +363,8 @@ class StageProgram:
         except Exception as error:  # MX-only functions cannot take SX arguments
             raise KernelUnavailable(f"the closed loop cannot be traced with SX: {error}") \
                 from None
-        function = ca.Function("stage", [x, r, p, p_c], [ca.cse(expression)])
+        cse = getattr(ca, "cse", lambda e: e)  # common subexpressions (CasADi >= 3.6)
+        function = ca.Function("stage", [x, r, p, p_c], [cse(expression)])
         return cls(function, n_x, n_u)
 
     def digest(self) -> str:

@@ -162,6 +162,9 @@ class ClosedLoopSystem:
     -----
     The callables may be Python functions of CasADi symbols or ``casadi.Function``
     objects. They are traced once with ``casadi.SX`` symbols (falling back to ``MX``).
+    The kernels are built (or loaded from the cache) on the first ``propagate`` or
+    ``simulate``; ``compile`` is read then. Systems pickle (e.g. to dask workers) as
+    their sizes, names and the traced ``closed_loop`` and ``control_law``.
     """
 
     def __init__(
@@ -649,6 +652,7 @@ class ClosedLoopSystem:
         ``(B, n_p)`` and the stage references ``(N, 3 n_r)`` of :meth:`reference_stages`;
         no broadcasting. Campaigns call it to ship arrays, not reference objects.
         """
+        dt, n_steps = self._check_horizon(dt, n_steps)
         x0 = np.ascontiguousarray(x0, dtype=float)
         P = np.ascontiguousarray(p, dtype=float)
         P_c = np.ascontiguousarray(p_controller, dtype=float)
