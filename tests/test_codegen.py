@@ -60,7 +60,7 @@ def pair(request):
     """The same closed loop through the kernels and through CasADi."""
     fast, q0, p, reference = build(request.param, None)
     if not fast.uses_kernels:
-        pytest.skip("no C compiler: the kernels are not used")
+        pytest.skip("the kernels are not in use (no C compiler, or SENSITUBE_COMPILE=0)")
     slow, *_ = build(request.param, False)
     return fast, slow, q0, p, reference
 
@@ -249,6 +249,7 @@ def test_the_environment_picks_the_default(monkeypatch):
 @needs_compiler
 def test_libraries_are_compiled_once_and_cached_by_content(monkeypatch, tmp_path):
     monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("SENSITUBE_COMPILE", raising=False)
     compiles = []
     original = _codegen.subprocess.run
 
