@@ -447,7 +447,8 @@ class TrajectoryOptimisation:
                            warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
         options.setdefault("print_level", 0)
         options.setdefault("sb", "yes")
-        solver = {"ipopt": options, "print_time": False}
+        self._iterations = _IterationCounter(self._nlp["x"].numel(), self._nlp["g"].numel())
+        solver = {"ipopt": options, "print_time": False, "iteration_callback": self._iterations}
         self.threads = _jacobian_threads() if threads is None else as_count("threads", threads)
         if self.threads > 1:
             solver["jac_g"] = self._parallel_jacobian(self.threads)
@@ -574,10 +575,12 @@ class TrajectoryOptimisation:
             f"(margin {values[worst] * _DISTANCE_SCALE:.4g} m): move start or the obstacle")
 
     # ---------------------------------------------------------------- solving
-    def solve(self, initial=None) -> Plan:
+    def solve(self, initial=None, advance=lambda: None) -> Plan:
         """Solve from ``initial``: ``None`` (the straight-line minimum-jerk reference,
         ``free = 0``), an array ``(6, 2)`` of free coefficients, or a :class:`Plan`
-        (its point, and its multipliers when it has the same constraints)."""
+        (its point, and its multipliers when it has the same constraints).
+        ``advance()`` is called after each IPOPT iteration."""
+        self._iterations.advance = advance
         multipliers, guess = None, "straight line (free = 0)"
         if initial is None:
             start = np.zeros(N_FREE)
@@ -607,6 +610,38 @@ class TrajectoryOptimisation:
             objective=float(result["f"]), initial_guess=guess,
             multipliers=np.array(result["lam_g"]).reshape(-1),
         )
+
+
+class _IterationCounter(ca.Callback):
+    """IPOPT's ``iteration_callback``: calls :attr:`advance` once per iteration (for the
+    progress bar of :func:`run_plan`); it never stops the solver."""
+
+    def __init__(self, n_x: int, n_g: int):
+        ca.Callback.__init__(self)
+        self.n_x, self.n_g = n_x, n_g
+        self.advance = lambda: None
+        self.construct("ipopt_iterations", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        sizes = {"f": 1, "x": self.n_x, "lam_x": self.n_x, "g": self.n_g, "lam_g": self.n_g}
+        size = sizes.get(ca.nlpsol_out(i), 0)
+        return ca.Sparsity.dense(size, 1) if size else ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        self.advance()
+        return [0]
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -800,16 +835,21 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
         system = tilthex.make_system(residual_wrench=True)
 
     _say(f"nominal TO ({problem.n_steps} steps of {problem.dt} s)", quiet)
+    iterations = options["max_iter"]
     with watch("nominal_solve"):
         nominal_to = TrajectoryOptimisation(problem, NominalConstraints(), solver_options=options,
                                             system=system)
-        nominal = nominal_to.solve()
+        with progress("plan: nominal TO, IPOPT iterations (of at most)", iterations,
+                      quiet) as advance:
+            nominal = nominal_to.solve(advance=advance)
     warm = scenario["solver"]["warm_start"] == "nominal"
     _say(f"robust TO (from the {'nominal plan' if warm else 'straight line'})", quiet)
     with watch("robust_solve"):
         robust_to = TrajectoryOptimisation(problem, TubeConstraints(uncertainty),
                                            solver_options=options, warm_start=warm, system=system)
-        robust = robust_to.solve(nominal if warm else None)
+        with progress("plan: robust TO, IPOPT iterations (of at most)", iterations,
+                      quiet) as advance:
+            robust = robust_to.solve(nominal if warm else None, advance=advance)
     plans = {"robust": (robust, robust_to), "nominal": (nominal, nominal_to)}
 
     dt = scenario["verification_dt"]
