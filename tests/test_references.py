@@ -193,3 +193,17 @@ def test_invalid_arguments_are_named():
         PoseReference(np.zeros((6, 7)), 1.0)
     with pytest.raises(ValueError, match="rpy"):
         rpy_to_rotation([0.0, 1.0])
+
+
+def test_vectorised_samples_equal_the_traced_reference():
+    """reference_stages through PoseReference.sample equals tracing r(t) with CasADi."""
+    from sensitube.robots import tilthex
+
+    reference = rest_to_rest([0.0, 0.0, 1.0, 0.1, -0.05, 0.2], [1.0, -2.0, 2.0, -0.1, 0.05, -0.7],
+                             2.0, free=np.arange(12.0).reshape(6, 2) / 40)
+    system = tilthex.make_system()
+    fast = system.reference_stages(reference, 0.01, 250)      # beyond T: the hold is covered
+    traced = system.reference_stages(lambda t: reference(t), 0.01, 250)
+    np.testing.assert_allclose(fast, traced, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="times must be a 1-D array"):
+        reference.sample(np.zeros((2, 2)))

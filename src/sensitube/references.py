@@ -39,7 +39,6 @@ derivatives (for a rest-to-rest reference this is the goal at rest).
 
 from __future__ import annotations
 
-from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -142,19 +141,23 @@ def body_rates_from_rpy(rpy, rpy_rate, rpy_acceleration):
 
     :math:`\omega = E(\phi, \theta) \dot\eta` and
     :math:`\dot\omega = E \ddot\eta + \dot E \dot\eta` with :math:`\eta` = (roll, pitch, yaw)
-    (ZYX convention, see the module docstring). CasADi columns in, CasADi ``(3x1, 3x1)`` out.
+    (ZYX convention, see the module docstring). CasADi columns in, CasADi ``(3x1, 3x1)``
+    out; numpy arrays ``(3, ...)`` in, numpy ``(3, ...)`` out.
     """
+    symbolic = any(_is_symbolic(v) for v in (rpy, rpy_rate, rpy_acceleration))
+    cos, sin = (ca.cos, ca.sin) if symbolic else (np.cos, np.sin)
+    stack = ca.vertcat if symbolic else (lambda *rows: np.stack(rows))
     phi, theta = rpy[0], rpy[1]
     dphi, dtheta, dpsi = rpy_rate[0], rpy_rate[1], rpy_rate[2]
     ddphi, ddtheta, ddpsi = rpy_acceleration[0], rpy_acceleration[1], rpy_acceleration[2]
-    cf, sf = ca.cos(phi), ca.sin(phi)
-    ct, st = ca.cos(theta), ca.sin(theta)
-    omega = ca.vertcat(
+    cf, sf = cos(phi), sin(phi)
+    ct, st = cos(theta), sin(theta)
+    omega = stack(
         dphi - st * dpsi,
         cf * dtheta + sf * ct * dpsi,
         -sf * dtheta + cf * ct * dpsi,
     )
-    domega = ca.vertcat(
+    domega = stack(
         ddphi - st * ddpsi - ct * dtheta * dpsi,
         cf * ddtheta + sf * ct * ddpsi
         - sf * dphi * dtheta + cf * ct * dphi * dpsi - sf * st * dtheta * dpsi,
@@ -193,12 +196,19 @@ def _reference_expression(coefficients, duration: float, t):
     return ca.vertcat(value[0:3], rate[0:3], accel[0:3], value[3:6], omega, domega)
 
 
-@lru_cache(maxsize=8)
-def _numeric_reference_function(duration: float) -> ca.Function:
-    t = ca.SX.sym("t")
-    a = ca.SX.sym("a", _N_DOF, _N_COEFFS)
-    return ca.Function("pose_reference", [t, a], [_reference_expression(a, duration, t)],
-                       ["t", "a"], ["r"])
+def _reference_samples(coefficients: np.ndarray, duration: float, times: np.ndarray) -> np.ndarray:
+    """``r(t)`` at numeric ``times (n,)`` as ``(n, 18)``: the same maths as
+    :func:`_reference_expression`, vectorised with numpy."""
+    tc = np.clip(times, 0.0, duration)
+    inside = (times >= 0.0) & (times <= duration)
+
+    def derivative(order: int) -> np.ndarray:  # (6, n)
+        scaled = coefficients[:, order:] * _falling_factorials(order)
+        return scaled @ tc[None, :] ** np.arange(_N_COEFFS - order)[:, None]
+
+    value, rate, accel = derivative(0), derivative(1) * inside, derivative(2) * inside
+    omega, domega = body_rates_from_rpy(value[3:6], rate[3:6], accel[3:6])
+    return np.vstack([value[0:3], rate[0:3], accel[0:3], value[3:6], omega, domega]).T
 
 
 def _as_coefficients(coefficients):
@@ -277,15 +287,24 @@ class PoseReference:
         times = np.asarray(t, dtype=float)
         if times.ndim > 1:
             raise ValueError(f"t must be a number or a 1-D array of times, got shape {times.shape}")
-        function = _numeric_reference_function(self.duration)
-        if times.ndim == 0:
-            return np.array(function(float(times), self.coefficients)).reshape(REFERENCE_SIZE)
-        values = function.map(times.size)(times[None, :], self.coefficients)
-        return np.array(values).T.reshape(times.size, REFERENCE_SIZE)
+        values = _reference_samples(self.coefficients, self.duration, times.reshape(-1))
+        return values[0] if times.ndim == 0 else values
 
     def __call__(self, t):
         """The 18-entry controller reference ``r(t)``."""
         return self._evaluate(t)
+
+    def sample(self, times) -> np.ndarray:
+        """``r`` at the numeric ``times (n,)`` as ``(n, 18)``, vectorised (numpy).
+
+        :meth:`ClosedLoopSystem.reference_stages` uses this when a reference has it,
+        instead of tracing ``r(t)`` with CasADi."""
+        if self.is_symbolic:
+            raise ValueError("sample() needs numeric coefficients; call the reference instead")
+        times = np.asarray(times, dtype=float)
+        if times.ndim != 1:
+            raise ValueError(f"times must be a 1-D array, got shape {times.shape}")
+        return self._evaluate(times)
 
     def _block(self, t, name: str):
         value = self._evaluate(t)

@@ -35,8 +35,11 @@ the exact sensitivities of :meth:`ClosedLoopSystem.simulate` at the same ``dt`` 
 round-off), not an approximation of them.
 
 The reference enters at the RK4 stage times :math:`t_k, t_k + dt/2, t_k + dt`. A
-callable reference is evaluated exactly there; a sampled reference ``(N+1, n_r)`` is
-interpolated linearly between samples for the midpoint stages.
+callable reference is evaluated exactly there (through its vectorised
+``sample(times) -> (len(times), n_r)`` method when it has one, as
+:class:`~sensitube.references.PoseReference` does, else by tracing ``r(t)`` with
+CasADi); a sampled reference ``(N+1, n_r)`` is interpolated linearly between samples
+for the midpoint stages.
 
 Evaluation
 ----------
@@ -448,6 +451,13 @@ class ClosedLoopSystem:
         return np.ascontiguousarray(np.hstack([on_grid[:-1], at_mid, on_grid[1:]]))
 
     def _evaluate_reference(self, reference, times: np.ndarray) -> np.ndarray:
+        sample = getattr(reference, "sample", None)
+        if callable(sample):  # a vectorised numeric evaluation, e.g. PoseReference.sample
+            values = np.asarray(sample(times), dtype=float)
+            if values.shape != (times.size, self.n_r):
+                raise ValueError(f"reference.sample(times) must return shape "
+                                 f"({times.size}, {self.n_r}), got {values.shape}")
+            return self._finite_reference(values, times)
         t = ca.SX.sym("t")
         try:
             symbolic = reference(t)
@@ -460,6 +470,10 @@ class ClosedLoopSystem:
             expr = _column("reference", symbolic, self.n_r, ca.SX)
             function = ca.Function("reference", [t], [expr]).map(times.size)
             values = np.array(function(times[None, :])).T
+        return self._finite_reference(values, times)
+
+    @staticmethod
+    def _finite_reference(values: np.ndarray, times: np.ndarray) -> np.ndarray:
         if not np.all(np.isfinite(values)):
             bad = int(np.argmax(~np.all(np.isfinite(values), axis=1)))
             raise ValueError(f"reference(t) is not finite at t = {times[bad]:.4g} s")
