@@ -8,7 +8,25 @@ import os
 import sys
 from collections.abc import Callable
 
-__all__ = ["add_output_options", "add_campaign_options", "default_out", "report_summary"]
+from ..robots.tilthex import DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE, TilthexGains
+from ..scenario import Field
+
+__all__ = ["CONTROLLER", "add_output_options", "add_campaign_options", "default_out",
+           "gains_from", "report_summary"]
+
+#: The ``[controller]`` table of every Tilthex verb: the triple real poles of
+#: :meth:`sensitube.robots.tilthex.TilthexGains.critically_damped` (rad/s, > 0).
+CONTROLLER = {
+    "position_pole": Field("float", DEFAULT_POSITION_POLE, minimum=0.0, exclusive=True,
+                           help="triple pole of the position channels (rad/s)"),
+    "attitude_pole": Field("float", DEFAULT_ATTITUDE_POLE, minimum=0.0, exclusive=True,
+                           help="triple pole of the attitude channels (rad/s)"),
+}
+
+
+def gains_from(scenario: dict) -> TilthexGains:
+    """The controller gains of a resolved scenario's ``[controller]`` table."""
+    return TilthexGains.critically_damped(**scenario["controller"])
 
 
 def default_out(verb: str) -> str:

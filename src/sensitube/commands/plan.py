@@ -34,10 +34,11 @@ import argparse
 import sys
 
 from ..scenario import Field, load_scenario
-from .common import add_campaign_options, add_output_options, report_summary
+from .common import CONTROLLER, add_campaign_options, add_output_options, report_summary
 
 POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
 SCHEMA = {
+    "controller": CONTROLLER,
     "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
     "dt": Field("float", 0.01, minimum=0.0, exclusive=True,
                 help="RK4 step of the nominal closed loop and grid of the constraints (s)"),

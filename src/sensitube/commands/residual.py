@@ -19,7 +19,7 @@ import sys
 
 from ..robots.truth import DEFAULT_TRUTH
 from ..scenario import Field, TableList, load_scenario
-from .common import add_campaign_options, add_output_options, report_summary
+from .common import CONTROLLER, add_campaign_options, add_output_options, report_summary
 
 POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
 
@@ -29,6 +29,7 @@ def _schema() -> dict:
 
     truth = DEFAULT_TRUTH
     return {
+        "controller": CONTROLLER,
         "duration": Field("float", rs.DEFAULT_DURATION, minimum=0.0, exclusive=True,
                           help="reference duration T in s"),
         "hold": Field("float", rs.DEFAULT_HOLD, minimum=0.0,

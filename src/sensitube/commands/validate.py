@@ -14,7 +14,7 @@ import argparse
 import sys
 
 from ..scenario import Field, TableList, load_scenario
-from .common import add_campaign_options, add_output_options, report_summary
+from .common import CONTROLLER, add_campaign_options, add_output_options, report_summary
 
 #: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing.
 DEFAULT_CASES = (
@@ -25,6 +25,7 @@ DEFAULT_CASES = (
 
 POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
 SCHEMA = {
+    "controller": CONTROLLER,
     "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
     "dt": Field("float", 0.01, minimum=0.0, exclusive=True, help="RK4 step in s"),
     "samples": Field("int", 500, minimum=1, help="perturbed simulations per case"),

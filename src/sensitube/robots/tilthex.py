@@ -109,7 +109,9 @@ from ..system import ClosedLoopSystem
 
 __all__ = [
     "CONTROLLER_STATE_NAMES",
+    "DEFAULT_ATTITUDE_POLE",
     "DEFAULT_GAINS",
+    "DEFAULT_POSITION_POLE",
     "INPUT_NAMES",
     "N_INPUTS",
     "N_PARAMETERS",
@@ -276,22 +278,39 @@ NOMINAL_MODEL = TilthexModel()
 class TilthexGains:
     r"""Gains of the virtual input (eq. 23), the same for every axis.
 
-    The defaults place each closed-loop error channel
-    :math:`\dddot e + K_D \ddot e + K_P \dot e + K_I e = 0` at a triple real pole
+    Each closed-loop error channel
+    :math:`\dddot e + K_D \ddot e + K_P \dot e + K_I e = 0` sits at a triple real pole
     :math:`-\lambda`: :math:`K_P = 3\lambda^2`, :math:`K_D = 3\lambda`,
-    :math:`K_I = \lambda^3`, with :math:`\lambda = 8` rad/s for position and 12 rad/s
-    for attitude (see :meth:`critically_damped`). No oscillatory mode; from an initial
-    offset the error is within 2 % after 0.99 s (position) and 0.66 s (attitude),
-    with one sign change of at most 25 % of the offset (integral action makes
-    :math:`\int e\,dt` return to zero).
+    :math:`K_I = \lambda^3` (see :meth:`critically_damped`). The defaults are
+    :math:`\lambda = 2` rad/s for position (:data:`DEFAULT_POSITION_POLE`) and
+    :math:`\lambda = 6` rad/s for attitude (:data:`DEFAULT_ATTITUDE_POLE`):
+    :math:`K_P = 12`, :math:`K_D = 6`, :math:`K_I = 8` and
+    :math:`K_{RP} = 108`, :math:`K_{RD} = 18`, :math:`K_{RI} = 216`.
+
+    Why these numbers: they are the regime a real multirotor flies.
+
+    - The authors' own public Python code for this line of work (clss-py) tracks with a
+      position PD of :math:`K_P = 5`, :math:`K_D = 2\sqrt5` (a double pole at about
+      2.2 rad/s) and an attitude PD of :math:`K_R = 150`, :math:`K_\omega = 2\sqrt{150}`
+      (about 12 rad/s). The triple poles here give a position channel of the same
+      bandwidth, with integral action, and an attitude channel three times faster, as a
+      cascade of position and attitude loops needs.
+    - With the 30 ms motor lag of :mod:`sensitube.robots.truth` (about 33 rad/s) the
+      attitude pole at 6 rad/s keeps a factor of five of separation from the actuators.
+    - The 0.15 m initial-position bound of Sect. V-A then asks for a correction of about
+      :math:`K_P \cdot 0.15 \approx 1.8` m/s^2, inside the thrust margin of the
+      platform, so the validation flights stay within the input limits.
+
+    The first release used 8 and 12 rad/s (:math:`K_P = 192`), which damped every
+    position error within a second and made the position tubes sub-millimetre.
     """
 
-    position_p: float = 192.0
-    position_d: float = 24.0
-    position_i: float = 512.0
-    attitude_p: float = 432.0
-    attitude_d: float = 36.0
-    attitude_i: float = 1728.0
+    position_p: float = 12.0
+    position_d: float = 6.0
+    position_i: float = 8.0
+    attitude_p: float = 108.0
+    attitude_d: float = 18.0
+    attitude_i: float = 216.0
 
     def __post_init__(self):
         for item in fields(self):
@@ -301,7 +320,7 @@ class TilthexGains:
                                  f"got {value!r}")
 
     @classmethod
-    def critically_damped(cls, position_pole: float = 8.0, attitude_pole: float = 12.0):
+    def critically_damped(cls, position_pole: float = 2.0, attitude_pole: float = 6.0):
         """Gains that put each channel at a triple pole ``-position_pole`` / ``-attitude_pole``."""
         for name, value in (("position_pole", position_pole), ("attitude_pole", attitude_pole)):
             if not (math.isfinite(value) and value > 0):
@@ -310,7 +329,11 @@ class TilthexGains:
         return cls(3 * lp**2, 3 * lp, lp**3, 3 * la**2, 3 * la, la**3)
 
 
-#: The default controller gains.
+#: Triple pole of the position channels of the default controller (rad/s).
+DEFAULT_POSITION_POLE = 2.0
+#: Triple pole of the attitude channels of the default controller (rad/s).
+DEFAULT_ATTITUDE_POLE = 6.0
+#: The default controller gains, ``TilthexGains.critically_damped(2.0, 6.0)``.
 DEFAULT_GAINS = TilthexGains()
 
 
