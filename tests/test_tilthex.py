@@ -303,9 +303,11 @@ def test_controller_rejects_initial_offset_and_constant_wrench():
     p[22:28] = [0.8, -0.5, 1.0, 0.02, -0.03, 0.01]  # unknown to the controller
     p_controller = th.nominal_parameters(True)
     target = np.array([0.0, 0.0, 1.0])
-    reference = np.tile(np.concatenate([target, np.zeros(REFERENCE_SIZE - 3)]), (301, 1))
+    # 8 s: the triple position pole at 2 rad/s settles to 1e-4 of the offset in about 7 s
+    steps = 800
+    reference = np.tile(np.concatenate([target, np.zeros(REFERENCE_SIZE - 3)]), (steps + 1, 1))
     q0 = th.hover_state(target + [0.05, -0.04, 0.03], (0.03, -0.02, 0.05))
-    run = system.simulate(q0, p, reference, 0.01, 300, p_controller=p_controller)
+    run = system.simulate(q0, p, reference, 0.01, steps, p_controller=p_controller)
     assert np.abs(run.q[0, 0:3] - target).max() > 0.03
     assert np.abs(run.q[-1, 0:3] - target).max() < 1e-3  # integral action: no offset left
     # the 0.05 rad attitude jump excites fast transients (RK4 error ~1e-7), then decays
@@ -313,7 +315,7 @@ def test_controller_rejects_initial_offset_and_constant_wrench():
     assert errors.max() < 1e-6 and errors[-1] < 1e-8
     # with integral action off, the unknown wrench leaves a steady offset
     no_integral = dataclasses.replace(th.DEFAULT_GAINS, position_i=0.0, attitude_i=0.0)
-    run = th.make_system(True, gains=no_integral).simulate(q0, p, reference, 0.01, 300,
+    run = th.make_system(True, gains=no_integral).simulate(q0, p, reference, 0.01, steps,
                                                            p_controller=p_controller)
     assert np.abs(run.q[-1, 0:3] - target).max() > 1e-3
 
@@ -339,7 +341,7 @@ def test_feedback_linearisation_realises_the_virtual_input():
 
 
 def test_gains_are_a_triple_pole():
-    gains = th.TilthexGains.critically_damped(8.0, 12.0)
+    gains = th.TilthexGains.critically_damped(th.DEFAULT_POSITION_POLE, th.DEFAULT_ATTITUDE_POLE)
     assert gains == th.DEFAULT_GAINS
     for kp, kd, ki in ((gains.position_p, gains.position_d, gains.position_i),
                        (gains.attitude_p, gains.attitude_d, gains.attitude_i)):
