@@ -36,3 +36,23 @@ def test_core_docstrings_cite_the_paper_equations():
     for obj, equation in [(sensitube.tube_radius, "eq. 17"), (sensitube.ClosedLoopSystem.propagate, "eqs. 5"),
                           (sensitube.output_sensitivity, "eq. 6")]:
         assert equation in inspect.getdoc(obj), obj
+
+
+def test_api_reference_builds_without_warnings_and_renders_every_export(tmp_path):
+    """Sphinx (autodoc + napoleon + MathJax) with -W: a broken docstring fails the suite."""
+    sphinx = pytest.importorskip("sphinx.cmd.build")
+    from pathlib import Path
+
+    source = Path(__file__).resolve().parents[1] / "docs" / "api"
+    status = sphinx.build_main(["-q", "-W", "--keep-going", "-b", "html", str(source), str(tmp_path)])
+    assert status == 0
+    pages = "".join(page.read_text(encoding="utf-8") for page in tmp_path.glob("*.html"))
+    assert pages.count('class="math') > 20  # the equations are MathJax nodes, not raw :math: text
+    assert ":math:" not in pages
+    undocumented = []
+    for name in sensitube.__all__:
+        obj = getattr(sensitube, name)
+        if inspect.isfunction(obj) or inspect.isclass(obj):
+            if f'id="sensitube.{name}"' not in pages:
+                undocumented.append(name)
+    assert not undocumented, f"exported but not in docs/api: {undocumented}"
