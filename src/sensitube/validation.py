@@ -1,15 +1,18 @@
 r"""The Monte Carlo validation of the position tubes (paper Sect. V-A, Fig. 2).
 
 For each boundary-condition case the nominal closed loop is propagated with its
-sensitivities, and three position tubes are built:
+sensitivities, and the position tubes of :data:`TUBE_KINDS` are built:
 
-* ``proposed``: eq. (17) on :math:`\Gamma = [\Pi\ \Psi]` (Fig. 2a);
+* ``proposed``: eq. (17) on the position rows of :math:`\Gamma = [\Pi\ \Psi]` (Fig. 2a);
 * ``without_initial_state``: eq. (17) on :math:`\Pi` only (Fig. 2b);
-* ``legacy``: the radius of [11] on the ellipsoid of the whole state (Fig. 2c);
-* ``legacy_position_ellipsoid``: the same radius on the 3-D ellipsoid of the position
-  rows only. Not in the paper: it shows how much of the legacy underestimation comes
-  from measuring the boundary of the thin whole-state ellipsoid (whose position axes
-  are strongly correlated with velocity and attitude) rather than from the formula.
+* ``legacy``: the radius of [11] as Fig. 1 draws it (Fig. 2c): the distance
+  :math:`1/\sqrt{n^T K^\dagger n}` from the centre to the boundary, along each position
+  axis :math:`n`, of the ellipsoid of the bounded quantity, the position, with kernel
+  :math:`K = \Gamma_{pos} W \Gamma_{pos}^T` (eq. 15 on the three position rows);
+* ``legacy_whole_state``: a diagnostic, the same radius on the ellipsoid of the whole
+  state (all 18 rows of :math:`\Gamma`), evaluated along the position axes. That
+  ellipsoid is thin along a pure position axis (position deviations come with
+  correlated velocity and attitude deviations), so it underestimates far more.
 
 Perturbations :math:`(\Delta p, \Delta q_0)` drawn uniformly in the γ-ellipsoid are
 simulated on the nonlinear closed loop (controller at the nominal parameters). A run is
@@ -20,62 +23,94 @@ uniform point has :math:`P(\rho > 0.9) = 1 - 0.9^{25} \approx 0.93` but its proj
 on any one direction is small), so the campaign also simulates the *linear worst
 case*: at times :math:`t_k`, along each position axis and with both signs, the
 perturbation :math:`\sigma^*` of :func:`sensitube.linear_worst_case` on the full set.
-Its actual deviation divided by each tube's radius is ``worst_ratio``: near 1 says the
-first-order tube is accurate, above 1 that the tube underestimates.
+Its actual deviation divided by each tube's radius is ``worst_ratio`` (the largest over
+these points; ``worst_ratio_min`` the smallest): near 1 says the first-order tube is
+accurate, above 1 that the tube underestimates.
 
-Ratios are taken where a radius is positive. A point with radius 0 and a non-zero
-deviation (the Π-only tube at t = 0, when only the initial state is uncertain) counts
-as outside in ``inside``.
+Ratios are taken where a radius is positive (above 1e-12 m). A point with radius 0 and
+a non-zero deviation (the Π-only tube at t = 0, when only the initial state is
+uncertain) counts as outside in ``inside``. When every radius a ratio would divide by
+is 0 (on a long horizon with integral action the position sensitivities decay to 0),
+the ratio is ``null`` and ``undefined_ratio_reasons`` says why.
+
+With ``input_limits`` each case also reports the nominal inputs and the input tube of
+:math:`[\Theta\ \Phi]` against the actuator limits
+(:func:`sensitube.input_limits.input_limit_report`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from .campaign import Perturbations, simulate_batches
+from .input_limits import input_limit_report
 from .system import ClosedLoopSystem
 from .trajectory import Trajectory
 from .tubes import Uncertainty, legacy_tube_radius, tube_radius
 
-__all__ = ["TUBE_KINDS", "CaseResult", "position_tubes", "validate_case"]
+__all__ = ["FIGURE_KINDS", "TUBE_KINDS", "CaseResult", "position_tubes", "validate_case",
+           "run_validation"]
 
 #: The tubes compared: the three of Fig. 2, in the order of its panels, and a diagnostic.
-TUBE_KINDS = ("proposed", "without_initial_state", "legacy", "legacy_position_ellipsoid")
+TUBE_KINDS = ("proposed", "without_initial_state", "legacy", "legacy_whole_state")
+#: The tubes of Fig. 2's panels (a), (b) and (c).
+FIGURE_KINDS = TUBE_KINDS[:3]
+#: Keys of earlier summaries kept as copies of the kind they now equal: before issue 10
+#: ``legacy`` was the whole-state reading and this key held the position-row one.
+_KEPT_ALIASES = {"legacy_position_ellipsoid": "legacy"}
+#: Tube medians are taken from this time on (s): the initial-position bound dominates
+#: the first half second.
+MEDIAN_FROM_S = 0.5
 
 _TOLERANCE = 1e-9
+_ZERO_RADIUS = 1e-12
 
 
 def position_tubes(nominal: Trajectory, uncertainty: Uncertainty,
                    axes: slice = slice(0, 3)) -> dict[str, np.ndarray]:
     """The tubes of :data:`TUBE_KINDS` for the state components ``axes``: ``(N+1, 3)`` each."""
     gamma = uncertainty.gamma(nominal)
+    W = uncertainty.W
+    without_psi = uncertainty.without_initial_state()
     return {
-        "proposed": uncertainty.state_tubes(nominal, radius=tube_radius)[:, axes],
-        "without_initial_state":
-            uncertainty.without_initial_state().state_tubes(nominal, radius=tube_radius)[:, axes],
-        "legacy": uncertainty.state_tubes(nominal, radius=legacy_tube_radius)[:, axes],
-        "legacy_position_ellipsoid": legacy_tube_radius(gamma[:, axes], uncertainty.W),
+        "proposed": tube_radius(gamma[:, axes], W),
+        "without_initial_state": tube_radius(without_psi.gamma(nominal)[:, axes], without_psi.W),
+        "legacy": legacy_tube_radius(gamma[:, axes], W),
+        "legacy_whole_state": legacy_tube_radius(gamma, W)[:, axes],
     }
 
 
-def _ratio(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """``deviation / radius`` where the radius is positive, NaN elsewhere."""
-    positive = radius > 1e-12
-    return np.where(positive, deviation / np.where(positive, radius, 1.0), np.nan)
+def _within(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Whether each ``|deviation| (B, N+1, k)`` is within ``radius (N+1, k)`` (relative
+    tolerance 1e-9, absolute 1e-12 m)."""
+    return np.abs(deviation) <= radius * (1 + _TOLERANCE) + _ZERO_RADIUS
+
+
+def _largest_ratio(deviation: np.ndarray, radius: np.ndarray) -> float | None:
+    """``max(deviation / radius)`` over the points with a positive radius; ``None`` if none."""
+    deviation, radius = np.broadcast_arrays(deviation, radius)
+    positive = radius > _ZERO_RADIUS
+    if not np.any(positive):
+        return None
+    return float(np.max(deviation[positive] / radius[positive]))
 
 
 @dataclass(frozen=True)
 class CaseResult:
-    """Outcome of one boundary-condition case (the keys of ``summary.json``)."""
+    """Outcome of one boundary-condition case (the keys of ``summary.json``).
+
+    ``inside_runs[kind]`` flags each random run ``(samples,)`` that stays in that tube.
+    """
 
     nominal: Trajectory
     tubes: dict[str, np.ndarray]
     samples_q: np.ndarray
     worst_q: np.ndarray
     summary: dict
+    inside_runs: dict[str, np.ndarray]
 
 
 def validate_case(
@@ -91,12 +126,18 @@ def validate_case(
     n_steps: int,
     worst_case_times: np.ndarray,
     axes: slice = slice(0, 3),
+    input_limits: tuple | None = None,
+    name: str = "case",
     scheduler: str | None = None,
     advance: Callable[[int], None] = lambda n: None,
 ) -> CaseResult:
     """Run one case: tubes, ``samples`` random perturbations and the linear worst cases.
 
-    ``worst_case_times`` are in seconds and are rounded to the grid.
+    ``worst_case_times`` are in seconds and are rounded to the grid. ``input_limits``
+    ``(lower, upper)`` adds the input figures of :func:`input_limit_report` (``name``
+    is the case's name in its warning line), the extremes of the sampled runs' inputs and
+    how many sampled runs keep every input inside the limits (the simulator itself does
+    not saturate).
     """
     nominal = system.propagate(q0, nominal_parameters, reference, dt, n_steps)
     tubes = position_tubes(nominal, uncertainty, axes)
@@ -118,52 +159,85 @@ def validate_case(
     runs = Perturbations(*(np.concatenate([a, b]) for a, b in (
         (random_runs.q0, worst_runs.q0), (random_runs.p, worst_runs.p),
         (random_runs.p_controller, worst_runs.p_controller))))
-    q, _ = simulate_batches(system, runs, reference, dt, n_steps, scheduler=scheduler,
+    q, u = simulate_batches(system, runs, reference, dt, n_steps, scheduler=scheduler,
                             advance=advance)
     samples_q, worst_q = q[:samples, :, axes], q[samples:, :, axes]
 
     deviation = np.abs(samples_q - centre)
-    summary = {"samples": int(samples), "inside": {}, "worst_ratio": {},
-               "sampled_worst_ratio": {}, "inside_fraction_of_points": {}}
+    signed = np.array([sign * (worst_q[i, k, axis] - centre[k, axis])
+                       for i, (k, axis, sign) in enumerate(worst)])
+    late = nominal.t >= MEDIAN_FROM_S - 1e-9 * dt
+    summary = {"samples": int(samples), "inside": {}, "worst_ratio": {}, "worst_ratio_min": {},
+               "sampled_worst_ratio": {}, "inside_fraction_of_points": {},
+               "position_tube_median_m": float(np.median(tubes["proposed"][late]))
+               if late.any() else None}
+    reasons, inside_runs = {}, {}
     for kind, radius in tubes.items():
-        within = deviation <= radius * (1 + _TOLERANCE) + 1e-12
-        summary["inside"][kind] = int(np.all(within, axis=(1, 2)).sum())
+        within = _within(deviation, radius)
+        inside_runs[kind] = np.all(within, axis=(1, 2))
+        summary["inside"][kind] = int(inside_runs[kind].sum())
         summary["inside_fraction_of_points"][kind] = float(within.mean())
-        summary["sampled_worst_ratio"][kind] = float(np.nanmax(_ratio(deviation, radius)))
-        signed = np.array([sign * (worst_q[i, k, axis] - centre[k, axis])
-                           for i, (k, axis, sign) in enumerate(worst)])
+        summary["sampled_worst_ratio"][kind] = _largest_ratio(deviation, radius)
         radii = np.array([radius[k, axis] for k, axis, _ in worst])
-        summary["worst_ratio"][kind] = float(np.nanmax(_ratio(signed, radii)))
+        summary["worst_ratio"][kind] = _largest_ratio(signed, radii)
+        summary["worst_ratio_min"][kind] = (None if summary["worst_ratio"][kind] is None
+                                            else -_largest_ratio(-signed, radii))
+        if summary["worst_ratio"][kind] is None:
+            reasons[f"worst_ratio.{kind}"] = (
+                "the tube radius is 0 at every worst-case time; deviations are counted in "
+                "'inside' only")
+        if summary["sampled_worst_ratio"][kind] is None:
+            reasons[f"sampled_worst_ratio.{kind}"] = "the tube radius is 0 at every grid time"
+    for alias, kind in _KEPT_ALIASES.items():
+        for key in ("inside", "worst_ratio", "worst_ratio_min", "sampled_worst_ratio",
+                    "inside_fraction_of_points"):
+            summary[key][alias] = summary[key][kind]
+    if reasons:
+        summary["undefined_ratio_reasons"] = reasons
     summary["worst_case_times_s"] = [float(k * dt) for k in steps]
+    if input_limits is not None:
+        lower, upper = input_limits
+        summary.update(input_limit_report(name, nominal.t, nominal.u, lower, upper,
+                                          tube=uncertainty.input_tubes(nominal)))
+        sampled_u = u[:samples]
+        summary["sampled_input_min"] = float(sampled_u.min())
+        summary["sampled_input_max"] = float(sampled_u.max())
+        summary["sampled_runs_within_input_limits"] = int(np.all(
+            (sampled_u >= lower) & (sampled_u <= upper), axis=(1, 2)).sum())
     return CaseResult(nominal=nominal, tubes=tubes, samples_q=samples_q, worst_q=worst_q,
-                      summary=summary)
+                      summary=summary, inside_runs=inside_runs)
 
 
 def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                    scheduler: str | None = None) -> dict:
     """The Tilthex campaign of Sect. V-A for a resolved ``validate`` scenario.
 
-    Writes ``out/summary.json`` and one figure per case (``out/case<i>.png``) through a
-    staged folder, and returns the summary.
+    The controller's gains come from the scenario's ``[controller]`` table. Writes
+    ``out/summary.json`` and two figures per case (``out/case<i>.png``, positions with
+    the tubes on linear axes as Fig. 2; ``out/case<i>_deviation.png``, deviations on a
+    symmetric-log axis) through a staged folder, and returns the summary.
     """
+    from .commands.common import gains_from
     from .output import Stopwatch, run_metadata, staged_output, write_json
     from .progress import progress
     from .references import rest_to_rest
-    from .report.validation import plot_case
+    from .report.validation import plot_case, plot_deviation
     from .robots import tilthex
 
     watch = Stopwatch()
     with watch("build"):
-        system = tilthex.make_system()
+        gains = gains_from(scenario)
+        system = tilthex.make_system(gains=gains)
         nominal_parameters = tilthex.nominal_parameters()
         uncertainty = tilthex.physical_uncertainty(**scenario["uncertainty"])
+        lower, upper = tilthex.input_bounds()
     dt, duration = scenario["dt"], scenario["duration"]
     n_steps = int(round(duration / dt))
     if n_steps < 1 or abs(n_steps * dt - duration) > 1e-9 * duration:
         raise ValueError(f"duration {duration} s must be a whole number of steps dt = {dt} s")
     rng = np.random.default_rng(scenario["seed"])
     samples = scenario["samples"]
-    cases, totals = [], {kind: 0 for kind in TUBE_KINDS}
+    cases, totals = [], {kind: 0 for kind in (*TUBE_KINDS, *_KEPT_ALIASES)}
     per_case = samples + 6 * len(scenario["worst_case_times"])
     with staged_output(out) as folder, progress("validate: simulations", per_case * len(scenario["case"]),
                                                 quiet) as advance:
@@ -175,16 +249,21 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                     system, nominal_parameters, q0, reference, uncertainty, samples=samples,
                     rng=rng, dt=dt, n_steps=n_steps,
                     worst_case_times=np.array(scenario["worst_case_times"]),
+                    input_limits=(lower, upper), name=f"validate case {index}",
                     scheduler=scheduler, advance=advance)
             with watch("figures"):
-                plot_case(result, folder / f"case{index}.png",
-                          title=f"case {index}: {case['start']} -> {case['goal']}")
+                title = f"case {index}: {case['start']} -> {case['goal']}"
+                plot_case(result, folder / f"case{index}.png", title=title)
+                plot_deviation(result, folder / f"case{index}_deviation.png", title=title)
             cases.append({"start": case["start"], "goal": case["goal"], **result.summary})
-            for kind in TUBE_KINDS:
+            for kind in totals:
                 totals[kind] += result.summary["inside"][kind]
         summary = {
             "cases": cases,
             "totals": {"samples": samples * len(cases), "inside": totals},
+            "controller": {**scenario["controller"], "gains": asdict(gains)},
+            "input_limits": [float(lower.min()), float(upper.max())],
+            "input_limits_unit": "rad^2/s^2",
             **run_metadata(scenario, scenario["seed"], watch.times),
         }
         write_json(folder / "summary.json", summary)

@@ -1,4 +1,12 @@
-"""Fig. 2: position trajectories of the perturbed runs against the three tubes."""
+"""Fig. 2: position trajectories of the perturbed runs against the tubes.
+
+:func:`plot_case` draws what Fig. 2 draws: x(t), y(t), z(t) in metres on linear axes,
+with the nominal, the tube as a band between dashed bounds, and the runs, one column per
+tube kind of :data:`sensitube.validation.FIGURE_KINDS`. :func:`plot_deviation` draws the
+deviations from the nominal on a symmetric-log axis, which shows how far inside (or
+outside) a run stays where the tube is thin. The counts in the titles are over all runs;
+only a subset is drawn.
+"""
 
 from __future__ import annotations
 
@@ -10,57 +18,89 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_case"]
+__all__ = ["plot_case", "plot_deviation"]
 
 _LABELS = {
-    "proposed": "proposed, Π + Ψ (Fig. 2a)",
-    "without_initial_state": "without Ψ (Fig. 2b)",
-    "legacy": "legacy radius [11] (Fig. 2c)",
-    "legacy_position_ellipsoid": "legacy [11], position ellipsoid",
+    "proposed": "(a) proposed, Π + Ψ",
+    "without_initial_state": "(b) without Ψ",
+    "legacy": "(c) legacy radius [11]",
+    "legacy_whole_state": "legacy [11], whole-state ellipsoid",
 }
 _AXES = ("x", "y", "z")
-_SHOWN_RUNS = 150
-#: Deviations below this (m) are drawn linearly, above it logarithmically: the tubes
-#: span 0.15 m at t = 0 down to tenths of a millimetre once the initial error has decayed.
-_LINEAR_BELOW_M = 1e-4
+#: Runs drawn per panel: up to this many inside the tube, and up to this many outside.
+_SHOWN_RUNS = 120
+#: Deviations below this (m) are drawn linearly, above it logarithmically.
+_LINEAR_BELOW_M = 1e-3
+_INSIDE, _OUTSIDE, _TUBE = "tab:blue", "tab:orange", "tab:red"
+
+
+def _shown(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the drawn runs: the first ``_SHOWN_RUNS`` inside, and outside."""
+    return np.flatnonzero(inside)[:_SHOWN_RUNS], np.flatnonzero(~inside)[:_SHOWN_RUNS]
+
+
+def _kinds(result) -> list[str]:
+    from ..validation import FIGURE_KINDS
+
+    return [kind for kind in FIGURE_KINDS if kind in result.tubes]
 
 
 def plot_case(result, path: Path, title: str = "") -> None:
-    """3 x 4 panels: rows are the position axes, columns the tube kinds.
+    """3 x 3 panels, Fig. 2's layout: rows x, y, z (m); columns the tubes (a), (b), (c).
 
-    Each panel shows the deviation of the runs from the nominal, ``q_i(t) - q_{n,i}(t)``,
-    with the tube ``±α_i(t)``, on a symmetric-log axis; runs that leave the tube are red.
+    Each panel shows the runs' ``q_i(t)`` (those that leave that tube in another
+    colour), the nominal ``q_{n,i}(t)`` and the tube ``q_{n,i}(t) ± α_i(t)`` as a band
+    between dashed bounds.
     """
+    _draw(result, path, title or "Positions of the perturbed runs and sensitivity tubes",
+          relative=False)
+
+
+def plot_deviation(result, path: Path, title: str = "") -> None:
+    """The panels of :func:`plot_case` for the deviations ``q_i(t) - q_{n,i}(t)`` and the
+    tubes ``±α_i(t)``, on a symmetric-log axis (linear below 1 mm)."""
+    _draw(result, path, title or "Position deviation from the nominal and sensitivity tubes",
+          relative=True)
+
+
+def _draw(result, path: Path, title: str, relative: bool) -> None:
     t = result.nominal.t
     centre = result.nominal.q[:, : len(_AXES)]
-    deviation = result.samples_q - centre
-    shown = deviation[:_SHOWN_RUNS]
-    figure, axes = plt.subplots(3, len(result.tubes), figsize=(4.3 * len(result.tubes), 8.5),
-                                sharex=True, sharey="row")
-    for column, (kind, radius) in enumerate(result.tubes.items()):
-        outside = np.any(np.abs(shown) > radius * (1 + 1e-9) + 1e-12, axis=(1, 2))
+    runs_q = result.samples_q - centre if relative else result.samples_q
+    middle = np.zeros_like(centre) if relative else centre
+    kinds = _kinds(result)
+    figure, axes = plt.subplots(3, len(kinds), figsize=(4.6 * len(kinds), 8.5),
+                                sharex=True, sharey="row", squeeze=False)
+    for column, kind in enumerate(kinds):
+        radius = result.tubes[kind]
+        shown_in, shown_out = _shown(result.inside_runs[kind])
         for row, name in enumerate(_AXES):
             axis = axes[row, column]
-            for run, out in zip(shown[:, :, row], outside):
-                axis.plot(t, run, color="tab:red" if out else "tab:blue",
-                          alpha=0.5 if out else 0.15, lw=0.6)
-            axis.plot(t, radius[:, row], "k--", lw=1.3, label="tube ±α")
-            axis.plot(t, -radius[:, row], "k--", lw=1.3)
-            axis.axhline(0.0, color="k", lw=0.8, label="nominal")
+            for runs, colour, alpha in ((shown_in, _INSIDE, 0.15), (shown_out, _OUTSIDE, 0.6)):
+                if runs.size:
+                    axis.plot(t, runs_q[runs, :, row].T, color=colour, alpha=alpha, lw=0.6)
+            lower, upper = middle[:, row] - radius[:, row], middle[:, row] + radius[:, row]
+            if not relative:
+                axis.fill_between(t, lower, upper, color=_TUBE, alpha=0.12, lw=0)
+            axis.plot(t, upper, "--", color=_TUBE, lw=1.2, label="tube ±α")
+            axis.plot(t, lower, "--", color=_TUBE, lw=1.2)
+            axis.plot(t, middle[:, row], color="k", lw=1.0, label="nominal")
+            if relative:
+                axis.set_yscale("symlog", linthresh=_LINEAR_BELOW_M)
             if row == 0:
-                inside = sum(
-                    np.all(np.abs(deviation) <= radius * (1 + 1e-9) + 1e-12, axis=(1, 2)))
-                axis.set_title(f"{_LABELS[kind]}\n{inside}/{len(deviation)} runs inside")
-            axis.set_yscale("symlog", linthresh=_LINEAR_BELOW_M)
+                axis.set_title(f"{_LABELS[kind]}\n{result.summary['inside'][kind]}/"
+                               f"{result.summary['samples']} runs inside", fontsize=10)
             if column == 0:
-                axis.set_ylabel(f"{name} − {name}$_n$ [m] (symlog)")
+                axis.set_ylabel(f"{name} − {name}$_n$ [m] (symlog)" if relative else f"{name} [m]")
             if row == 2:
                 axis.set_xlabel("t [s]")
             axis.grid(alpha=0.3)
-    axes[0, 0].plot([], [], color="tab:blue", lw=0.8, label=f"runs inside (first {len(shown)})")
-    axes[0, 0].plot([], [], color="tab:red", lw=0.8, label="runs leaving the tube")
-    axes[0, 0].legend(loc="upper right", fontsize=7)
-    figure.suptitle(title or "Position deviation from the nominal and sensitivity tubes")
+        axis = axes[0, column]
+        axis.plot([], [], color=_INSIDE, lw=0.8, label=f"runs inside ({len(shown_in)} drawn)")
+        axis.plot([], [], color=_OUTSIDE, lw=0.8,
+                  label=f"runs leaving the tube ({len(shown_out)} drawn)")
+        axis.legend(loc="best", fontsize=7)
+    figure.suptitle(title)
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
