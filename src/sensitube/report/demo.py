@@ -18,21 +18,38 @@ def _fmt(value, digits: int = 3) -> str:
 
 
 def _validation_section(folder: Path, summary: dict) -> Section:
+    from ..validation import FIGURE_KINDS, TUBE_KINDS
+
     rows = [["case", "kind", "inside", "worst_ratio (linear worst case)", "sampled_worst_ratio"]]
     for i, case in enumerate(summary["cases"]):
-        for kind in case["inside"]:
-            rows.append([i, kind, f"{case['inside'][kind]}/{case['samples']}",
-                         _fmt(case["worst_ratio"][kind]), _fmt(case["sampled_worst_ratio"][kind])])
+        for kind in TUBE_KINDS:
+            rows.append([i, kind if kind in FIGURE_KINDS else f"{kind} (diagnostic)",
+                         f"{case['inside'][kind]}/{case['samples']}",
+                         *("n/a" if case[key][kind] is None else _fmt(case[key][kind])
+                           for key in ("worst_ratio", "sampled_worst_ratio"))])
     totals = summary["totals"]
+    lower, upper = summary["input_limits"]
+    cases = "; ".join(
+        f"case {i}: median tube "
+        + ("n/a" if case["position_tube_median_m"] is None
+           else f"{100 * case['position_tube_median_m']:.2f} cm")
+        + f", nominal inputs {case['nominal_input_min']:.3g} to {case['nominal_input_max']:.3g}"
+        + ("" if case["nominal_inputs_within_limits"] else " (outside the limits)")
+        for i, case in enumerate(summary["cases"]))
+    controller = summary["controller"]
     text = [
         "Perturbed nonlinear Tilthex flights (Δp, Δq0 uniform in the ellipsoid of Sect. V-A) "
-        "against the position tubes: proposed Π + Ψ (Fig. 2a), without Ψ (Fig. 2b), the "
-        "legacy radius of [11] on the whole-state ellipsoid (Fig. 2c), and the legacy radius "
-        "on the position-only ellipsoid (a diagnostic, not in the paper).",
+        "against the position tubes: proposed Π + Ψ (Fig. 2a), without Ψ (Fig. 2b), and the "
+        "legacy radius of [11] on the ellipsoid of the position rows (Fig. 2c); the legacy "
+        "radius on the whole-state ellipsoid is a diagnostic, not in the paper.",
+        f"Controller: triple poles at {controller['position_pole']:g} rad/s (position) and "
+        f"{controller['attitude_pole']:g} rad/s (attitude).",
         f"In total {totals['inside']['proposed']} of {totals['samples']} runs stay inside the "
         "proposed tubes. worst_ratio is the actual deviation under the linear worst-case "
         "perturbation σ* divided by each tube's radius: near 1 means the first-order tube is "
         "accurate, above 1 that the tube underestimates.",
+        f"Squared propeller speeds (rad²/s², limits {lower:.3g} to {upper:.3g}) and tube "
+        f"medians over t ≥ 0.5 s: {cases}.",
     ]
     images = sorted(folder.glob("case*.png"))
     return Section("Validation (Sect. V-A, Fig. 2)", text, rows, images)

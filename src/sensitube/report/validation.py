@@ -16,6 +16,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 import numpy as np  # noqa: E402
 
 __all__ = ["plot_case", "plot_deviation"]
@@ -77,8 +78,10 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
         for row, name in enumerate(_AXES):
             axis = axes[row, column]
             for runs, colour, alpha in ((shown_in, _INSIDE, 0.15), (shown_out, _OUTSIDE, 0.6)):
-                if runs.size:
-                    axis.plot(t, runs_q[runs, :, row].T, color=colour, alpha=alpha, lw=0.6)
+                if runs.size:  # one collection per colour: fast with hundreds of runs
+                    lines = np.stack(np.broadcast_arrays(t, runs_q[runs, :, row]), axis=-1)
+                    axis.add_collection(LineCollection(lines, colors=colour, alpha=alpha,
+                                                       linewidths=0.6))
             lower, upper = middle[:, row] - radius[:, row], middle[:, row] + radius[:, row]
             if not relative:
                 axis.fill_between(t, lower, upper, color=_TUBE, alpha=0.12, lw=0)
@@ -101,6 +104,8 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
                   label=f"runs leaving the tube ({len(shown_out)} drawn)")
         axis.legend(loc="best", fontsize=7)
     figure.suptitle(title)
-    figure.tight_layout()
+    # Fixed margins: tight_layout would measure every tick label, most of the drawing time.
+    figure.subplots_adjust(left=0.07, right=0.99, bottom=0.06, top=0.88, wspace=0.06,
+                           hspace=0.1)
     figure.savefig(path, dpi=110)
     plt.close(figure)
