@@ -91,8 +91,10 @@ def print_table(summary: dict) -> None:
     console.print(table)
     lower, upper = summary["input_limits"]
     table = Table(title="Tube size and squared propeller speeds u (10³ rad²/s²)",
-                  caption=f"limits {_thousands(lower, upper)}; tube median over t ≥ 0.5 s")
-    for column in ("case", "tube median", "u nominal", "u ∓ tube", "u sampled", "flyable"):
+                  caption=f"limits {_thousands(lower, upper)}; tube median over t ≥ 0.5 s; "
+                          "flyable: the nominal inputs stay within the limits")
+    for column in ("case", "tube median", "u nominal", "u ∓ tube", "u sampled", "runs in limits",
+                   "flyable"):
         table.add_column(column, justify="right")
     for i, case in enumerate(summary["cases"]):
         median = case["position_tube_median_m"]
@@ -100,5 +102,6 @@ def print_table(summary: dict) -> None:
                       _thousands(case["nominal_input_min"], case["nominal_input_max"]),
                       _thousands(case["input_minus_tube_min"], case["input_plus_tube_max"]),
                       _thousands(case["sampled_input_min"], case["sampled_input_max"]),
+                      f"{case['sampled_runs_within_input_limits']}/{case['samples']}",
                       "yes" if case["nominal_inputs_within_limits"] else "NO")
     console.print(table)
