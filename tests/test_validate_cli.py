@@ -180,6 +180,8 @@ def test_same_seed_gives_identical_results(reduced_run, tmp_path):
         ("[uncertainty]\nmass = -0.1\n", "key 'uncertainty.mass': must be >= 0"),
         ("[uncertainty]\nfoo = 1\n", "unknown key 'uncertainty.foo'"),
         ("samples = [\n", "not valid TOML"),
+        ("[controller]\nposition_pole = 0.0\n", "key 'controller.position_pole': must be > 0"),
+        ("[controller]\nattitude_pole = nan\n", "key 'controller.attitude_pole': expected a finite"),
     ],
 )
 def test_bad_scenarios_are_one_line_errors_and_write_nothing(tmp_path, capsys, text, message):

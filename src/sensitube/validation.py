@@ -14,6 +14,9 @@ sensitivities, and the position tubes of :data:`TUBE_KINDS` are built:
   ellipsoid is thin along a pure position axis (position deviations come with
   correlated velocity and attitude deviations), so it underestimates far more.
 
+``legacy_position_ellipsoid``, the key under which the first release reported the
+position-row reading as a diagnostic, is kept in ``summary.json`` as a copy of ``legacy``.
+
 Perturbations :math:`(\Delta p, \Delta q_0)` drawn uniformly in the γ-ellipsoid are
 simulated on the nonlinear closed loop (controller at the nominal parameters). A run is
 *inside* a tube when all three position components stay within it at every grid time.
