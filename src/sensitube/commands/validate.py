@@ -10,6 +10,10 @@ stay inside ``tilthex.input_bounds()`` = [1e4, 3.6e5] rad^2/s^2 over the whole f
 (the test suite checks it). Roll and pitch stay small (at most 0.05 rad): with 20 deg
 tilt the hovering Tilthex can hold about 0.16 rad before a propeller's squared speed
 would leave its limits, and the reference's own accelerations need part of that margin.
+The perturbed flights are another matter: correcting up to 0.15 m of initial-position
+error while the reference accelerates, about a fifth of them (1192 of 1500 stay inside
+with seed 2024) command squared speeds outside the limits between t = 0.2 and 0.9 s.
+The simulator does not saturate; ``sampled_runs_within_input_limits`` reports it.
 """
 
 from __future__ import annotations
