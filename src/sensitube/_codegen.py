@@ -710,7 +710,16 @@ class _Emitter:
                 live[k] = edges
             else:
                 zeros.add(k)
-        seeds = sorted({self._names[source][1] for edges in live.values() for source, _ in edges
+        # Output rows that are tangent-carrying values: a row may be a state itself (a
+        # pass-through, ``dq_i/dt = q_j``), whose tangent is a seed.
+        rows = {}
+        if self._phase == "stage":
+            for row in range(self.program.n_x + self.program.n_u):
+                k = self.program.outputs.get(row)
+                if k is not None and self.tangent[k] and k not in zeros:
+                    rows[row] = k
+        read = [source for edges in live.values() for source, _ in edges] + list(rows.values())
+        seeds = sorted({self._names[source][1] for source in read
                         if self._names[source][0] == "seed"})
         for n in seeds:  # the stage's input S + h K, formed as it is read
             lines.append(f"const {kind} s{n} = " + (f"TAIL(Sb, {n}) + hK * TAIL(Kp, {n});"
@@ -721,11 +730,9 @@ class _Emitter:
         if self._phase == "stage":
             n_x = self.program.n_x
             for row in range(n_x + self.program.n_u):
-                k = self.program.outputs.get(row)
                 guard, target, index = ("", "dS", row) if row < n_x else ("if (u) ", "du", row - n_x)
-                has = k is not None and self.tangent[k] and k not in zeros
                 ref = f"TAIL({target}, {index})" if where == "tail" else f"{target}[{index} * NV + j]"
-                lines.append(f"{guard}{ref} = {self._ref(k, where) if has else zero};")
+                lines.append(f"{guard}{ref} = {self._ref(rows[row], where) if row in rows else zero};")
         return lines
 
     def _emit_outputs(self) -> None:
