@@ -1,6 +1,7 @@
 """The generated C kernels compute what CasADi computes, and are cached by content hash."""
 
 import json
+import os
 import pickle
 import shutil
 
@@ -217,26 +218,136 @@ def mx_only_dynamics(q, u, p):
     return ca.vertcat(q[1], u[0] - p[0] * q[0])
 
 
-def test_an_mx_only_model_falls_back_to_casadi():
+def test_an_mx_only_model_falls_back_to_casadi(monkeypatch, capsys):
+    """q'' = -p q - 2 q' (p = 3) through CasADi's evaluator: Psi(t_k) is the closed-form
+    state transition expm(A t_k) (to RK4's error) and exactly the k-th power of RK4's
+    one-step matrix; Pi is the derivative of expm(A(p) t) q0 (Van Loan's block matrix)."""
+    from scipy.linalg import expm
+
+    monkeypatch.setattr(_codegen, "_WARNED", set())
     control = lambda q, xi, r, p: ca.vertcat(-2.0 * q[1])  # noqa: E731
     system = st.ClosedLoopSystem(mx_only_dynamics, control, n_q=2, n_u=1, n_p=1, n_r=0)
     assert not system.uses_kernels
-    trajectory = system.propagate([1.0, 0.0], [3.0], np.zeros((41, 0)), 0.01, 40)
-    assert np.isfinite(trajectory.Psi).all()
+    assert "only traces with MX" in capsys.readouterr().err  # the slow path is announced
+    dt, n, q0 = 0.01, 40, np.array([1.0, 0.0])
+    trajectory = system.propagate(q0, [3.0], np.zeros((n + 1, 0)), dt, n)
+    A = np.array([[0.0, 1.0], [-3.0, -2.0]])
+    hA = dt * A
+    step = np.eye(2) + hA + hA @ hA / 2 + hA @ hA @ hA / 6 + hA @ hA @ hA @ hA / 24
+    dA_dp = np.array([[0.0, 0.0], [-1.0, 0.0]])
+    for k in range(n + 1):
+        np.testing.assert_allclose(trajectory.Psi[k], expm(A * k * dt), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(trajectory.Psi[k], np.linalg.matrix_power(step, k),
+                                   rtol=0, atol=1e-14)
+        block = expm(np.block([[A, np.zeros((2, 2))], [dA_dp, A]]) * k * dt)
+        np.testing.assert_allclose(trajectory.Pi[k, :, 0], block[2:, :2] @ q0, rtol=0,
+                                   atol=1e-9)
     strict = st.ClosedLoopSystem(mx_only_dynamics, control, n_q=2, n_u=1, n_p=1, n_r=0,
                                  compile=True)
     with pytest.raises(RuntimeError, match="only traces with MX"):
         strict.simulate([1.0, 0.0], [3.0], np.zeros((41, 0)), 0.01, 40)
 
 
-def test_without_a_compiler_it_falls_back_or_says_why(monkeypatch):
+def test_without_a_compiler_it_falls_back_with_one_warning_line(monkeypatch, capsys):
     monkeypatch.setenv("CC", "no-such-compiler-sensitube")
+    monkeypatch.setattr(_codegen, "_WARNED", set())
     system, q0, p, reference = build("msd", None)
     assert not system.uses_kernels
     assert system.simulate(q0, p, reference, DT, 5).q.shape == (6, 2)
-    strict, *_ = build("msd", True)
-    with pytest.raises(RuntimeError, match="needs a C compiler"):
+    again, *_ = build("many_ops", None)
+    assert not again.uses_kernels
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1  # once per process, not once per system
+    assert lines[0].startswith("sensitube: warning: evaluating through CasADi")
+    assert "'no-such-compiler-sensitube'" in lines[0] and "not on the PATH" in lines[0]
+
+
+def test_required_kernels_without_a_compiler_are_one_clear_error(monkeypatch):
+    monkeypatch.setenv("CC", "no-such-compiler-sensitube")
+    strict, q0, p, reference = build("msd", True)
+    with pytest.raises(_codegen.KernelsRequired) as raised:
         strict.propagate(q0, p, reference, DT, 5)
+    assert isinstance(raised.value, ValueError) and isinstance(raised.value, RuntimeError)
+    message = str(raised.value)
+    assert "\n" not in message and "no C compiler" in message and "compile=True" in message
+
+
+def test_sensitube_compile_1_without_a_compiler_exits_2_with_one_line(monkeypatch, capsys,
+                                                                     tmp_path):
+    from sensitube.cli import main
+
+    monkeypatch.setenv("CC", "no-such-compiler-sensitube")
+    monkeypatch.setenv("SENSITUBE_COMPILE", "1")
+    assert main(["validate", "--samples", "2", "--out", str(tmp_path / "out")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "no C compiler" in lines[0], lines
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("variable, value", [
+    ("SENSITUBE_LANES", "0"), ("SENSITUBE_LANES", "3"), ("SENSITUBE_LANES", "four"),
+    ("SENSITUBE_COMPILE", "yes"), ("SENSITUBE_THREADS", "0"), ("SENSITUBE_CACHE_MAX_MB", "-1"),
+    ("CC", "gcc 'unbalanced"),
+])
+def test_a_bad_environment_variable_is_a_value_error_naming_it(monkeypatch, variable, value,
+                                                               tmp_path):
+    readers = {"SENSITUBE_LANES": _codegen.lanes, "SENSITUBE_COMPILE": _codegen.compile_setting,
+               "SENSITUBE_THREADS": lambda: _codegen._threads(None),
+               "SENSITUBE_CACHE_MAX_MB": _codegen.cache_limit_bytes,
+               "CC": _codegen.compiler_command}
+    monkeypatch.setenv(variable, value)
+    with pytest.raises(ValueError, match=variable):
+        readers[variable]()
+    if shutil.which("cc") or variable in ("SENSITUBE_COMPILE", "SENSITUBE_THREADS", "CC"):
+        # ... and so is the first use of a system, not a ZeroDivisionError later
+        monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))  # a compile, then eviction
+        monkeypatch.setattr(_codegen, "_LOADED", {})
+        with pytest.raises(ValueError, match=variable):
+            system, q0, p, reference = build("msd", None)
+            system.simulate(np.tile(q0, (3, 1)), p, reference, DT, 5)
+
+
+@needs_compiler
+@pytest.mark.parametrize("cc", ["gcc -O2", "ccache gcc"])
+def test_cc_is_split_as_a_shell_splits_it(monkeypatch, tmp_path, cc, capsys):
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc is not installed")
+    if shutil.which(cc.split()[0]) is None:  # a stand-in ccache that logs and runs its words
+        bin_dir = tmp_path / "bin"
+        bin_dir.mkdir()
+        wrapper = bin_dir / cc.split()[0]
+        wrapper.write_text(f'#!/bin/sh\necho "$@" >> {tmp_path}/wrapper.log\nexec "$@"\n')
+        wrapper.chmod(0o755)
+        monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
+    monkeypatch.setenv("CC", cc)
+    monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_codegen, "_LOADED", {})
+    system, q0, p, reference = build("msd", None)
+    assert system.uses_kernels
+    reference_run, *_ = build("msd", False)
+    np.testing.assert_allclose(system.simulate(q0, p, reference, DT, 20).q,
+                               reference_run.simulate(q0, p, reference, DT, 20).q,
+                               rtol=0, atol=1e-12)
+    assert "warning" not in capsys.readouterr().err
+    if (tmp_path / "wrapper.log").exists():  # the wrapper ran gcc with sensitube's flags
+        assert (tmp_path / "wrapper.log").read_text().startswith("gcc -O1")
+
+
+def test_a_compile_failure_warns_in_one_line_and_falls_back(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("SENSITUBE_CFLAGS", "-fno-such-flag-sensitube")
+    monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_codegen, "_WARNED", set())
+    if not _codegen.compiler_available():
+        pytest.skip("no C compiler")
+    system, q0, p, reference = build("msd", None)
+    slow, *_ = build("msd", False)
+    assert not system.uses_kernels
+    np.testing.assert_array_equal(system.simulate(q0, p, reference, DT, 5).q,
+                                  slow.simulate(q0, p, reference, DT, 5).q)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and "compiling sensitube_simulate_" in lines[0], lines
+    assert "no-such-flag-sensitube" in lines[0]
+    assert not list(tmp_path.iterdir())  # no scratch file left behind
 
 
 def test_the_environment_picks_the_default(monkeypatch):

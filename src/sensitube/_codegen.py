@@ -49,19 +49,25 @@ compiler and ``$SENSITUBE_CFLAGS`` replaces the optimisation flags.
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import hashlib
 import math
 import os
 import platform
+import re
 import shlex
 import shutil
+import stat
 import subprocess
+import sys
 import tempfile
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -88,46 +94,139 @@ _KERNEL_FLAGS = ("-O1", "-march=native", "-fno-math-errno", "-ffp-contract=off",
                  "-fno-strict-aliasing")
 #: Flags of :func:`compiled` (CasADi's own generated C).
 _FLAGS = ("-O3", "-fno-math-errno")
+#: Default size cap of the kernel cache (``$SENSITUBE_CACHE_MAX_MB`` overrides).
+CACHE_LIMIT_MB = 200.0
+#: SIMD widths (doubles per vector) the kernels can be written for.
+_LANE_CHOICES = (1, 2, 4, 8, 16)
 
 
 class KernelUnavailable(RuntimeError):
     """The closed loop cannot run through a generated kernel (no compiler, MX-only
-    construct, unsupported operation); callers fall back to CasADi's evaluator."""
+    construct, unsupported operation, failed compilation); unless the kernels were
+    required, callers fall back to CasADi's evaluator with a one-line warning."""
 
 
-# --------------------------------------------------------------------------- compiler and cache
+class KernelsRequired(ValueError, RuntimeError):
+    """The kernels were required (``compile=True`` or ``SENSITUBE_COMPILE=1``) and cannot
+    be used. A ``ValueError`` (the CLI reports it in one line, exit code 2) and, as
+    before, a ``RuntimeError``."""
+
+
+_WARNED: set[str] = set()
+_WARN_LOCK = threading.Lock()
+
+
+def warn_once(message: str) -> None:
+    """Print ``sensitube: warning: message`` on stderr, once per process and message."""
+    with _WARN_LOCK:
+        if message in _WARNED:
+            return
+        _WARNED.add(message)
+    print(f"sensitube: warning: {message}", file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------- environment
+# Every environment variable of the engine, each read by one function, when it is called.
+def _environment(name: str) -> str:
+    return os.environ.get(name, "").strip()
+
+
+def compile_setting() -> bool | None:
+    """``$SENSITUBE_COMPILE``: ``1`` kernels or an error, ``0`` CasADi only, unset or
+    empty automatic (``None``)."""
+    value = _environment("SENSITUBE_COMPILE")
+    if value not in ("", "0", "1"):
+        raise ValueError(f"SENSITUBE_COMPILE must be 1 or 0 (or unset), got {value!r}")
+    return None if value == "" else value == "1"
+
+
 def cache_dir() -> Path:
-    """The directory that holds compiled libraries."""
-    if os.environ.get("SENSITUBE_CACHE_DIR"):
-        return Path(os.environ["SENSITUBE_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    """The configured cache folder: ``$SENSITUBE_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/sensitube``, else ``~/.cache/sensitube`` (see :func:`kernel_cache`
+    for the folder actually used)."""
+    configured = _environment("SENSITUBE_CACHE_DIR")
+    if configured:
+        return Path(configured).expanduser()
+    base = _environment("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base) / "sensitube"
 
 
-def _compiler_name() -> str:
-    return os.environ.get("CC", "cc")
+def cache_limit_bytes() -> float:
+    """``$SENSITUBE_CACHE_MAX_MB`` (default :data:`CACHE_LIMIT_MB`; ``inf``: no cap) in
+    bytes."""
+    value = _environment("SENSITUBE_CACHE_MAX_MB")
+    if not value:
+        return CACHE_LIMIT_MB * 1e6
+    try:
+        megabytes = float(value)
+    except ValueError:
+        megabytes = math.nan
+    if not megabytes > 0:  # also NaN
+        raise ValueError(f"SENSITUBE_CACHE_MAX_MB must be a number of megabytes > 0 "
+                         f"(inf: no cap), got {value!r}")
+    return megabytes * 1e6
 
 
-def compiler_available() -> bool:
-    """Whether the C compiler (``$CC``, else ``cc``) is on the ``PATH``."""
-    return shutil.which(_compiler_name()) is not None
-
-
-def find_compiler() -> str:
-    """The C compiler's command (``$CC``, else ``cc``); :class:`KernelUnavailable` if it
-    is not on the ``PATH``."""
-    compiler = _compiler_name()
-    if shutil.which(compiler) is None:
-        raise KernelUnavailable(
-            f"compile=True needs a C compiler: {compiler!r} was not found "
-            "(set CC, or construct the system with compile=False)"
-        )
-    return compiler
+def compiler_command() -> tuple[str, ...]:
+    """``$CC`` split as a shell splits it (``gcc -O2``, ``ccache gcc``), else ``cc``."""
+    value = _environment("CC")
+    try:
+        command = tuple(shlex.split(value)) if value else ("cc",)
+    except ValueError as error:
+        raise ValueError(f"CC cannot be split into words ({error}): {value!r}") from None
+    return command or ("cc",)
 
 
 def _kernel_flags() -> tuple[str, ...]:
-    override = os.environ.get("SENSITUBE_CFLAGS")
-    return tuple(shlex.split(override)) if override else _KERNEL_FLAGS
+    """``$SENSITUBE_CFLAGS`` (split as a shell splits it) or :data:`_KERNEL_FLAGS`."""
+    value = _environment("SENSITUBE_CFLAGS")
+    try:
+        return tuple(shlex.split(value)) if value else _KERNEL_FLAGS
+    except ValueError as error:
+        raise ValueError(f"SENSITUBE_CFLAGS cannot be split into words ({error}): "
+                         f"{value!r}") from None
+
+
+def _lanes_setting() -> int | None:
+    """``$SENSITUBE_LANES``: a SIMD width in :data:`_LANE_CHOICES`, or ``None`` (unset)."""
+    value = _environment("SENSITUBE_LANES")
+    if not value:
+        return None
+    if not value.isdigit() or int(value) not in _LANE_CHOICES:
+        raise ValueError(f"SENSITUBE_LANES must be one of "
+                         f"{', '.join(map(str, _LANE_CHOICES))} (doubles per SIMD vector), "
+                         f"got {value!r}")
+    return int(value)
+
+
+def _threads(requested: int | None) -> int:
+    """Threads for a simulation batch: ``requested``, else ``$SENSITUBE_THREADS``, else
+    the CPU count."""
+    if requested is not None:
+        return max(int(requested), 1)
+    value = _environment("SENSITUBE_THREADS")
+    if not value:
+        return max(os.cpu_count() or 1, 1)
+    if not value.isdigit() or int(value) < 1:
+        raise ValueError(f"SENSITUBE_THREADS must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+# --------------------------------------------------------------------------- compiler
+def compiler_available() -> bool:
+    """Whether the C compiler (:func:`compiler_command`) is on the ``PATH``."""
+    return shutil.which(compiler_command()[0]) is not None
+
+
+def find_compiler() -> tuple[str, ...]:
+    """The C compiler's command as words (:func:`compiler_command`);
+    :class:`KernelUnavailable` if its program is not on the ``PATH``."""
+    command = compiler_command()
+    if shutil.which(command[0]) is None:
+        origin = f"CC={_environment('CC')!r}" if _environment("CC") else "the default"
+        raise KernelUnavailable(f"no C compiler: {command[0]!r} ({origin}) is not on the PATH "
+                                "(set CC, or SENSITUBE_COMPILE=0)")
+    return command
 
 
 @lru_cache(maxsize=1)
@@ -146,21 +245,13 @@ def _cpu_fingerprint() -> str:
     return "\n".join(parts)
 
 
-@lru_cache(maxsize=1)
-def lanes() -> int:
-    """Doubles per SIMD vector of the kernels: the widest the compiler targets here.
-
-    8 with AVX-512, 4 with AVX, 2 otherwise (``$SENSITUBE_LANES`` overrides). Vectors
-    wider than the hardware's are split by the compiler into slow sequences, so the
-    width follows what ``-march=native`` enables.
-    """
-    if os.environ.get("SENSITUBE_LANES"):
-        return int(os.environ["SENSITUBE_LANES"])
+@lru_cache(maxsize=8)
+def _target_lanes(command: tuple[str, ...], flags: tuple[str, ...]) -> int:
     try:
-        command = [find_compiler(), *_kernel_flags(), "-dM", "-E", "-x", "c", os.devnull]
-        result = subprocess.run(command, capture_output=True, text=True, timeout=60)
+        result = subprocess.run([*command, *flags, "-dM", "-E", "-x", "c", os.devnull],
+                                capture_output=True, text=True, timeout=60)
         macros = result.stdout
-    except (KernelUnavailable, OSError, subprocess.SubprocessError):
+    except (OSError, subprocess.SubprocessError):
         macros = ""
     if "__AVX512F__" in macros:
         return 8
@@ -169,30 +260,372 @@ def lanes() -> int:
     return 2
 
 
-def _build(name: str, source: str, flags: tuple[str, ...], libraries=("-lm",)) -> Path:
-    """Compile ``source`` into ``<cache>/<name>-<hash>.so`` unless it is cached; the path."""
-    compiler = find_compiler()
-    digest = hashlib.sha256("\0".join(
-        (source, compiler, *flags, *libraries, _cpu_fingerprint(), ca.__version__)
-    ).encode()).hexdigest()[:16]
+def lanes() -> int:
+    """Doubles per SIMD vector of the kernels: the widest the compiler targets here.
+
+    8 with AVX-512, 4 with AVX, 2 otherwise (``$SENSITUBE_LANES`` overrides). Vectors
+    wider than the hardware's are split by the compiler into slow sequences, so the
+    width follows what ``-march=native`` enables. The width changes the speed, never
+    the results (see :class:`_Emitter`).
+    """
+    setting = _lanes_setting()
+    if setting is not None:
+        return setting
+    try:
+        command = find_compiler()
+    except KernelUnavailable:
+        return 2
+    return _target_lanes(command, _kernel_flags())
+
+
+def _first_error(log: str) -> str:
+    """The compiler's first error line (else its last line), for a one-line message."""
+    lines = [line.strip() for line in log.splitlines() if line.strip()]
+    errors = [line for line in lines if "error" in line.lower()]
+    return (errors or lines or ["no output"])[0][:300]
+
+
+# --------------------------------------------------------------------------- the cache
+# Trust, as ssh trusts its keys: the cache folder, its parents, and every file loaded
+# from it must belong to this user (or root, for the parents) and must not be writable
+# by group or others (parents may be, with the sticky bit, as /tmp is). A library is
+# loaded only when its content matches the SHA-256 recorded when it was built.
+_OWN_LIBRARY = re.compile(r"sensitube_[A-Za-z0-9_]+-[0-9a-f]{16}\.so")
+_OWN_HASH = re.compile(r"sensitube_[A-Za-z0-9_]+-[0-9a-f]{16}\.so\.sha256")
+#: Scratch files of a compilation: ``.<file>.<host>.<pid>.<thread>.tmp``.
+_OWN_SCRATCH = re.compile(r"\.(sensitube_[A-Za-z0-9_]+-[0-9a-f]{16}\.so(?:\.sha256)?)"
+                          r"\.([A-Za-z0-9_.-]+)\.(\d+)\.(\d+)\.tmp")
+#: Scratch files older than this are swept even when their process cannot be checked
+#: (another host sharing the folder).
+_STALE_S = 24 * 3600.0
+_PRIVATE: list[Path] = []
+_CACHE_LOCK = threading.Lock()
+
+
+def _untrusted(path: Path, info: os.stat_result, what: str) -> str | None:
+    """Why ``path`` (``what``: "folder" or "file") may not be trusted, or ``None``."""
+    uid = os.getuid()
+    if info.st_uid != uid:
+        return f"{what} {path} belongs to uid {info.st_uid}, not to this user (uid {uid})"
+    if info.st_mode & 0o022:
+        return (f"{what} {path} is writable by group or others "
+                f"(mode {stat.S_IMODE(info.st_mode):04o})")
+    return None
+
+
+def cache_problem(directory: Path) -> str | None:
+    """Why the existing folder ``directory`` may not hold kernels, or ``None`` if it may:
+    it is a folder of this user, not writable by group or others, and each of its
+    parents belongs to this user or root and is not writable by others unless sticky."""
+    real = Path(os.path.realpath(directory))
+    try:
+        info = os.stat(real)
+    except OSError as error:
+        return f"folder {directory} cannot be read ({error.strerror})"
+    if not stat.S_ISDIR(info.st_mode):
+        return f"{directory} is not a folder"
+    reason = _untrusted(directory, info, "folder")
+    if reason:
+        return reason
+    for parent in real.parents:
+        info = os.stat(parent)
+        if info.st_uid not in (0, os.getuid()):
+            return f"its parent {parent} belongs to uid {info.st_uid}"
+        if info.st_mode & 0o022 and not info.st_mode & stat.S_ISVTX:
+            return (f"its parent {parent} is writable by group or others without the "
+                    f"sticky bit (mode {stat.S_IMODE(info.st_mode):04o})")
+    return None
+
+
+def _private_cache() -> Path:
+    """A folder of this process only (mode 0700, removed at exit)."""
+    with _CACHE_LOCK:
+        if not _PRIVATE:
+            path = Path(tempfile.mkdtemp(prefix="sensitube-cache-"))
+            atexit.register(shutil.rmtree, path, True)
+            _PRIVATE.append(path)
+        return _PRIVATE[0]
+
+
+def kernel_cache() -> Path:
+    """The folder that kernels are built into and loaded from: :func:`cache_dir`,
+    created with mode 0700 when absent, if :func:`cache_problem` finds nothing wrong
+    with it; otherwise a private folder for this process, with a one-line warning."""
     directory = cache_dir()
-    library = directory / f"{name}-{digest}.so"
-    if library.exists():
-        return library
-    directory.mkdir(parents=True, exist_ok=True)
+    try:
+        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        reason = cache_problem(directory)
+    except OSError as error:
+        reason = f"folder {directory} cannot be created ({error.strerror or error})"
+    if reason is None:
+        return directory
+    private = _private_cache()
+    warn_once(f"kernel cache not used: {reason}; compiling into {private} for this process "
+              "(see docs/performance.md, 'The kernel cache')")
+    return private
+
+
+def _hash_path(library: Path) -> Path:
+    return library.with_name(library.name + ".sha256")
+
+
+def _scratch(path: Path) -> Path:
+    host = re.sub(r"[^A-Za-z0-9_.-]", "_", platform.node() or "host")
+    return path.with_name(f".{path.name}.{host}.{os.getpid()}.{threading.get_ident()}.tmp")
+
+
+def _digest_of(handle) -> str:
+    digest = hashlib.sha256()
+    for block in iter(lambda: handle.read(1 << 20), b""):
+        digest.update(block)
+    return digest.hexdigest()
+
+
+def _open_verified(library: Path) -> tuple[int | None, str | None]:
+    """``(descriptor, None)`` of ``library`` when it is a regular file of this user, not
+    writable by others, whose content has the SHA-256 of its ``.sha256`` file; else
+    ``(None, why)``, ``why`` being ``None`` for a library that is simply absent."""
+    try:
+        descriptor = os.open(library, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except FileNotFoundError:
+        return None, None
+    except OSError as error:
+        return None, f"cannot be opened ({error.strerror})"
+    try:
+        info = os.fstat(descriptor)
+        reason = ("is not a regular file" if not stat.S_ISREG(info.st_mode)
+                  else _untrusted(library, info, "file"))
+        if reason is None:
+            try:
+                recorded_info = os.lstat(_hash_path(library))
+                reason = _untrusted(_hash_path(library), recorded_info, "file")
+                if reason is None:
+                    recorded = _hash_path(library).read_text(encoding="ascii").strip()
+            except FileNotFoundError:
+                reason = "has no recorded hash"
+            except (OSError, UnicodeError) as error:
+                reason = f"has an unreadable hash file ({error})"
+        if reason is None:
+            with os.fdopen(os.dup(descriptor), "rb") as handle:
+                if _digest_of(handle) != recorded:
+                    reason = "does not match the hash recorded when it was built " \
+                             "(corrupt, truncated or replaced)"
+    except OSError as error:
+        reason = f"cannot be read ({error.strerror})"
+    if reason is not None:
+        os.close(descriptor)
+        return None, reason
+    return descriptor, None
+
+
+def _library_path(name: str, source: str, command, flags, libraries) -> Path:
+    digest = hashlib.sha256("\0".join(
+        (source, *command, *flags, *libraries, _cpu_fingerprint(), ca.__version__)
+    ).encode()).hexdigest()[:16]
+    return kernel_cache() / f"{name}-{digest}.so"
+
+
+def _compile(name: str, source: str, command, flags, libraries, library: Path) -> None:
+    """Compile ``source`` into ``library`` and record its hash, both written to scratch
+    names and renamed into place (the hash first), so no process reads half a file."""
     with tempfile.TemporaryDirectory() as scratch:
         path = Path(scratch, f"{name}.c")
         path.write_text(source)
-        partial = directory / f".{library.name}.{os.getpid()}.{threading.get_ident()}.tmp"
-        result = subprocess.run(
-            [compiler, *flags, *_SHARED, str(path), "-o", str(partial), *libraries],
-            capture_output=True, text=True,
-        )
-        if result.returncode != 0:
+        partial = _scratch(library)
+        try:
+            result = subprocess.run(
+                [*command, *flags, *_SHARED, str(path), "-o", str(partial), *libraries],
+                capture_output=True, text=True,
+            )
+        except OSError as error:
+            raise KernelUnavailable(f"compiling {name} failed: cannot run {command[0]!r} "
+                                    f"({error.strerror})") from None
+        if result.returncode != 0 or not partial.exists():
             partial.unlink(missing_ok=True)
-            raise KernelUnavailable(f"compiling {name} failed:\n{result.stderr[-2000:]}")
+            error = KernelUnavailable(f"compiling {name} failed ({command[0]} exit "
+                                      f"{result.returncode}): {_first_error(result.stderr)}")
+            error.log = result.stderr  # the whole compiler output, for debugging
+            raise error
+        os.chmod(partial, stat.S_IMODE(os.stat(partial).st_mode) & ~0o022)
+        with open(partial, "rb") as handle:
+            digest = _digest_of(handle)
+        recorded = _scratch(_hash_path(library))
+        descriptor = os.open(recorded, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        with os.fdopen(descriptor, "w", encoding="ascii") as handle:
+            handle.write(digest + "\n")
+        os.replace(recorded, _hash_path(library))
         os.replace(partial, library)
-    return library
+
+
+#: Libraries loaded by this process, by path and loader: loaded (and checked) once.
+_LOADED: dict[tuple[Path, str], object] = {}
+#: Descriptors behind the ``/proc/self/fd/N`` names of loaded libraries. They stay
+#: open, so that no later library gets the same name (the dynamic loader recognises
+#: libraries by name).
+_OPEN_DESCRIPTORS: list[int] = []
+
+
+def _load(name: str, source: str, flags: tuple[str, ...], loader=None,
+          libraries=("-lm",)):
+    """The library of ``source``, loaded by ``loader(path)`` (default ``ctypes.CDLL``).
+
+    From the cache when it passes :func:`_open_verified`, else (re)compiled first, with
+    a one-line warning when a library was there but could not be trusted. What is loaded
+    is the verified file itself (through its open descriptor where ``/proc/self/fd``
+    exists), so it cannot be swapped between the check and the load."""
+    command = find_compiler()
+    library = _library_path(name, source, command, flags, libraries)
+    key = (library, "ctypes" if loader is None else name)
+    with _CACHE_LOCK:
+        if key in _LOADED:
+            return _LOADED[key]
+    descriptor, reason = _open_verified(library)
+    if descriptor is None:
+        if reason is not None:
+            warn_once(f"cached kernel {library} {reason}; rebuilding it")
+        _compile(name, source, command, flags, libraries, library)
+        descriptor, reason = _open_verified(library)
+        if descriptor is None:
+            raise KernelUnavailable(f"the kernel just built at {library} {reason}")
+        evict(library.parent, keep=library)
+    else:
+        try:  # the modification time is the last use, for the size cap
+            os.utime(library)
+        except OSError:
+            pass
+    proc = f"/proc/self/fd/{descriptor}"
+    through_descriptor = os.path.exists(proc)
+    try:
+        loaded = (loader or ctypes.CDLL)(proc if through_descriptor else str(library))
+    except BaseException:
+        os.close(descriptor)
+        raise
+    with _CACHE_LOCK:
+        if through_descriptor:
+            _OPEN_DESCRIPTORS.append(descriptor)
+        else:
+            os.close(descriptor)
+        return _LOADED.setdefault(key, loaded)
+
+
+class CacheEntry(NamedTuple):
+    """A library of the kernel cache: its path, size in bytes (with its hash file) and
+    last use (modification time, seconds since the epoch)."""
+
+    path: Path
+    size: int
+    last_used: float
+
+
+def cache_entries(directory: Path) -> list[CacheEntry]:
+    """sensitube's libraries in ``directory``, least recently used first (other files
+    are never listed)."""
+    entries = []
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return []
+    for name in names:
+        if not _OWN_LIBRARY.fullmatch(name):
+            continue
+        path = Path(directory, name)
+        try:
+            info = os.lstat(path)
+        except OSError:
+            continue
+        size = info.st_size
+        try:
+            size += os.lstat(_hash_path(path)).st_size
+        except OSError:
+            pass
+        entries.append(CacheEntry(path, size, info.st_mtime))
+    return sorted(entries, key=lambda entry: (entry.last_used, entry.path.name))
+
+
+def _remove(path: Path) -> int | None:
+    """Remove one of sensitube's files if it is a regular file of this user; its size,
+    or ``None`` when it was left."""
+    try:
+        info = os.lstat(path)
+        if info.st_uid != os.getuid() or not stat.S_ISREG(info.st_mode):
+            return None
+        path.unlink()
+        return info.st_size
+    except OSError:
+        return None
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def sweep_scratch(directory: Path) -> int:
+    """Remove the scratch files of compilations whose process is gone (on this host),
+    or older than a day; the bytes freed."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "_", platform.node() or "host")
+    freed = 0
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return 0
+    for name in names:
+        match = _OWN_SCRATCH.fullmatch(name)
+        if not match:
+            continue
+        path = Path(directory, name)
+        try:
+            age = time.time() - os.lstat(path).st_mtime
+        except OSError:
+            continue
+        dead = match.group(2) == host and not _process_alive(int(match.group(3)))
+        if dead or age > _STALE_S:
+            freed += _remove(path) or 0
+    return freed
+
+
+def evict(directory: Path, keep: Path | None = None, limit: float | None = None) -> int:
+    """Keep sensitube's libraries in ``directory`` within ``limit`` bytes (default
+    :func:`cache_limit_bytes`) by removing the least recently used ones (never ``keep``),
+    and sweep dead scratch files; the number of libraries removed."""
+    limit = cache_limit_bytes() if limit is None else limit
+    sweep_scratch(directory)
+    entries = cache_entries(directory)
+    total = sum(entry.size for entry in entries)
+    removed = 0
+    for entry in entries:
+        if total <= limit:
+            break
+        if keep is not None and entry.path == keep:
+            continue
+        if _remove(entry.path) is not None:
+            _remove(_hash_path(entry.path))
+            total -= entry.size
+            removed += 1
+    return removed
+
+
+def clear_cache(directory: Path) -> tuple[int, int]:
+    """Remove sensitube's own files from ``directory``: libraries, hash files and the
+    scratch files of dead compilations, of this user only; nothing else in the folder
+    is touched. ``(files removed, bytes freed)``."""
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return 0, 0
+    files = freed = 0
+    for name in names:
+        if _OWN_LIBRARY.fullmatch(name) or _OWN_HASH.fullmatch(name):
+            size = _remove(Path(directory, name))
+            if size is not None:
+                files, freed = files + 1, freed + size
+    scratch = sweep_scratch(directory)
+    return files, freed + scratch
 
 
 def compiled(function: ca.Function) -> ca.Function:
@@ -203,7 +636,8 @@ def compiled(function: ca.Function) -> ca.Function:
         generator.add(function)
         generator.generate(scratch + os.sep)
         source = Path(scratch, f"{name}.c").read_text()
-    return ca.external(name, str(_build(name, source, _FLAGS)))
+    label = "sensitube_casadi_" + re.sub(r"[^A-Za-z0-9_]", "_", name)
+    return _load(label, source, _FLAGS, loader=lambda path: ca.external(name, path))
 
 
 # --------------------------------------------------------------------------- the instruction list
@@ -381,6 +815,9 @@ _CHAINS = 4
 #: Cost of a scalar product relative to one vector FMA per tangent vector, for the
 #: elimination (measured: flat between 0.25 and 2).
 _SCALAR_WEIGHT = 1.0
+#: The vector width (doubles) that the elimination's cost assumes, whatever the
+#: kernel's own width (the AVX-512 width, for which the weights were measured).
+_COST_WIDTH = 8
 
 
 class _Coefficient:
@@ -422,16 +859,16 @@ class _Emitter:
     """
 
     def __init__(self, program: StageProgram, mode: str, columns: int = 1,
-                 parameter_columns: int = 0, scalar_weight: float = 1.0):
+                 parameter_columns: int = 0, scalar_weight: float = 1.0, width: int = 2):
         self.program, self.mode, self.scalar_weight = program, mode, scalar_weight
         # Column blocks: NVF full vectors, then a narrower tail; blocks past the
         # parameter columns carry no parameter tangents.
-        width = lanes()
         self.full_blocks, tail = divmod(max(columns, 1), width)
         self.tail = 1 << (tail - 1).bit_length() if tail else 0
         if self.tail == width:  # as wide as a vector: a whole block
             self.full_blocks, self.tail, tail = self.full_blocks + 1, 0, 0
         self.vectors = self.full_blocks + (tail > 0)
+        self.columns = max(columns, 1)
         self.parameter_blocks = -(-parameter_columns // width)
         values = program.values
         self.varying = [bool(v[3] & (_X | _R)) for v in values]
@@ -625,7 +1062,9 @@ class _Emitter:
         for b, edges in graph.items():
             for a in edges:
                 users.setdefault(a, set()).add(b)
-        weight, vectors = self.scalar_weight, self.vectors
+        # The cost counts vectors of a fixed width, not of this kernel's: the same
+        # elimination, hence bitwise the same arithmetic, for every SIMD width.
+        weight, vectors = self.scalar_weight, -(-self.columns // _COST_WIDTH)
 
         def cost(v) -> float:
             inputs, outputs = graph[v], users.get(v, ())
@@ -664,13 +1103,21 @@ class _Emitter:
                     users[a].discard(v)
                 changed = True
 
-    def _dot(self, edges, fma, fnma, where) -> str:
-        """``sum factor * tangent`` over ``edges``: FMA chains, long sums split in chains."""
+    def _dot(self, edges, zeros, fma, fnma, where) -> str:
+        """``sum factor * tangent`` over ``edges``: FMA chains, long sums split in chains.
+
+        The chains are formed from all the edges, and then the terms whose tangent is
+        known to be zero in this block (``zeros``) are left out. Leaving out an exact
+        zero does not change a correctly rounded FMA chain or a sum (up to the sign of
+        a zero), so a column gets bitwise the same tangent in every kind of block: the
+        results do not depend on the SIMD width, which decides the blocks."""
         chains = 1 if len(edges) <= _CHAIN else min(_CHAINS, -(-len(edges) // _CHAIN))
         partial = []
         for c in range(chains):
             expression = ""
             for source, factor in edges[c::chains]:
+                if source in zeros:
+                    continue
                 t = self._ref(source, where)
                 if not expression:
                     expression = t if factor.name is None else f"{factor.name} * {t}"
@@ -682,8 +1129,8 @@ class _Emitter:
                     fused = fnma if factor.negative else fma
                     expression = f"{fused}({factor.name}, {t}, {expression})"
             partial.append(expression)
-        while len(partial) > 1:  # add the chains pairwise
-            partial = [f"({a}) + ({b})" if b else a
+        while len(partial) > 1:  # add the chains pairwise (an empty chain adds zero)
+            partial = [f"({a}) + ({b})" if a and b else a or b
                        for a, b in zip(partial[::2], partial[1::2] + [""])]
         return partial[0]
 
@@ -704,12 +1151,11 @@ class _Emitter:
         lines = []
         live = {}
         for k in sorted(self._graph):
-            edges = [(source, factor) for source, factor in self._graph[k].items()
-                     if source not in zeros]
-            if edges:
-                live[k] = edges
-            else:
+            edges = list(self._graph[k].items())
+            if all(source in zeros for source, _ in edges):
                 zeros.add(k)
+            else:
+                live[k] = edges
         # Output rows that are tangent-carrying values: a row may be a state itself (a
         # pass-through, ``dq_i/dt = q_j``), whose tangent is a seed.
         rows = {}
@@ -718,7 +1164,8 @@ class _Emitter:
                 k = self.program.outputs.get(row)
                 if k is not None and self.tangent[k] and k not in zeros:
                     rows[row] = k
-        read = [source for edges in live.values() for source, _ in edges] + list(rows.values())
+        read = [source for edges in live.values() for source, _ in edges
+                if source not in zeros] + list(rows.values())
         seeds = sorted({self._names[source][1] for source in read
                         if self._names[source][0] == "seed"})
         for n in seeds:  # the stage's input S + h K, formed as it is read
@@ -726,7 +1173,7 @@ class _Emitter:
                                                     if where == "tail" else
                                                     f"Sb[{n} * NV + j] + hK * Kp[{n} * NV + j];"))
         for k, edges in live.items():
-            lines.append(f"const {kind} t{k} = {self._dot(edges, fma, fnma, where)};")
+            lines.append(f"const {kind} t{k} = {self._dot(edges, zeros, fma, fnma, where)};")
         if self._phase == "stage":
             n_x = self.program.n_x
             for row in range(n_x + self.program.n_u):
@@ -840,8 +1287,8 @@ static inline void copy_row(double* dst, const double* src, int n) {
    Pi/Psi (state rows), Pi_xi/Psi_xi (controller rows) and Theta/Phi (inputs):
    tracked column c < ncp is parameter column[c], the others initial state column[c];
    untracked columns are zeros. prefix says whether column[] counts 0, 1, ... within
-   each kind (then complete rows are copied as they are). Returns whether x and S are
-   finite. */
+   each kind (then complete rows are copied as they are). Returns whether x, S, u and
+   du are all finite. */
 static int grid_point(int k, const double* x, const vec* S, const double* u, const vec* du,
     const int* column, int ncp, int ncols, int prefix, double* X, double* U, double* Pi,
     double* Psi, double* Pi_xi, double* Psi_xi, double* Theta, double* Phi) {
@@ -858,7 +1305,14 @@ static int grid_point(int k, const double* x, const vec* S, const double* u, con
     for (c = 0; c < TW; c++) check_tail += ((const double*)&S[i * NV + NVF])[c] * 0.0;
 #endif
   }
-  for (i = 0; i < NU; i++) U[(size_t)k * NU + i] = u[i];
+  for (i = 0; i < NU; i++) {
+    U[(size_t)k * NU + i] = u[i];
+    check_tail += u[i] * 0.0;
+    for (size_t j = 0; j < NVF; j++) check += du[i * NV + j] * 0.0;
+#if TW
+    for (c = 0; c < TW; c++) check_tail += ((const double*)&du[i * NV + NVF])[c] * 0.0;
+#endif
+  }
   for (i = 0; i < NX + NU; i++) {
     const double* row = (const double*)(i < NX ? S + i * NV : du + (i - NX) * NV);
     double *P, *Q;
@@ -894,7 +1348,7 @@ static int grid_point(int k, const double* x, const vec* S, const double* u, con
 }
 
 /* RK4 of the closed loop and of the tracked sensitivity columns; the first grid step
-   with a non-finite state or sensitivity, or -1 (-2: out of memory). */
+   with a non-finite state, input or sensitivity, or -1 (-2: out of memory). */
 int sensitube_propagate(const double* x0, const double* S0, const double* RR, const double* p,
     const double* pseed0, double dt, int N, const int* column, int ncp, int ncols,
     double* X, double* U, double* Pi, double* Psi, double* Pi_xi, double* Psi_xi,
@@ -968,7 +1422,7 @@ static __attribute__((noinline)) void stage(const vec* x, const double* r, const
 }
 
 /* Lane groups [g0, g1) of a batch of B runs; bad[b] is the first grid step with a
-   non-finite state of run b, or -1. */
+   non-finite state or input of run b, or -1. */
 void sensitube_simulate(const double* X0, const double* RR, const double* P, const double* PC,
     double dt, int N, int B, int g0, int g1, double* X, double* U, int* bad) {
   hoist_t* H = (hoist_t*)st_alloc(sizeof(hoist_t));
@@ -998,6 +1452,7 @@ void sensitube_simulate(const double* X0, const double* RR, const double* P, con
       stage(x, r0, H, k1, u);
       vec check = splat(0.0);
       for (i = 0; i < NX; i++) check += x[i] * 0.0;
+      for (i = 0; i < NU; i++) check += u[i] * 0.0;
       for (l = 0; l < LANES; l++) {
         if (!live[l]) continue;
         size_t b = (size_t)lane_run[l];
@@ -1026,9 +1481,10 @@ def sensitivity_source(program: StageProgram, n_q: int, columns: int,
                        parameter_columns: int) -> str:
     """C source of the sensitivity kernel for ``columns`` tracked columns, the first
     ``parameter_columns`` of them parameters, the others initial states."""
-    emitter = _Emitter(program, "sens", columns, parameter_columns, _SCALAR_WEIGHT)
+    width = lanes()
+    emitter = _Emitter(program, "sens", columns, parameter_columns, _SCALAR_WEIGHT, width)
     helpers, prepare, stage = emitter.source()
-    return _PRELUDE % {"lanes": lanes()} + _SENS_TEMPLATE % dict(
+    return _PRELUDE % {"lanes": width} + _SENS_TEMPLATE % dict(
         nx=program.n_x, nq=n_q, nu=program.n_u, nr=program.n_r, np=program.n_p,
         nv=emitter.vectors, nvf=emitter.full_blocks, tw=emitter.tail,
         nhv=max(len(emitter.hoisted), 1), nht=max(len(emitter.hoisted), 1),
@@ -1036,11 +1492,13 @@ def sensitivity_source(program: StageProgram, n_q: int, columns: int,
         helpers=helpers, prepare=prepare, stage=stage)
 
 
-def simulation_source(program: StageProgram) -> str:
-    """C source of the batched simulation kernel (:func:`lanes` runs per vector)."""
-    emitter = _Emitter(program, "sim")
+def simulation_source(program: StageProgram, width: int | None = None) -> str:
+    """C source of the batched simulation kernel, ``width`` runs per vector (default
+    :func:`lanes`)."""
+    width = lanes() if width is None else width
+    emitter = _Emitter(program, "sim", width=width)
     helpers, prepare, stage = emitter.source()
-    return _PRELUDE % {"lanes": lanes()} + _SIM_TEMPLATE % dict(
+    return _PRELUDE % {"lanes": width} + _SIM_TEMPLATE % dict(
         nx=program.n_x, nu=program.n_u, nr=max(program.n_r, 0), np=program.n_p,
         nhv=max(len(emitter.hoisted), 1), nhw=max(len(emitter.hoisted_lanes), 1),
         helpers=helpers, prepare=prepare, stage=stage)
@@ -1060,13 +1518,6 @@ def _pool() -> ThreadPoolExecutor:
             _POOL = ThreadPoolExecutor(max_workers=max(os.cpu_count() or 1, 1),
                                        thread_name_prefix="sensitube")
         return _POOL
-
-
-def _threads(requested: int | None) -> int:
-    if requested is not None:
-        return max(int(requested), 1)
-    env = os.environ.get("SENSITUBE_THREADS")
-    return max(int(env), 1) if env else max(os.cpu_count() or 1, 1)
 
 
 def _checked(*arrays, dtype=np.float64) -> list[int]:
@@ -1105,7 +1556,7 @@ class SensitivityKernel:
         self.columns, self.parameter_columns = columns, parameter_columns
         name = f"sensitube_propagate_{program.digest()}_{columns}_{parameter_columns}"
         source = sensitivity_source(program, n_q, columns, parameter_columns)
-        self._library = ctypes.CDLL(str(_build(name, source, _kernel_flags())))
+        self._library = _load(name, source, _kernel_flags())
         run = self._library.sensitube_propagate
         run.restype = ctypes.c_int
         run.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int, ctypes.c_void_p,
@@ -1132,8 +1583,9 @@ class SimulationKernel:
     def __init__(self, program: StageProgram):
         self.program = program
         name = f"sensitube_simulate_{program.digest()}"
-        self._library = ctypes.CDLL(str(_build(name, simulation_source(program),
-                                               _kernel_flags())))
+        #: Runs per SIMD vector (fixed when the kernel is written).
+        self.lanes = lanes()
+        self._library = _load(name, simulation_source(program, self.lanes), _kernel_flags())
         run = self._library.sensitube_simulate
         run.restype = None
         run.argtypes = [_DOUBLES, _DOUBLES, _DOUBLES, _DOUBLES, ctypes.c_double, ctypes.c_int,
@@ -1146,7 +1598,7 @@ class SimulationKernel:
         X = np.empty((batch, n_steps + 1, self.program.n_x))
         U = np.empty((batch, n_steps + 1, self.program.n_u))
         bad = np.full(batch, -1, dtype=np.int32)
-        groups = -(-batch // lanes())
+        groups = -(-batch // self.lanes)
         count = min(_threads(threads), groups)
         args = (x0, stages, P, P_c, float(dt), int(n_steps), batch)
         if count <= 1:

@@ -6,6 +6,8 @@ of object) with a message that names the argument and says what was expected.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
 
@@ -44,10 +46,13 @@ def as_batch(name: str, value, size: int) -> tuple[np.ndarray, bool]:
 
 
 def as_positive_float(name: str, value) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError) as error:
-        raise TypeError(f"{name} must be a number, got {type(value).__name__}") from error
+    """A finite real number > 0 (an int, float or numpy scalar; not a bool or a string)."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or not (
+            isinstance(value, (numbers.Real, np.integer, np.floating))
+            or (isinstance(value, np.ndarray) and value.ndim == 0
+                and value.dtype.kind in "iuf")):
+        raise TypeError(f"{name} must be a real number, got {type(value).__name__} {value!r}")
+    number = float(value)
     if not np.isfinite(number) or number <= 0.0:
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     return number
@@ -59,6 +64,44 @@ def as_count(name: str, value, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value}")
     return int(value)
+
+
+def as_index(name: str, value, stop: int) -> int:
+    """An integer ``0 <= value < stop`` (negative indices are refused, not wrapped)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer in [0, {stop}), got {value!r}")
+    if not 0 <= value < stop:
+        raise ValueError(f"{name} must lie in [0, {stop}), got {value}")
+    return int(value)
+
+
+#: Relative tolerance of the checks that a matrix is symmetric and PSD.
+_PSD_TOLERANCE = 1e-10
+
+
+def as_weights(name: str, value, m: int) -> np.ndarray:
+    """``W``: a length-``m`` vector of entries >= 0 (a diagonal), or an ``(m, m)``
+    symmetric positive semi-definite matrix (to a relative ``1e-10``)."""
+    W = as_finite_array(name, value)
+    if W.ndim == 1:
+        if W.shape[0] != m:
+            raise ValueError(f"{name} must have length m = {m} (columns of G), got {W.shape[0]}")
+        if np.any(W < 0):
+            raise ValueError(f"{name} must be >= 0 (squared maximum deviations), "
+                             f"got {W.min()!r} at index {int(np.argmin(W))}")
+        return W
+    if W.shape != (m, m):
+        raise ValueError(f"{name} must be a length-{m} vector or an ({m}, {m}) matrix, "
+                         f"got shape {W.shape}")
+    scale = max(1.0, float(np.abs(W).max(initial=0.0)))
+    if not np.allclose(W, W.T, rtol=_PSD_TOLERANCE, atol=1e-14 * scale):
+        raise ValueError(f"{name} must be symmetric, got an asymmetry of "
+                         f"{np.abs(W - W.T).max():.3g}")
+    eigenvalues = np.linalg.eigvalsh(W)
+    if eigenvalues[0] < -_PSD_TOLERANCE * max(1.0, eigenvalues[-1]):
+        raise ValueError(f"{name} must be positive semi-definite, got smallest eigenvalue "
+                         f"{eigenvalues[0]:.3g}")
+    return W
 
 
 def as_nonnegative_vector(name: str, value, size: int) -> np.ndarray:

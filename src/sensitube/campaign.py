@@ -105,5 +105,6 @@ def simulate_rows(system: ClosedLoopSystem, q0, p, p_controller, stages, dt, n_s
     try:
         x, u = system.simulate_stages(x0, p, p_controller, stages, dt, n_steps)
     except DivergenceError as error:
-        raise DivergenceError(error.step, error.time, offset + (error.sample or 0)) from None
+        raise DivergenceError(error.step, error.time, offset + (error.sample or 0),
+                              error.quantity) from None
     return np.ascontiguousarray(x[..., : system.n_q]), u

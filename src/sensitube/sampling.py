@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validation import as_count, as_finite_array, as_nonnegative_vector
+from ._validation import as_count, as_finite_array, as_nonnegative_vector, as_weights
 
 __all__ = ["sample_ellipsoid", "linear_worst_case", "WorstCase"]
 
@@ -80,18 +80,17 @@ def linear_worst_case(G, W, n) -> WorstCase:
     ----------
     G : array (rows, m)
     W : array (m,) or (m, m)
+        Squared maximum deviations (>= 0), or a symmetric PSD matrix.
     n : array (rows,)
     """
     G = as_finite_array("G", G)
     if G.ndim != 2:
         raise ValueError(f"G must have shape (rows, m), got {G.shape}")
-    W = as_finite_array("W", W)
+    W = as_weights("W", W, G.shape[1])
     n = as_finite_array("n", n).reshape(-1)
     if n.size != G.shape[0]:
         raise ValueError(f"n must have length {G.shape[0]} (rows of G), got {n.size}")
     root = _sqrt_psd(W)
-    if root.shape != (G.shape[1],) * 2:
-        raise ValueError(f"W must be a length-{G.shape[1]} vector or square matrix, got {W.shape}")
     gradient = root @ G.T @ n
     scale = np.abs(gradient).max(initial=0.0)
     if scale > 0:  # normalise the scaled vector: its square cannot underflow

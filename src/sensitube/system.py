@@ -57,9 +57,7 @@ only trace with ``MX``, the evaluation falls back to those CasADi functions.
 from __future__ import annotations
 
 import math
-import os
 import threading
-import warnings
 from collections.abc import Callable
 from functools import cached_property
 
@@ -84,27 +82,51 @@ _KERNEL_LOCK = threading.RLock()
 
 
 class DivergenceError(RuntimeError):
-    """The closed loop produced a non-finite state.
+    """The closed loop produced a non-finite state, input or sensitivity.
 
     Attributes
     ----------
     step : int
-        Index of the first grid time whose state is not finite.
+        Index of the first grid time with a non-finite value.
     time : float
         The corresponding time in seconds.
     sample : int or None
         Batch index of the first diverging sample, for batched simulations.
+    quantity : str
+        What was not finite first at that step: ``"state"``, ``"input"``, ``"state
+        sensitivity"`` or ``"input sensitivity"``.
     """
 
-    def __init__(self, step: int, time: float, sample: int | None = None):
-        self.step, self.time, self.sample = step, time, sample
+    def __init__(self, step: int, time: float, sample: int | None = None,
+                 quantity: str = "state"):
+        self.step, self.time, self.sample, self.quantity = step, time, sample, quantity
         where = "" if sample is None else f" for sample {sample}"
         super().__init__(
-            f"closed loop diverged{where}: non-finite state at step {step} (t = {time:.4g} s)"
+            f"closed loop diverged{where}: non-finite {quantity} at step {step} "
+            f"(t = {time:.4g} s)"
         )
 
     def __reduce__(self):  # picklable, e.g. raised on a dask worker
-        return type(self), (self.step, self.time, self.sample)
+        return type(self), (self.step, self.time, self.sample, self.quantity)
+
+
+def _first_non_finite(fields: dict, dt: float, batched: bool) -> DivergenceError | None:
+    """The :class:`DivergenceError` of the earliest non-finite value in ``fields``
+    (name -> array ``(B, N+1, ...)``, in the order of precedence at a step), or ``None``."""
+    first = None
+    for quantity, array in fields.items():
+        bad = ~np.all(np.isfinite(array.reshape(array.shape[0], array.shape[1], -1)), axis=2)
+        if not bad.any():
+            continue
+        steps = np.where(bad.any(axis=0))[0]
+        step = int(steps[0])
+        sample = int(np.flatnonzero(bad[:, step])[0])
+        if first is None or (step, sample) < first[:2]:
+            first = (step, sample, quantity)
+    if first is None:
+        return None
+    step, sample, quantity = first
+    return DivergenceError(step, step * dt, sample if batched else None, quantity)
 
 
 def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -201,7 +223,7 @@ class ClosedLoopSystem:
         self.input_names = check_names("input_names", input_names, self.n_u, "u")
         self.parameter_names = check_names("parameter_names", parameter_names, self.n_p, "p")
         if compile is None:
-            compile = {"1": True, "0": False}.get(os.environ.get("SENSITUBE_COMPILE", "").strip())
+            compile = _codegen.compile_setting()
         #: ``True``, ``False`` or ``None`` (automatic), as requested (see above).
         self.compile = None if compile is None else bool(compile)
         try:
@@ -209,7 +231,12 @@ class ClosedLoopSystem:
         except (TypeError, ValueError):
             raise
         except Exception:  # an MX-only construct in a user callable
-            self._build(dynamics, control, controller_dynamics, ca.MX)
+            try:
+                self._build(dynamics, control, controller_dynamics, ca.MX)
+            except (TypeError, ValueError):
+                raise
+            except Exception as error:
+                raise self._size_error(dynamics, control, controller_dynamics, error) from error
 
     # ------------------------------------------------------------------ symbolic model
     @property
@@ -241,6 +268,40 @@ class ClosedLoopSystem:
         #: ``h(x, r, p_n) -> u``: the control law.
         self.control_law = ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"], ["u"])
         self._kind = kind
+
+    def _size_error(self, dynamics, control, controller_dynamics, error: Exception):
+        """A ``ValueError`` naming the size that is too small for a callable that reads
+        beyond one of its arguments (found by tracing it again with that argument
+        enlarged); ``error`` itself when no single size explains the failure."""
+        sizes = {"q": ("n_q", self.n_q), "xi": ("n_xi", self.n_xi), "r": ("n_r", self.n_r),
+                 "p": ("n_p", self.n_p), "u": ("n_u", self.n_u)}
+        callables = (("control", control, ("q", "xi", "r", "p")),
+                     ("dynamics", dynamics, ("q", "u", "p")),
+                     ("controller_dynamics", controller_dynamics, ("q", "xi", "r", "p")))
+        for kind in (ca.SX, ca.MX):
+            for name, function, arguments in callables:
+                if function is None:
+                    continue
+
+                def traces(enlarged=None):
+                    symbols = [kind.sym(a, sizes[a][1] + (64 if a == enlarged else 0))
+                               for a in arguments]
+                    try:
+                        _call(function, *symbols)
+                    except Exception:
+                        return False
+                    return True
+
+                if traces():
+                    continue
+                for argument in arguments:
+                    if traces(argument):
+                        size, value = sizes[argument]
+                        detail = str(error).strip().splitlines()[-1][:200]
+                        return ValueError(
+                            f"{size} = {value} is too small for {name}: it reads beyond its "
+                            f"argument {argument} of length {value} ({detail})")
+        return error
 
     def _symbols(self):
         kind = self._kind
@@ -368,14 +429,20 @@ class ClosedLoopSystem:
                 # Compile the simulation kernel now, so a failure falls back here.
                 self._simulation_kernel = _codegen.SimulationKernel(program)
             except _codegen.KernelUnavailable as error:
-                if self.compile:
-                    raise RuntimeError(f"compile=True: {error}") from error
-                if "failed" in str(error):  # a compiler that does not work is news
-                    warnings.warn(f"sensitube: evaluating through CasADi: {error}",
-                                  RuntimeWarning, stacklevel=3)
                 self._kernel_error = str(error)
+                self._without_kernels(error)
                 program = None
         return program
+
+    def _without_kernels(self, error: Exception) -> None:
+        """Evaluate through CasADi instead of the kernels: an error when they were
+        required (``compile=True``), else one warning line."""
+        if self.compile:
+            raise _codegen.KernelsRequired(
+                f"compile=True (or SENSITUBE_COMPILE=1) needs the C kernels, but {error}"
+            ) from None
+        _codegen.warn_once(f"evaluating through CasADi's virtual machine, much slower than "
+                           f"the C kernels: {error}")
 
     def _sensitivity_kernel(self, columns: int, parameter_columns: int):
         """The kernel for this column layout, or ``None`` (then CasADi evaluates)."""
@@ -387,11 +454,7 @@ class ClosedLoopSystem:
                     try:
                         kernels[key] = _codegen.SensitivityKernel(self._program, self.n_q, *key)
                     except _codegen.KernelUnavailable as error:
-                        if self.compile:
-                            raise RuntimeError(f"compile=True: {error}") from error
-                        if "failed" in str(error):
-                            warnings.warn(f"sensitube: propagating through CasADi: {error}",
-                                          RuntimeWarning, stacklevel=4)
+                        self._without_kernels(error)
                         kernels[key] = None
         return kernels[key]
 
@@ -483,14 +546,13 @@ class ClosedLoopSystem:
     def _check_horizon(self, dt, n_steps):
         return as_positive_float("dt", dt), as_count("n_steps", n_steps)
 
-    def _check_divergence(self, states: np.ndarray, dt: float):
-        """Raise :class:`DivergenceError` at the first non-finite state (batch, time, ...)."""
-        finite = np.all(np.isfinite(states.reshape(states.shape[0], states.shape[1], -1)), axis=2)
-        if finite.all():
-            return
-        sample, step = np.argwhere(~finite)[np.argmin(np.argwhere(~finite)[:, 1])]
-        raise DivergenceError(int(step), float(step * dt), int(sample) if states.shape[0] > 1
-                              else None)
+    @staticmethod
+    def _check_divergence(fields: dict, dt: float, batched: bool = False):
+        """Raise :class:`DivergenceError` at the first non-finite value of ``fields``
+        (quantity -> array ``(B, N+1, ...)``)."""
+        error = _first_non_finite(fields, dt, batched)
+        if error is not None:
+            raise error
 
     def _selection(self, name: str, value, size: int) -> np.ndarray:
         """Indices ``0 <= i < size`` from ``None`` (all), a boolean mask or indices."""
@@ -585,12 +647,14 @@ class ClosedLoopSystem:
         bad = kernel.run(x0, stages, p, dt, n_steps, seeds, block, offsets[:-1])
         if bad == -2:
             raise MemoryError("propagate: the kernel could not allocate its work space")
-        if bad >= 0:
-            raise DivergenceError(bad, bad * dt)
         outputs = {name: block[a:b].reshape(shape) for (name, shape), a, b
                    in zip(shapes.items(), offsets[:-1], offsets[1:])}
         x = outputs.pop("q")
         outputs.update(q=x[:, :n_q], xi=x[:, n_q:])
+        if bad >= 0:  # rows up to the bad step are written: name what went wrong there
+            self._check_divergence(self._divergence_fields(
+                {name: value[: bad + 1] for name, value in outputs.items()}), dt)
+            raise DivergenceError(bad, bad * dt)
         return outputs
 
     def _propagate_casadi(self, x0, p, stages, dt, n_steps, columns_p, columns_q) -> dict:
@@ -605,17 +669,32 @@ class ClosedLoopSystem:
         kept = np.zeros(self.n_gamma, dtype=bool)
         kept[columns_p] = kept[n_p + columns_q] = True
         S[:, :, ~kept] = 0.0
-        self._check_divergence(np.concatenate([x[None], S.reshape(1, n_steps + 1, -1)], 2), dt)
         grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
         inputs = self.input_function.map(n_steps + 1)
-        U, dU = inputs(x.T, ca.DM(S.transpose(1, 0, 2).reshape(self.n_x, -1)), grid_refs.T, p)
+        with np.errstate(invalid="ignore", over="ignore"):
+            U, dU = inputs(x.T, ca.DM(S.transpose(1, 0, 2).reshape(self.n_x, -1)),
+                           grid_refs.T, p)
         dU = np.array(dU).reshape(self.n_u, n_steps + 1, self.n_gamma).transpose(1, 0, 2)
-        return dict(
+        fields = dict(
             q=x[:, :n_q], xi=x[:, n_q:], u=np.array(U).T,
             Pi=S[:, :n_q, :n_p], Psi=S[:, :n_q, n_p:],
             Pi_xi=S[:, n_q:, :n_p], Psi_xi=S[:, n_q:, n_p:],
             Theta=dU[:, :, :n_p], Phi=dU[:, :, n_p:],
         )
+        self._check_divergence(self._divergence_fields(fields), dt)
+        return fields
+
+    @staticmethod
+    def _divergence_fields(fields: dict) -> dict:
+        """The arrays of a propagated trajectory by quantity, for
+        :meth:`_check_divergence` (a leading batch axis of 1)."""
+        x = np.concatenate([fields["q"], fields["xi"]], axis=1)
+        S = np.concatenate([fields[name].reshape(x.shape[0], -1)
+                            for name in ("Pi", "Psi", "Pi_xi", "Psi_xi")], axis=1)
+        dU = np.concatenate([fields["Theta"].reshape(x.shape[0], -1),
+                             fields["Phi"].reshape(x.shape[0], -1)], axis=1)
+        return {"state": x[None], "state sensitivity": S[None], "input": fields["u"][None],
+                "input sensitivity": dU[None]}
 
     def simulate(self, q0, p, reference, dt: float, n_steps: int, p_controller=None,
                  xi0=None) -> Trajectory:
@@ -686,17 +765,20 @@ class ClosedLoopSystem:
             if diverged.any():
                 step = int(bad[diverged].min())
                 sample = int(np.flatnonzero(bad == step)[0])
-                raise DivergenceError(step, step * dt, sample if batch > 1 else None)
+                # Each run is written up to its own bad step: name what went wrong.
+                quantity = "state" if not np.isfinite(x[sample, step]).all() else "input"
+                raise DivergenceError(step, step * dt, sample if batch > 1 else None, quantity)
             return x, u
         simulation = self.simulation_function(n_steps)
         if batch > 1:
-            simulation = simulation.map(batch, "thread", os.cpu_count() or 1)
+            simulation = simulation.map(batch, "thread", _codegen._threads(None))
         X = np.array(simulation(x0.T, stages.T, P.T, P_c.T, dt))
         x = np.concatenate([x0[:, None, :],
                             X.reshape(self.n_x, batch, n_steps).transpose(1, 2, 0)], axis=1)
-        self._check_divergence(x, dt)
         grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
         controls = self.control_law.map((n_steps + 1) * batch)
         U = np.array(controls(x.reshape(-1, self.n_x).T, np.tile(grid_refs.T, (1, batch)),
                               np.repeat(P_c, n_steps + 1, axis=0).T)).T
-        return x, U.reshape(batch, n_steps + 1, self.n_u)
+        U = U.reshape(batch, n_steps + 1, self.n_u)
+        self._check_divergence({"state": x, "input": U}, dt, batched=batch > 1)
+        return x, U

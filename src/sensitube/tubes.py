@@ -21,32 +21,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ._validation import as_finite_array, as_nonnegative_vector
+from ._validation import as_finite_array, as_index, as_nonnegative_vector, as_weights
 from .sampling import linear_worst_case, sample_ellipsoid
 from .trajectory import OutputSensitivity, Trajectory
 
 __all__ = ["tube_radius", "legacy_tube_radius", "Uncertainty"]
 
-_PSD_TOLERANCE = 1e-10
-
-
 def _check_weights(W, m: int) -> np.ndarray:
     """``W`` as a length-``m`` vector (diagonal) or an ``(m, m)`` symmetric PSD matrix."""
-    W = as_finite_array("W", W)
-    if W.ndim == 1:
-        if W.shape[0] != m:
-            raise ValueError(f"W must have length m = {m} (columns of G), got {W.shape[0]}")
-        if np.any(W < 0):
-            raise ValueError(f"W must be >= 0 (squared maximum deviations), got min {W.min()!r}")
-        return W
-    if W.shape != (m, m):
-        raise ValueError(f"W must be a length-{m} vector or an ({m}, {m}) matrix, got {W.shape}")
-    if not np.allclose(W, W.T, rtol=1e-10, atol=1e-14 * max(1.0, np.abs(W).max())):
-        raise ValueError("W must be symmetric")
-    eigenvalues = np.linalg.eigvalsh(W)
-    if eigenvalues[0] < -_PSD_TOLERANCE * max(1.0, eigenvalues[-1]):
-        raise ValueError(f"W must be positive semi-definite, smallest eigenvalue {eigenvalues[0]:.3g}")
-    return W
+    return as_weights("W", W, m)
 
 
 def _check_sensitivity(G) -> np.ndarray:
@@ -96,12 +79,39 @@ def tube_radius(G, W, n=None) -> np.ndarray:
     W = _check_weights(W, G.shape[-1])
     n = _directions(n, G.shape[-2])
     if n is not None:
-        G = np.einsum("...im,ki->...km", G, np.atleast_2d(n))
-    if W.ndim == 1:
-        radius = np.sqrt(np.einsum("...km,m,...km->...k", G, W, G))
-    else:
-        radius = np.sqrt(np.maximum(np.einsum("...km,mj,...kj->...k", G, W, G), 0.0))
+        with np.errstate(over="ignore", invalid="ignore"):
+            G = np.einsum("...im,ki->...km", G, np.atleast_2d(n))
+    with np.errstate(over="ignore", invalid="ignore"):
+        radius = _radius(G, W)
+    if not np.all(np.isfinite(radius)):  # a square overflowed: scale each row first
+        radius = _scaled_radius(G, W)
     return radius[..., 0] if n is not None and n.ndim == 1 else radius
+
+
+def _radius(G: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """``sqrt(diag(G W G^T))`` row by row (eq. 17 along the rows of ``G``)."""
+    if W.ndim == 1:
+        return np.sqrt(np.einsum("...km,m,...km->...k", G, W, G))
+    return np.sqrt(np.maximum(np.einsum("...km,mj,...kj->...k", G, W, G), 0.0))
+
+
+def _scaled_radius(G: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """:func:`_radius` with each row of ``G`` and ``W`` scaled to a largest entry of 1,
+    for sensitivities or bounds whose squares overflow; a ``ValueError`` when the
+    radius itself exceeds the largest float."""
+    if not np.all(np.isfinite(G)):
+        raise ValueError("tube_radius: n^T G overflows float64 (G and n are too large); "
+                         "rescale the units")
+    row_scale = np.abs(G).max(axis=-1, keepdims=True)
+    weight_scale = float(np.abs(W).max(initial=0.0)) or 1.0
+    unit_rows = G / np.where(row_scale > 0, row_scale, 1.0)
+    with np.errstate(over="ignore"):
+        radius = row_scale[..., 0] * np.sqrt(weight_scale) * _radius(unit_rows, W / weight_scale)
+    if not np.all(np.isfinite(radius)):
+        raise ValueError(f"tube_radius overflows float64: G up to {row_scale.max():.3g} and "
+                         f"W up to {weight_scale:.3g} give a radius beyond "
+                         f"{np.finfo(float).max:.3g}; rescale the units")
+    return radius
 
 
 def legacy_tube_radius(G, W, n=None, rcond: float = 1e-9) -> np.ndarray:
@@ -119,11 +129,19 @@ def legacy_tube_radius(G, W, n=None, rcond: float = 1e-9) -> np.ndarray:
 
     ``rcond`` is the relative eigenvalue threshold below which ``K`` is taken singular.
     """
-    K = kernel(G, W)
+    with np.errstate(over="ignore", invalid="ignore"):
+        K = kernel(G, W)
+    if not np.all(np.isfinite(K)):
+        raise ValueError("legacy_tube_radius: the kernel G W G^T overflows float64 (G and W "
+                         "are too large); rescale the units")
     rows = K.shape[-1]
     n = _directions(n, rows)
     directions = np.eye(rows) if n is None else np.atleast_2d(n)
-    directions = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    lengths = np.linalg.norm(directions, axis=-1, keepdims=True)
+    if np.any(lengths == 0):
+        raise ValueError(f"n must be non-zero directions, got a zero direction at index "
+                         f"{int(np.argmin(lengths[:, 0]))}")
+    directions = directions / lengths
     eigenvalues, vectors = np.linalg.eigh(K)
     in_range = eigenvalues > rcond * np.maximum(eigenvalues[..., -1:], 0.0)
     with np.errstate(over="ignore", divide="ignore"):  # denormal eigenvalues: radius 0
@@ -247,6 +265,7 @@ class Uncertainty:
         \\|W^{1/2}\\Gamma^T n\\|` on the full set (Ψ included even when tubes leave it out).
         """
         trajectory.require_sensitivities("Uncertainty.worst_case")
+        step = as_index("step", step, trajectory.Pi.shape[0])
         G = np.concatenate([trajectory.Pi[step], trajectory.Psi[step]], axis=-1)
         delta = linear_worst_case(G, self.semi_axes**2, direction).delta
         return delta[: self.n_p], delta[self.n_p :]

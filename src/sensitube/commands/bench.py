@@ -91,8 +91,8 @@ def machine(system) -> dict:
         info["load_average_1min"] = round(os.getloadavg()[0], 2)
     if system.uses_kernels:
         compiler = _codegen.find_compiler()
-        version = subprocess.run([compiler, "--version"], capture_output=True, text=True)
-        info.update(compiler=(version.stdout.splitlines() or [compiler])[0],
+        version = subprocess.run([*compiler, "--version"], capture_output=True, text=True)
+        info.update(compiler=(version.stdout.splitlines() or [" ".join(compiler)])[0],
                     flags=" ".join(_codegen._kernel_flags()), simd_lanes=_codegen.lanes(),
                     simulation_threads=_codegen._threads(None))
     return info
