@@ -211,6 +211,48 @@ def test_divergence_names_the_step_and_the_sample(compile):
     assert raised.value.sample is None and raised.value.step == 1
 
 
+def saturated_dynamics(q, u, p):
+    """A double integrator behind an actuator that saturates at +-1: ``fmin/fmax``
+    hide a NaN or an infinite command from the state."""
+    return ca.vertcat(q[1], ca.fmax(ca.fmin(u[0], 1.0), -1.0))
+
+
+@pytest.mark.parametrize("compile", [None, False])
+def test_a_nan_input_hidden_by_a_saturation_is_a_divergence(compile):
+    # u = 2 q0 / |q0| is 0/0 = NaN at q0 = 0; the saturation passes 1.0 to the plant.
+    control = lambda q, xi, r, p: ca.vertcat(2.0 * q[0] / ca.fabs(q[0]))  # noqa: E731
+    system = st.ClosedLoopSystem(saturated_dynamics, control, n_q=2, n_u=1, n_p=0, n_r=0,
+                                 compile=compile)
+    stages = np.zeros((11, 0))
+    for run in (lambda: system.simulate([0.0, 0.0], [], stages, DT, 10),
+                lambda: system.propagate([0.0, 0.0], [], stages, DT, 10),
+                lambda: system.simulate([[1.0, 0.0], [0.0, 0.0]], [], stages, DT, 10)):
+        with pytest.raises(st.DivergenceError, match=r"non-finite input at step 0") as raised:
+            run()
+        assert raised.value.quantity == "input" and raised.value.step == 0
+    assert raised.value.sample == 1  # the batched run names the sample
+    # Away from 0/0 the same loop runs: the error is about u, not the state.
+    assert np.isfinite(system.simulate([0.5, 0.0], [], stages, DT, 10).u).all()
+
+
+@pytest.mark.parametrize("compile", [None, False])
+def test_an_infinite_input_at_the_last_step_is_a_divergence(compile):
+    # u = 1 / r: the reference reaches 0 exactly at the last grid point only.
+    control = lambda q, xi, r, p: ca.vertcat(-q[0] + 1.0 / r[0])  # noqa: E731
+    system = st.ClosedLoopSystem(saturated_dynamics, control, n_q=2, n_u=1, n_p=0, n_r=1,
+                                 compile=compile)
+    reference = np.linspace(1.0, 0.0, 11)[:, None]
+    for run, quantity in ((lambda: system.simulate([0.0, 0.0], [], reference, DT, 10), "input"),
+                          (lambda: system.propagate([0.0, 0.0], [], reference, DT, 10),
+                           "input")):
+        with pytest.raises(st.DivergenceError) as raised:
+            run()
+        assert (raised.value.step, raised.value.quantity) == (10, quantity)
+        assert raised.value.time == pytest.approx(10 * DT)
+    error = pickle.loads(pickle.dumps(raised.value))  # from a dask worker, intact
+    assert (error.step, error.quantity, str(error)) == (10, "input", str(raised.value))
+
+
 # ----------------------------------------------------------------------- fallbacks
 def mx_only_dynamics(q, u, p):
     if isinstance(q, ca.SX):

@@ -143,3 +143,33 @@ def test_a_state_passed_straight_through_to_an_output_compiles():
     t = 0.1
     np.testing.assert_allclose(a.Psi[-1], [[np.cos(t), np.sin(t)], [-np.sin(t), np.cos(t)]],
                                atol=1e-9)
+
+
+@pytest.mark.parametrize("width", ["2", "4"])
+def test_results_are_bitwise_the_same_for_every_simd_width(monkeypatch, width):
+    """``SENSITUBE_LANES`` changes how the tracked columns are blocked (whole vectors,
+    states-only blocks, the tail), never a bit of the results: the Tilthex's 25
+    uncertain columns against the 8-lane kernels."""
+    from sensitube.robots import tilthex
+    from sensitube.references import rest_to_rest
+
+    uncertainty = tilthex.physical_uncertainty()
+    reference = rest_to_rest([0, 0, 1, 0, 0, 0], [1.0, 0.5, 1.5, 0, 0, 0.3], 1.0)
+    q0, p = tilthex.hover_state([0, 0, 1]), tilthex.nominal_parameters()
+    P = p * (1 + 0.01 * np.random.default_rng(1).standard_normal((11, p.size)))
+
+    def run(lanes):
+        monkeypatch.setenv("SENSITUBE_LANES", lanes)
+        system = tilthex.make_system()
+        assert system.uses_kernels
+        propagated = system.propagate(q0, p, reference, 0.01, 100,
+                                      parameters=uncertainty.parameter_bounds > 0,
+                                      initial_states=uncertainty.initial_state_bounds > 0)
+        return propagated, system.simulate(np.tile(q0, (11, 1)), P, reference, 0.01, 100,
+                                           p_controller=p)
+
+    (a, sa), (b, sb) = run("8"), run(width)
+    for field in FIELDS:
+        np.testing.assert_array_equal(getattr(b, field), getattr(a, field), err_msg=field)
+    np.testing.assert_array_equal(sb.q, sa.q)
+    np.testing.assert_array_equal(sb.u, sa.u)

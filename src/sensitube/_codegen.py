@@ -369,9 +369,13 @@ def _hash_path(library: Path) -> Path:
     return library.with_name(library.name + ".sha256")
 
 
+def _host() -> str:
+    """This machine's name, as it appears in scratch file names."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", platform.node() or "host")
+
+
 def _scratch(path: Path) -> Path:
-    host = re.sub(r"[^A-Za-z0-9_.-]", "_", platform.node() or "host")
-    return path.with_name(f".{path.name}.{host}.{os.getpid()}.{threading.get_ident()}.tmp")
+    return path.with_name(f".{path.name}.{_host()}.{os.getpid()}.{threading.get_ident()}.tmp")
 
 
 def _digest_of(handle) -> str:
@@ -568,7 +572,7 @@ def _process_alive(pid: int) -> bool:
 def sweep_scratch(directory: Path) -> int:
     """Remove the scratch files of compilations whose process is gone (on this host),
     or older than a day; the bytes freed."""
-    host = re.sub(r"[^A-Za-z0-9_.-]", "_", platform.node() or "host")
+    host = _host()
     freed = 0
     try:
         names = os.listdir(directory)

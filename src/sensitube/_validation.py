@@ -88,7 +88,7 @@ def as_weights(name: str, value, m: int) -> np.ndarray:
             raise ValueError(f"{name} must have length m = {m} (columns of G), got {W.shape[0]}")
         if np.any(W < 0):
             raise ValueError(f"{name} must be >= 0 (squared maximum deviations), "
-                             f"got {W.min()!r} at index {int(np.argmin(W))}")
+                             f"got {float(W.min())!r} at index {int(np.argmin(W))}")
         return W
     if W.shape != (m, m):
         raise ValueError(f"{name} must be a length-{m} vector or an ({m}, {m}) matrix, "

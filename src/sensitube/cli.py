@@ -22,6 +22,7 @@ VERBS = {
     "plan": ("sensitube.commands.plan", "robust trajectory optimisation (Sect. VI, Fig. 5)"),
     "bench": ("sensitube.commands.bench", "timings of propagation, Monte Carlo and planning"),
     "demo": ("sensitube.commands.demo", "everything above, with an HTML report"),
+    "cache": ("sensitube.commands.cache", "the compiled-kernel cache: info | clear"),
 }
 
 
