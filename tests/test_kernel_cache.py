@@ -287,3 +287,15 @@ def test_cache_clear_of_a_missing_folder_says_so(monkeypatch, tmp_path, capsys):
     assert main(["cache", "clear"]) == 0
     assert "removed 0 files" in capsys.readouterr().out
     assert not (tmp_path / "never-made").exists()
+
+
+def test_compiled_casadi_functions_are_checked_and_cached_too(cache):
+    import casadi as ca
+
+    x = ca.SX.sym("x", 2)
+    function = ca.Function("twice_plus_sin", [x], [2 * x + ca.sin(x)])
+    fast = _codegen.compiled(function)
+    np.testing.assert_allclose(np.array(fast([1.0, 2.0])), np.array(function([1.0, 2.0])),
+                               rtol=0, atol=1e-15)
+    (library,) = cache.glob("sensitube_casadi_twice_plus_sin-*.so")
+    assert (cache / (library.name + ".sha256")).exists()

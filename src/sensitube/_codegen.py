@@ -36,15 +36,28 @@ fused multiply-adds (in the tangents only), and is compiled with
 ``-ffp-contract=off``: a kernel gives bit-identical results wherever it runs (scalar or
 vector lanes, one thread or many, in-process or on a dask worker with the same
 compiler and libm), and the nominal of ``propagate`` is bitwise the ``simulate`` run.
+The SIMD width (:func:`lanes`) changes no operation either (see :meth:`_Emitter._dot`
+and :data:`_COST_WIDTH`), so results are bitwise the same for every width.
 
 Cache
 -----
-Libraries are named ``<name>-<hash>.so`` in :func:`cache_dir`: ``$SENSITUBE_CACHE_DIR``,
-else ``$XDG_CACHE_HOME/sensitube``, else ``~/.cache/sensitube``. The hash covers the C
-source, the compiler command and flags, the CPU (the flags include ``-march=native``)
-and the CasADi version. Compilation writes a temporary file that is renamed into
-place, so concurrent processes never load a half-written library. ``$CC`` picks the
-compiler and ``$SENSITUBE_CFLAGS`` replaces the optimisation flags.
+Libraries are named ``<name>-<hash>.so`` in :func:`kernel_cache`: the folder of
+:func:`cache_dir` (``$SENSITUBE_CACHE_DIR``, else ``$XDG_CACHE_HOME/sensitube``, else
+``~/.cache/sensitube``), created with mode 0700, when :func:`cache_problem` finds it
+private to this user, else a private folder for the process (with a one-line warning).
+The hash covers the C source, the compiler command and flags, the CPU (the flags
+include ``-march=native``) and the CasADi version. Each library has a ``.sha256`` file
+recording its content's hash; a library is loaded only when it is a private file of this
+user whose content matches it, and is otherwise rebuilt, with a one-line warning.
+Compilation writes scratch files that are renamed into place, so concurrent processes
+never load a half-written library. The least recently used libraries are evicted beyond
+:func:`cache_limit_bytes`. ``$CC`` picks the compiler (split as a shell splits it) and
+``$SENSITUBE_CFLAGS`` replaces the optimisation flags.
+
+Environment
+-----------
+Each variable is read by one function of the "environment" section below, when it is
+needed, and a value it cannot use is a ``ValueError`` naming the variable.
 """
 
 from __future__ import annotations
@@ -73,16 +86,29 @@ import casadi as ca
 import numpy as np
 
 __all__ = [
+    "CACHE_LIMIT_MB",
+    "CacheEntry",
     "KernelUnavailable",
+    "KernelsRequired",
     "Seeds",
     "SensitivityKernel",
     "SimulationKernel",
     "StageProgram",
     "cache_dir",
+    "cache_entries",
+    "cache_limit_bytes",
+    "cache_problem",
+    "clear_cache",
+    "compile_setting",
     "compiled",
     "compiler_available",
+    "compiler_command",
+    "evict",
     "find_compiler",
+    "kernel_cache",
     "lanes",
+    "sweep_scratch",
+    "warn_once",
 ]
 
 
@@ -328,7 +354,10 @@ def cache_problem(directory: Path) -> str | None:
     if reason:
         return reason
     for parent in real.parents:
-        info = os.stat(parent)
+        try:
+            info = os.stat(parent)
+        except OSError as error:
+            return f"its parent {parent} cannot be read ({error.strerror})"
         if info.st_uid not in (0, os.getuid()):
             return f"its parent {parent} belongs to uid {info.st_uid}"
         if info.st_mode & 0o022 and not info.st_mode & stat.S_ISVTX:
@@ -474,9 +503,10 @@ def _load(name: str, source: str, flags: tuple[str, ...], loader=None,
     """The library of ``source``, loaded by ``loader(path)`` (default ``ctypes.CDLL``).
 
     From the cache when it passes :func:`_open_verified`, else (re)compiled first, with
-    a one-line warning when a library was there but could not be trusted. What is loaded
-    is the verified file itself (through its open descriptor where ``/proc/self/fd``
-    exists), so it cannot be swapped between the check and the load."""
+    a one-line warning when a library was there but could not be trusted. ``ctypes``
+    loads the verified file itself (through its open descriptor where ``/proc/self/fd``
+    exists), so it cannot be swapped between the check and the load; another ``loader``
+    (CasADi's, which wants a file name ending in ``.so``) gets the checked path."""
     command = find_compiler()
     library = _library_path(name, source, command, flags, libraries)
     key = (library, "ctypes" if loader is None else name)
@@ -498,7 +528,7 @@ def _load(name: str, source: str, flags: tuple[str, ...], loader=None,
         except OSError:
             pass
     proc = f"/proc/self/fd/{descriptor}"
-    through_descriptor = os.path.exists(proc)
+    through_descriptor = loader is None and os.path.exists(proc)
     try:
         loaded = (loader or ctypes.CDLL)(proc if through_descriptor else str(library))
     except BaseException:
