@@ -96,16 +96,20 @@ def test_a_planted_library_under_the_kernels_name_is_not_loaded(cache, monkeypat
     assert "does not match the hash" in lines[0]
 
 
-def test_a_library_without_a_recorded_hash_is_rebuilt(cache, monkeypatch, capsys, tmp_path):
+def test_a_library_without_a_recorded_hash_is_rebuilt_quietly(cache, monkeypatch, capsys,
+                                                               tmp_path):
+    """As an older version left them: never loaded, replaced without a warning."""
     msd().simulate(Q0, P, sine_reference, DT, 30)
     library = simulation_library(cache)
     marker = tmp_path / "constructor-ran"
     plant(library, marker)
     (cache / (library.name + ".sha256")).unlink()
     new_process(monkeypatch)
-    msd().simulate(Q0, P, sine_reference, DT, 30)
+    q = msd().simulate(Q0, P, sine_reference, DT, 30).q
     assert not marker.exists()
-    assert "has no recorded hash" in capsys.readouterr().err
+    np.testing.assert_allclose(q, expected_q(), rtol=0, atol=1e-12)
+    assert capsys.readouterr().err == ""
+    assert (cache / (library.name + ".sha256")).exists()
 
 
 @pytest.mark.parametrize("damage", ["truncate", "empty", "garbage"])
@@ -299,3 +303,19 @@ def test_compiled_casadi_functions_are_checked_and_cached_too(cache):
                                rtol=0, atol=1e-15)
     (library,) = cache.glob("sensitube_casadi_twice_plus_sin-*.so")
     assert (cache / (library.name + ".sha256")).exists()
+
+
+def test_cache_json_reports_what_the_text_says(cache, capsys):
+    import json
+
+    from sensitube.cli import main
+
+    msd().simulate(Q0, P, sine_reference, DT, 30)
+    assert main(["cache", "info", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["path"] == str(cache) and info["trusted"] and info["libraries"] == 1
+    assert info["bytes"] == sum(entry.size for entry in _codegen.cache_entries(cache))
+    assert info["limit_bytes"] == _codegen.CACHE_LIMIT_MB * 1e6
+    assert main(["cache", "clear", "--json"]) == 0
+    cleared = json.loads(capsys.readouterr().out)
+    assert cleared["files_removed"] == 2 and cleared["bytes_freed"] == info["bytes"]

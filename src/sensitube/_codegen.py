@@ -417,7 +417,8 @@ def _digest_of(handle) -> str:
 def _open_verified(library: Path) -> tuple[int | None, str | None]:
     """``(descriptor, None)`` of ``library`` when it is a regular file of this user, not
     writable by others, whose content has the SHA-256 of its ``.sha256`` file; else
-    ``(None, why)``, ``why`` being ``None`` for a library that is simply absent."""
+    ``(None, why)``, ``why`` being ``None`` for a library that is simply absent or has
+    no hash file (one built by a version before the hashes: rebuilt without a word)."""
     try:
         descriptor = os.open(library, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
     except FileNotFoundError:
@@ -435,7 +436,8 @@ def _open_verified(library: Path) -> tuple[int | None, str | None]:
                 if reason is None:
                     recorded = _hash_path(library).read_text(encoding="ascii").strip()
             except FileNotFoundError:
-                reason = "has no recorded hash"
+                os.close(descriptor)
+                return None, None
             except (OSError, UnicodeError) as error:
                 reason = f"has an unreadable hash file ({error})"
         if reason is None:

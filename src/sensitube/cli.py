@@ -1,4 +1,4 @@
-"""The ``sensitube`` command line: ``validate | residual | plan | bench | demo``.
+"""The ``sensitube`` command line: ``validate | residual | plan | bench | demo | cache``.
 
 Each verb lives in its own module, which provides ``configure(parser)`` and
 ``run(args) -> int``; modules are imported only when their verb runs, so the command

@@ -51,7 +51,9 @@ vectorised over the tracked columns, simulations vectorised over samples. They c
 the same RK4 maps as the CasADi functions below (:attr:`step_function`,
 :meth:`propagation_function`, ...), which stay symbolic so that they can be embedded
 in CasADi graphs and differentiated. Without a C compiler, or for closed loops that
-only trace with ``MX``, the evaluation falls back to those CasADi functions.
+only trace with ``MX``, the evaluation falls back to those CasADi functions, with one
+warning line. Both paths raise :class:`DivergenceError` at the first non-finite state,
+input or sensitivity.
 """
 
 from __future__ import annotations
@@ -177,10 +179,12 @@ class ClosedLoopSystem:
     compile : bool, optional
         How :meth:`propagate` and :meth:`simulate` evaluate: ``True`` through generated
         C kernels, compiled once and cached by content hash (see
-        :mod:`sensitube._codegen`; an error if that is impossible), ``False`` through
-        CasADi's virtual machine. ``None`` (default) takes ``SENSITUBE_COMPILE``
-        (``1`` or ``0``) from the environment, else uses the kernels when a C compiler
-        is found and the closed loop traces with ``SX``, and CasADi otherwise.
+        :mod:`sensitube._codegen`; if that is impossible, a one-line
+        :class:`~sensitube._codegen.KernelsRequired`, a ``ValueError``), ``False``
+        through CasADi's virtual machine. ``None`` (default) takes
+        ``SENSITUBE_COMPILE`` (``1`` or ``0``) from the environment, else uses the
+        kernels when a C compiler is found and the closed loop traces with ``SX``, and
+        CasADi otherwise, saying why in one warning line on stderr (once per process).
         The CasADi functions (:attr:`step_function`, ...) are never replaced.
 
     Notes
@@ -604,7 +608,8 @@ class ClosedLoopSystem:
         Raises
         ------
         DivergenceError
-            When the state or a tracked sensitivity becomes non-finite.
+            When the state, the input or a tracked sensitivity becomes non-finite; it
+            names the step and which of them.
         """
         dt, n_steps = self._check_horizon(dt, n_steps)
         q0 = as_vector("q0", q0, self.n_q)
@@ -710,7 +715,8 @@ class ClosedLoopSystem:
         Raises
         ------
         DivergenceError
-            When a state becomes non-finite; it names the step and the sample.
+            When a state or an input becomes non-finite; it names the step, the sample
+            and which of the two.
         """
         dt, n_steps = self._check_horizon(dt, n_steps)
         q0, batched_q = as_batch("q0", q0, self.n_q)

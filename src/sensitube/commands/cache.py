@@ -20,7 +20,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("action", choices=("info", "clear"),
                         help="info: folder, status, libraries and size; clear: remove "
                              "sensitube's kernel files (never other files)")
-    parser.add_argument("--json", action="store_true", help="info as JSON")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
 def _megabytes(size: float) -> str:
@@ -33,8 +33,12 @@ def run(args: argparse.Namespace) -> int:
     folder = _codegen.cache_dir()
     if args.action == "clear":
         files, freed = _codegen.clear_cache(folder) if folder.is_dir() else (0, 0)
-        where = "" if folder.is_dir() else " (no such folder)"
-        print(f"removed {files} files ({_megabytes(freed)}) from {folder}{where}")
+        if args.json:
+            print(json.dumps({"path": str(folder), "files_removed": files,
+                              "bytes_freed": freed}, indent=2))
+        else:
+            where = "" if folder.is_dir() else " (no such folder)"
+            print(f"removed {files} files ({_megabytes(freed)}) from {folder}{where}")
         return 0
     exists = folder.is_dir()
     problem = _codegen.cache_problem(folder) if exists else None
