@@ -61,12 +61,23 @@ int sensitube_propagate(void) { return -1; }
 """
 
 
+def replace_file(library, data: bytes):
+    """Write ``data`` as a new file at ``library``. (This process still maps the old
+    file: changing it in place would crash this process, as it would crash any process
+    that has the library loaded, not the next run that these tests stand for.)"""
+    library.unlink()
+    library.write_bytes(data)
+
+
 def plant(library, marker):
     """Replace ``library`` by a no-op library whose constructor leaves ``marker``."""
     source = library.with_suffix(".planted.c")
     source.write_text(PLANTED % {"marker": marker})
-    subprocess.run(["cc", "-shared", "-fPIC", str(source), "-o", str(library)], check=True)
+    built = library.with_suffix(".planted.so")
+    subprocess.run(["cc", "-shared", "-fPIC", str(source), "-o", str(built)], check=True)
+    replace_file(library, built.read_bytes())
     source.unlink()
+    built.unlink()
 
 
 # ----------------------------------------------------------------------- creation
@@ -117,10 +128,10 @@ def test_a_corrupt_library_is_rebuilt_with_one_warning_line(cache, monkeypatch, 
     msd().simulate(Q0, P, sine_reference, DT, 30)
     library = simulation_library(cache)
     good = library.read_bytes()
+    replace_file(library, {"truncate": good, "empty": b"", "garbage": b"\x7fELF garbage" * 100}
+                 [damage])
     if damage == "truncate":
-        os.truncate(library, 1000)
-    else:
-        library.write_bytes(b"" if damage == "empty" else b"\x7fELF garbage" * 100)
+        os.truncate(library, 1000)  # as `truncate -s 1000` would
     new_process(monkeypatch)
     q = msd().simulate(Q0, P, sine_reference, DT, 30).q
     np.testing.assert_allclose(q, expected_q(), rtol=0, atol=1e-12)
