@@ -27,11 +27,6 @@ from .trajectory import OutputSensitivity, Trajectory
 
 __all__ = ["tube_radius", "legacy_tube_radius", "Uncertainty"]
 
-def _check_weights(W, m: int) -> np.ndarray:
-    """``W`` as a length-``m`` vector (diagonal) or an ``(m, m)`` symmetric PSD matrix."""
-    return as_weights("W", W, m)
-
-
 def _check_sensitivity(G) -> np.ndarray:
     G = as_finite_array("G", G)
     if G.ndim < 2:
@@ -51,7 +46,7 @@ def _directions(n, rows: int) -> np.ndarray | None:
 def kernel(G, W) -> np.ndarray:
     """The ellipsoid kernel ``K = G W G^T`` (eq. 15), shape ``(..., rows, rows)``."""
     G = _check_sensitivity(G)
-    W = _check_weights(W, G.shape[-1])
+    W = as_weights("W", W, G.shape[-1])
     if W.ndim == 1:
         return np.einsum("...im,m,...jm->...ij", G, W, G)
     return G @ W @ np.swapaxes(G, -1, -2)
@@ -76,7 +71,7 @@ def tube_radius(G, W, n=None) -> np.ndarray:
     array (..., rows) for ``n=None``, (...,) for one direction, (..., k) for a stack.
     """
     G = _check_sensitivity(G)
-    W = _check_weights(W, G.shape[-1])
+    W = as_weights("W", W, G.shape[-1])
     n = _directions(n, G.shape[-2])
     if n is not None:
         with np.errstate(over="ignore", invalid="ignore"):
