@@ -1,4 +1,4 @@
-"""The ``sensitube`` command line: ``validate | residual | plan | bench | demo``.
+"""The ``sensitube`` command line: ``validate | residual | plan | bench | demo | cache``.
 
 Each verb lives in its own module, which provides ``configure(parser)`` and
 ``run(args) -> int``; modules are imported only when their verb runs, so the command
@@ -22,6 +22,7 @@ VERBS = {
     "plan": ("sensitube.commands.plan", "robust trajectory optimisation (Sect. VI, Fig. 5)"),
     "bench": ("sensitube.commands.bench", "timings of propagation, Monte Carlo and planning"),
     "demo": ("sensitube.commands.demo", "everything above, with an HTML report"),
+    "cache": ("sensitube.commands.cache", "the compiled-kernel cache: info | clear"),
 }
 
 
