@@ -11,6 +11,10 @@ runs do not interact, and the kernels are the same generated code.
 Given an address, each call opens a client and closes it when its batches are back
 (a campaign makes a few calls, each of seconds or more); given a ``distributed.Client``,
 it uses that one and leaves it open.
+
+:func:`iterate_batches` keeps at most ``window`` batches submitted or waiting to be
+handed over, so a campaign reduced batch by batch
+(:func:`sensitube.campaign.reduce_batches`) holds O(window x batch) results, not all.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["map_batches", "connect"]
+__all__ = ["map_batches", "iterate_batches", "connect", "check_address"]
 
 
 def _import_distributed():
@@ -34,6 +38,26 @@ def _import_distributed():
     return distributed
 
 
+def check_address(address: str) -> str:
+    """``address`` if it reads as a scheduler address (``tcp://host:port``, ``host:port``,
+    ...), else a ``ValueError`` naming it; connects to nothing. Checked before a client
+    is built, since a client built on a malformed address fails only when it is
+    garbage-collected, after a 60 s timeout."""
+    _import_distributed()
+    from distributed.comm.addressing import get_address_host_port, normalize_address
+
+    if not isinstance(address, str) or not address.strip():
+        raise ValueError(f"--scheduler {address!r}: expected an address such as tcp://host:8786")
+    try:
+        normal = normalize_address(address)
+        if normal.split("://", 1)[0] in ("tcp", "tls", "ws", "wss"):
+            get_address_host_port(normal)
+    except ValueError as error:
+        raise ValueError(f"--scheduler {address!r}: not a scheduler address such as "
+                         f"tcp://host:8786 ({error})") from None
+    return address
+
+
 @contextmanager
 def connect(scheduler):
     """A ``distributed.Client`` for ``scheduler``: an address (opened and closed here,
@@ -45,6 +69,7 @@ def connect(scheduler):
     if not isinstance(scheduler, str):
         raise TypeError(f"scheduler must be an address string or a distributed.Client, "
                         f"got {type(scheduler).__name__}")
+    check_address(scheduler)
     try:
         client = distributed.Client(scheduler, set_as_default=False,
                                     timeout=os.environ.get("SENSITUBE_DASK_TIMEOUT", "30s"))
@@ -65,24 +90,46 @@ def _run_batch(system, q0, p, p_controller, stages, dt, n_steps, offset):
 def map_batches(system, perturbations, bounds, stages, dt, n_steps, advance, scheduler):
     """Simulate the batches ``perturbations.rows(start, stop)`` for ``(start, stop)`` in
     ``bounds`` on the cluster; their ``(q, u)`` in the order of ``bounds``."""
+    return [result for _, result in iterate_batches(system, perturbations, bounds, stages, dt,
+                                                    n_steps, advance, scheduler)]
+
+
+def iterate_batches(system, perturbations, bounds, stages, dt, n_steps, advance, scheduler,
+                    window: int | None = None):
+    """Yield ``(index, (q, u))`` for the batches of ``bounds`` in their order, computed on
+    the cluster with at most ``window`` batches (default: twice the workers' threads, at
+    least 2) submitted but not yet yielded."""
+    from . import interrupts
+
     distributed = _import_distributed()
     with connect(scheduler) as client:
+        if window is None:
+            window = max(2, 2 * sum(client.nthreads().values()))
         shared_system, shared_stages = client.scatter([system, np.asarray(stages)],
                                                       broadcast=True, hash=False)
-        futures = {}
-        for index, (start, stop) in enumerate(bounds):
-            runs = perturbations.rows(start, stop)
-            future = client.submit(_run_batch, shared_system, runs.q0, runs.p,
-                                   runs.p_controller, shared_stages, float(dt), int(n_steps),
-                                   start, pure=False)
-            futures[future] = index
-        results = [None] * len(bounds)
+        submitted = {}
+        pending = distributed.as_completed(loop=client.loop)
+        done = {}
+        following, next_to_submit = 0, 0
         try:
-            for future in distributed.as_completed(list(futures), loop=client.loop):
-                index = futures[future]
-                results[index] = future.result()
+            while following < len(bounds):
+                while next_to_submit < len(bounds) and len(submitted) + len(done) < window:
+                    start, stop = bounds[next_to_submit]
+                    runs = perturbations.rows(start, stop)
+                    future = client.submit(_run_batch, shared_system, runs.q0, runs.p,
+                                           runs.p_controller, shared_stages, float(dt),
+                                           int(n_steps), start, pure=False)
+                    submitted[future] = next_to_submit
+                    pending.add(future)
+                    next_to_submit += 1
+                future = next(pending)
+                index = submitted.pop(future)
+                done[index] = future.result()
                 start, stop = bounds[index]
                 advance(stop - start)
+                interrupts.checkpoint()
+                while following in done:
+                    yield following, done.pop(following)
+                    following += 1
         finally:
-            client.cancel(list(futures) + [shared_system, shared_stages])
-    return results
+            client.cancel(list(submitted) + [shared_system, shared_stages])

@@ -2,8 +2,16 @@
 
 Each verb lives in its own module, which provides ``configure(parser)`` and
 ``run(args) -> int``; modules are imported only when their verb runs, so the command
-starts quickly. User mistakes (``ValueError``, ``TypeError``, missing files) become one
-line on stderr and exit code 2, never a traceback.
+starts quickly.
+
+Before any work, :func:`main` checks what can be checked without running: that ``--out``
+may be written (:func:`sensitube.output.check_output_folder`) and that ``--scheduler``
+reads as an address. User mistakes and what the environment refuses (``ValueError``,
+``TypeError``, a closed loop that diverges, an unwritable or missing file, a name too
+long, memory that runs out) become one line on stderr, prefixed with what the run was
+doing (:func:`sensitube.output.working_on`), and exit code 2, never a traceback.
+Ctrl-C exits with 130 and SIGTERM with 143, always, with nothing written
+(:mod:`sensitube.interrupts`); ``--json | head`` ends quietly.
 """
 
 from __future__ import annotations
@@ -11,6 +19,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 
 __all__ = ["main", "VERBS"]
@@ -49,18 +58,74 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run ``sensitube VERB ...``; returns the exit code (2 for a user mistake)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def _check_paths(args: argparse.Namespace) -> None:
+    """What a verb needs from its environment, checked before it starts working."""
+    from .output import check_output_folder
+
+    if getattr(args, "out", None) is not None:
+        check_output_folder(args.out)
+    if getattr(args, "scheduler", None):
+        from ._distributed import check_address
+
+        check_address(args.scheduler)
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe (``--json | head``): send what is left to /dev/null, so that
+    the interpreter's final flush does not fail again."""
     try:
-        return int(importlib.import_module(args._module).run(args) or 0)
-    except (ValueError, TypeError, FileNotFoundError) as error:
-        print(f"sensitube {args.verb}: error: {error}", file=sys.stderr)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``sensitube VERB ...``; returns the exit code (2 for a user mistake, 130 after
+    Ctrl-C, 143 after SIGTERM)."""
+    from . import interrupts
+
+    with interrupts.handled():
+        try:
+            return _run(argv)
+        except KeyboardInterrupt:
+            print("sensitube: interrupted; nothing was written", file=sys.stderr)
+            return 130
+        except interrupts.Terminated:
+            print("sensitube: terminated; nothing was written", file=sys.stderr)
+            return 143
+
+
+def _run(argv: list[str] | None) -> int:
+    from .output import current_work, working_on
+    from .system import DivergenceError
+
+    args = build_parser().parse_args(argv)
+    working_on(None)
+
+    def fail(message) -> int:
+        work = current_work()
+        prefix = f"{work}: " if work else ""
+        print(f"sensitube {args.verb}: error: {prefix}{message}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"sensitube {args.verb}: interrupted; nothing was written", file=sys.stderr)
-        return 130
+
+    try:
+        _check_paths(args)
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 0
+    except (ValueError, TypeError, DivergenceError) as error:
+        return fail(error)
+    except OverflowError as error:
+        return fail(f"a number in the scenario is too large ({error})")
+    except MemoryError:
+        return fail("out of memory; reduce the samples, the duration or the batch size")
+    except OSError as error:  # unwritable, missing, a file where a folder should be
+        where = f": {error.filename}" if getattr(error, "filename", None) else ""
+        return fail(f"{error.strerror or error}{where}")
+    finally:
+        working_on(None)
 
 
 if __name__ == "__main__":
