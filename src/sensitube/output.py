@@ -90,6 +90,15 @@ def check_output_folder(target: str | Path) -> Path:
     Checks also that the closest existing parent is a writable folder and that each
     new name fits the file system. Nothing is created.
     """
+    try:
+        return _check_output_folder(target)
+    except OutputFolderError:
+        raise
+    except OSError as error:  # e.g. a name too long for the file system, a loop of links
+        raise OutputFolderError(f"--out {target}: {error.strerror or error}") from None
+
+
+def _check_output_folder(target: str | Path) -> Path:
     text = str(target)
     if not text.strip():
         raise OutputFolderError("--out '': give a folder name")

@@ -3,9 +3,15 @@
 A scenario is a TOML table checked against a schema: a mapping from key to
 :class:`Field` (or to a nested schema for a sub-table, or :class:`TableList` for an
 array of tables such as ``[[case]]``). Unknown keys, wrong types, non-finite numbers,
-values below their minimum, vectors of the wrong length, empty table lists, broken TOML
-and missing files all raise :class:`ScenarioError`, whose message names the file and
-the key. The CLI prints it as one line and exits with code 2.
+values outside their bounds, vectors of the wrong length, missing required keys, empty
+table lists, broken TOML and missing or unreadable files all raise
+:class:`ScenarioError`, whose message names the file and the key. The CLI prints it as
+one line and exits with code 2.
+
+Checks across keys, which a verb calls with one line after :func:`load_scenario`:
+:func:`check_steps` (a duration is a whole number of RK4 steps), :func:`check_multiple`
+(one step a whole multiple of another) and :func:`check_at_most` (times within the
+duration).
 """
 
 from __future__ import annotations
@@ -16,7 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ScenarioError", "Field", "TableList", "load_scenario", "resolve"]
+__all__ = ["ScenarioError", "Field", "TableList", "load_scenario", "resolve", "source_of",
+           "check_steps", "check_multiple", "check_at_most", "MAX_STEPS"]
+
+#: The most RK4 steps a scenario may ask for (10^8 steps of a 24-state closed loop are
+#: 19 GB for the state alone).
+MAX_STEPS = 10**8
 
 
 class ScenarioError(ValueError):
@@ -28,8 +39,10 @@ class Field:
     """One scenario value.
 
     ``kind`` is ``"float"``, ``"int"``, ``"bool"``, ``"str"`` or ``"vector"`` (a list
-    of floats of ``length`` entries, any length when ``None``). ``minimum`` bounds
-    numbers and vector entries from below; ``exclusive`` makes the bound strict.
+    of floats of ``length`` entries, any length of at least ``min_length`` when
+    ``length`` is ``None``). ``minimum`` and ``maximum`` bound numbers and vector
+    entries; ``exclusive`` makes the lower bound strict. A ``required`` key has no
+    default: leaving it out is an error.
     """
 
     kind: str
@@ -39,6 +52,9 @@ class Field:
     length: int | None = None
     choices: tuple[str, ...] | None = None
     help: str = ""
+    maximum: float | None = None
+    min_length: int = 0
+    required: bool = False
 
 
 @dataclass(frozen=True)
@@ -61,6 +77,8 @@ def _number(value, where: str, field: Field) -> float:
         if too_small:
             relation = ">" if field.exclusive else ">="
             raise ScenarioError(f"{where}: must be {relation} {field.minimum:g}, got {value!r}")
+    if field.maximum is not None and value > field.maximum:
+        raise ScenarioError(f"{where}: must be <= {field.maximum:g}, got {value!r}")
     return int(value) if field.kind == "int" else float(value)
 
 
@@ -87,7 +105,11 @@ def _value(value, source: str, key: str, field: Field):
             raise ScenarioError(f"{where}: expected a list of numbers, got {type(value).__name__}")
         if field.length is not None and len(value) != field.length:
             raise ScenarioError(f"{where}: expected {field.length} numbers, got {len(value)}")
-        entry = Field("float", minimum=field.minimum, exclusive=field.exclusive)
+        if len(value) < field.min_length:
+            raise ScenarioError(f"{where}: expected at least {field.min_length} number(s), "
+                                f"got {len(value)}")
+        entry = Field("float", minimum=field.minimum, exclusive=field.exclusive,
+                      maximum=field.maximum)
         return [_number(v, _where(source, f"{key}[{i}]"), entry) for i, v in enumerate(value)]
     raise AssertionError(f"unknown field kind {field.kind!r}")
 
@@ -118,6 +140,8 @@ def resolve(data: dict, schema: dict, source: str, prefix: str = "") -> dict:
                              for i, t in enumerate(tables)]
         elif key in data:
             resolved[key] = _value(data[key], source, prefix + key, spec)
+        elif spec.required:
+            raise ScenarioError(f"{where}: missing key (required{': ' + spec.help if spec.help else ''})")
         else:
             resolved[key] = spec.default
     return resolved
@@ -137,7 +161,64 @@ def load_scenario(path: str | Path | None, schema: dict, overrides: dict | None 
             data = tomllib.loads(file.read_text(encoding="utf-8"))
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
             raise ScenarioError(f"{source}: not valid TOML: {error}") from None
+        except OSError as error:
+            raise ScenarioError(f"{source}: cannot read the scenario file "
+                                f"({error.strerror or error})") from None
     for key, value in (overrides or {}).items():
         if value is not None:
             data[key] = value
     return resolve(data, schema, source)
+
+
+def source_of(path: str | Path | None) -> str:
+    """How messages name a scenario: its path, or ``<defaults>`` without one."""
+    return "<defaults>" if path is None else str(path)
+
+
+def _get(scenario: dict, key: str):
+    value = scenario
+    for part in key.split("."):
+        value = value[part]
+    return value
+
+
+def check_steps(scenario: dict, path, durations: tuple[str, ...] = ("duration",),
+                dt: str = "dt", maximum: int = MAX_STEPS) -> int:
+    """The number of steps ``N = sum(durations) / dt``, which must be a whole number in
+    ``[1, maximum]``; else a :class:`ScenarioError` naming the file and the keys."""
+    total = sum(float(_get(scenario, key)) for key in durations)
+    step = float(_get(scenario, dt))
+    keys = " + ".join(f"'{key}'" for key in durations)
+    where = f"{source_of(path)}: keys {keys} and '{dt}'"
+    ratio = total / step
+    if not math.isfinite(ratio) or ratio > maximum + 0.5:
+        raise ScenarioError(f"{where}: {total:g} s / {step:g} s = {ratio:.3g} steps, more "
+                            f"than the {maximum:.3g} a run may have")
+    n_steps = int(round(ratio))
+    if n_steps < 1 or abs(n_steps * step - total) > 1e-9 * total:
+        raise ScenarioError(f"{where}: {total:g} s must be a whole number (>= 1) of "
+                            f"steps of {step:g} s")
+    return n_steps
+
+
+def check_multiple(scenario: dict, path, key: str, of: str) -> int:
+    """``scenario[key] / scenario[of]`` as a whole number >= 1, else a
+    :class:`ScenarioError` naming the file and both keys."""
+    value, unit = float(_get(scenario, key)), float(_get(scenario, of))
+    ratio = value / unit
+    multiple = int(round(ratio)) if math.isfinite(ratio) and ratio < 2**53 else 0
+    if multiple < 1 or abs(multiple * unit - value) > 1e-9 * value:
+        raise ScenarioError(f"{source_of(path)}: key '{key}' = {value:g} s must be a whole "
+                            f"multiple of '{of}' = {unit:g} s")
+    return multiple
+
+
+def check_at_most(scenario: dict, path, key: str, limit: str) -> None:
+    """Every entry of ``scenario[key]`` (a number or a vector) is at most
+    ``scenario[limit]``, else a :class:`ScenarioError` naming the file and both keys."""
+    values, bound = _get(scenario, key), float(_get(scenario, limit))
+    for i, value in enumerate(values if isinstance(values, list) else [values]):
+        if value > bound * (1 + 1e-12):
+            name = f"{key}[{i}]" if isinstance(values, list) else key
+            raise ScenarioError(f"{source_of(path)}: key '{name}' = {value:g} is beyond "
+                                f"'{limit}' = {bound:g}")

@@ -8,11 +8,13 @@ import os
 import sys
 from collections.abc import Callable
 
+from ..robots import tilthex
 from ..robots.tilthex import DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE, TilthexGains
-from ..scenario import Field
+from ..scenario import Field, ScenarioError, source_of
 
 __all__ = ["CONTROLLER", "add_output_options", "add_campaign_options", "default_out",
-           "gains_from", "report_summary"]
+           "gains_from", "report_summary", "memory_estimate", "available_memory",
+           "check_memory"]
 
 #: The ``[controller]`` table of every Tilthex verb: the triple real poles of
 #: :meth:`sensitube.robots.tilthex.TilthexGains.critically_damped` (rad/s, > 0).
@@ -67,3 +69,49 @@ def report_summary(args: argparse.Namespace, summary: dict,
         print_table(summary)
         print(f"wrote {args.out}/summary.json and figures", file=sys.stderr)
     return 0
+
+
+def memory_estimate(n_steps: int, runs_held: int, trajectories_held: int = 1) -> int:
+    """Bytes a Tilthex study holds, to within a small factor: ``runs_held`` perturbed runs
+    kept whole (the kernel's state ``x``, the input ``u`` and the state ``q`` copied out
+    of ``x``) and ``trajectories_held`` nominal trajectories with their sensitivities
+    (state and input rows against parameters, initial state and controller state, and
+    as much again for the tubes computed from them), all float64 on ``N + 1`` grid
+    times. A campaign reduced batch by batch (:func:`sensitube.campaign.reduce_batches`)
+    holds ``batch_size`` runs, not all of them."""
+    n_x = tilthex.N_STATES + tilthex.N_CONTROLLER_STATES
+    n_columns = tilthex.N_PARAMETERS + tilthex.N_RESIDUAL_WRENCH + n_x
+    per_run = n_x + tilthex.N_INPUTS + tilthex.N_STATES
+    per_trajectory = 2 * (n_x + tilthex.N_INPUTS) * (n_columns + 1)
+    return 8 * (n_steps + 1) * (runs_held * per_run + trajectories_held * per_trajectory)
+
+
+def available_memory() -> int | None:
+    """Bytes the system can give without swapping (``MemAvailable``, or the physical
+    memory), or ``None`` where neither can be read."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as info:
+            for line in info:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(path, keys: str, n_steps: int, runs_held: int, trajectories_held: int = 1,
+                 available: int | None = None) -> int:
+    """Refuse a scenario whose :func:`memory_estimate` exceeds the ``available`` memory
+    (default :func:`available_memory`) with a :class:`~sensitube.scenario.ScenarioError`
+    naming the file, the ``keys`` that set the size and the estimate; returns the
+    estimate. Called by each verb, before any work."""
+    estimate = memory_estimate(n_steps, runs_held, trajectories_held)
+    available = available_memory() if available is None else available
+    if available is not None and estimate > available:
+        raise ScenarioError(f"{source_of(path)}: keys {keys}: the run would hold about "
+                            f"{estimate / 1e9:.3g} GB, more than the {available / 1e9:.3g} GB "
+                            "of memory available; reduce them")
+    return estimate

@@ -33,8 +33,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..scenario import Field, load_scenario
-from .common import CONTROLLER, add_campaign_options, add_output_options, report_summary
+from ..scenario import Field, check_multiple, check_steps, load_scenario
+from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
+                     report_summary)
 
 POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
 SCHEMA = {
@@ -85,6 +86,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Resolve the scenario, run :func:`sensitube.planning.run_plan`, print a table."""
     scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    check_steps(scenario, args.scenario)
+    check_steps(scenario, args.scenario, dt="sensitivity_dt")
+    check_multiple(scenario, args.scenario, "sensitivity_dt", "dt")
+    n_steps = check_steps(scenario, args.scenario, dt="verification_dt")
+    check_memory(args.scenario, "'samples', 'duration', 'verification_dt'", n_steps,
+                 2 * scenario["samples"], trajectories_held=4)
     from ..planning import run_plan
 
     summary = run_plan(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)

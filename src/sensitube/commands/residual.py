@@ -18,10 +18,11 @@ import argparse
 import sys
 
 from ..robots.truth import DEFAULT_TRUTH
-from ..scenario import Field, TableList, load_scenario
-from .common import CONTROLLER, add_campaign_options, add_output_options, report_summary
+from ..scenario import Field, TableList, check_steps, load_scenario
+from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
+                     report_summary)
 
-POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
+POSE = Field("vector", length=6, required=True, help="[x, y, z, roll, pitch, yaw] in m and rad")
 
 
 def _schema() -> dict:
@@ -80,6 +81,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, SCHEMA,
                              {"calibration_repeats": args.samples, "seed": args.seed})
+    n_steps = check_steps(scenario, args.scenario, ("duration", "hold"))
+    check_memory(args.scenario, "'calibration_repeats', 'duration', 'hold', 'dt'", n_steps,
+                 2 * len(scenario["calibration"]) * scenario["calibration_repeats"])
     if not scenario["mass_offsets_kg"]:
         raise ValueError(f"{args.scenario or '<defaults>'}: key 'mass_offsets_kg': "
                          "give at least one flight")

@@ -13,8 +13,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..scenario import Field, TableList, load_scenario
-from .common import CONTROLLER, add_campaign_options, add_output_options, report_summary
+from ..scenario import Field, TableList, check_at_most, check_steps, load_scenario
+from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
+                     report_summary)
 
 #: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing.
 DEFAULT_CASES = (
@@ -23,7 +24,7 @@ DEFAULT_CASES = (
     {"start": [1.0, -1.0, 2.0, 0.05, 0.05, 0.3], "goal": [0.0, 1.5, 1.0, -0.08, 0.06, -0.5]},
 )
 
-POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
+POSE = Field("vector", length=6, required=True, help="[x, y, z, roll, pitch, yaw] in m and rad")
 SCHEMA = {
     "controller": CONTROLLER,
     "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
@@ -31,7 +32,7 @@ SCHEMA = {
     "samples": Field("int", 500, minimum=1, help="perturbed simulations per case"),
     "seed": Field("int", 2024, minimum=0),
     "worst_case_times": Field("vector", [0.5, 1.0, 1.5, 2.0, 2.5, 3.0], minimum=0.0,
-                              help="times (s) of the linear worst cases"),
+                              min_length=1, help="times (s) of the linear worst cases"),
     "batch_size": Field("int", 250, minimum=1, help="simulations per compiled call"),
     "case": TableList({"start": POSE, "goal": POSE}, default=DEFAULT_CASES),
     "uncertainty": {
@@ -52,6 +53,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    n_steps = check_steps(scenario, args.scenario)
+    check_at_most(scenario, args.scenario, "worst_case_times", "duration")
+    check_memory(args.scenario, "'samples', 'duration', 'dt'", n_steps,
+                 scenario["samples"] + 6 * len(scenario["worst_case_times"]))
     from ..validation import run_validation
 
     summary = run_validation(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
