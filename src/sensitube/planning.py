@@ -821,7 +821,7 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     4. Figures and ``out/summary.json`` (written whole, with
        :func:`sensitube.output.run_metadata`). Returns the summary.
     """
-    from .campaign import Perturbations
+    from .campaign import Perturbations, sample_deviations
     from .output import Stopwatch, run_metadata, staged_output, to_jsonable, write_json
     from .progress import progress
     from .report.planning import plot_distances, plot_inputs, plot_paths
@@ -862,7 +862,7 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
 
     rng = np.random.default_rng(scenario["seed"])
     samples = scenario["samples"]
-    d_p, d_q0 = uncertainty.sample(rng, samples)
+    d_p, d_q0 = sample_deviations(uncertainty, rng, samples)  # sample i: its own stream
     p = tilthex.nominal_parameters(True)
     q0 = problem.initial_state
     runs = {"mc": (system, Perturbations.around(q0, p, d_q0, d_p))}

@@ -474,7 +474,7 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
     each tube, Fig. 3a/3b) and ``out/fig3_flights.png`` (each flight with both tubes)
     through a staged folder, and returns the summary.
     """
-    from .output import Stopwatch, run_metadata, staged_output, write_json
+    from .output import Stopwatch, run_metadata, staged_output, working_on, write_json
     from .progress import progress
     from .report.residual import plot_calibration, plot_flight_grid, plot_tubes
 
@@ -489,12 +489,14 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
     n_calibration = len(scenario["calibration"]) * scenario["calibration_repeats"]
     n_flights = len(scenario["mass_offsets_kg"])
     with staged_output(out) as folder:
+        working_on("calibration flights")
         with progress("residual: calibration flights", n_calibration, quiet) as advance, \
                 watch("calibration"):
             calibration = calibrate(
                 scenario["seed"], calibration=scenario["calibration"],
                 repeats=scenario["calibration_repeats"], velocity_noise=noise["velocity"],
                 angular_velocity_noise=noise["angular_velocity"], advance=advance, **common)
+        working_on("test flights")
         with progress("residual: test flights", n_flights, quiet) as advance, watch("flights"):
             result = compare_flights(
                 calibration.bounds, seed=scenario["seed"], flight=scenario["flight"],

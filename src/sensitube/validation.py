@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .campaign import Perturbations, simulate_batches
+from .campaign import Perturbations, sample_deviations, simulate_batches
 from .system import ClosedLoopSystem
 from .trajectory import Trajectory
 from .tubes import Uncertainty, legacy_tube_radius, tube_radius
@@ -93,6 +93,7 @@ def validate_case(
     axes: slice = slice(0, 3),
     scheduler: str | None = None,
     advance: Callable[[int], None] = lambda n: None,
+    batch_size: int = 250,
 ) -> CaseResult:
     """Run one case: tubes, ``samples`` random perturbations and the linear worst cases.
 
@@ -102,7 +103,7 @@ def validate_case(
     tubes = position_tubes(nominal, uncertainty, axes)
     centre = nominal.q[:, axes]
 
-    d_p, d_q0 = uncertainty.sample(rng, samples)
+    d_p, d_q0 = sample_deviations(uncertainty, rng, samples)  # sample i: its own stream
     random_runs = Perturbations.around(q0, nominal_parameters, d_q0, d_p)
     steps = np.unique(np.clip(np.rint(np.asarray(worst_case_times) / dt).astype(int), 1, n_steps))
     n_axes = centre.shape[1]
@@ -119,7 +120,7 @@ def validate_case(
         (random_runs.q0, worst_runs.q0), (random_runs.p, worst_runs.p),
         (random_runs.p_controller, worst_runs.p_controller))))
     q, _ = simulate_batches(system, runs, reference, dt, n_steps, scheduler=scheduler,
-                            advance=advance)
+                            advance=advance, batch_size=batch_size)
     samples_q, worst_q = q[:samples, :, axes], q[samples:, :, axes]
 
     deviation = np.abs(samples_q - centre)
@@ -146,7 +147,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
     Writes ``out/summary.json`` and one figure per case (``out/case<i>.png``) through a
     staged folder, and returns the summary.
     """
-    from .output import Stopwatch, run_metadata, staged_output, write_json
+    from .output import Stopwatch, run_metadata, staged_output, working_on, write_json
     from .progress import progress
     from .references import rest_to_rest
     from .report.validation import plot_case
@@ -168,6 +169,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
     with staged_output(out) as folder, progress("validate: simulations", per_case * len(scenario["case"]),
                                                 quiet) as advance:
         for index, case in enumerate(scenario["case"]):
+            working_on(f"case {index} ({case['start']} -> {case['goal']})")
             reference = rest_to_rest(case["start"], case["goal"], duration)
             q0 = tilthex.hover_state(case["start"][:3], case["start"][3:])
             with watch("campaign"):
@@ -175,7 +177,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                     system, nominal_parameters, q0, reference, uncertainty, samples=samples,
                     rng=rng, dt=dt, n_steps=n_steps,
                     worst_case_times=np.array(scenario["worst_case_times"]),
-                    scheduler=scheduler, advance=advance)
+                    scheduler=scheduler, advance=advance, batch_size=scenario["batch_size"])
             with watch("figures"):
                 plot_case(result, folder / f"case{index}.png",
                           title=f"case {index}: {case['start']} -> {case['goal']}")

@@ -1,0 +1,177 @@
+"""The CLI's one-line errors (exit 2, file and key named, no traceback, nothing written)."""
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sensitube.cli import main
+from sensitube.commands.common import check_memory, memory_estimate
+from sensitube.scenario import ScenarioError
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+TINY = """
+duration = 0.2
+dt = 0.02
+samples = 2
+worst_case_times = [0.2]
+[[case]]
+start = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+goal = [0.2, 0.0, 1.0, 0.0, 0.0, 0.0]
+"""
+
+
+def one_line_error(capsys, argv, tmp_path, scenario_text=None):
+    """Run the CLI; assert exit 2, one line on stderr without a traceback, nothing written."""
+    before = set(os.listdir(tmp_path))
+    args = list(argv)
+    if scenario_text is not None:
+        scenario = tmp_path / "bad.toml"
+        scenario.write_text(scenario_text)
+        before.add("bad.toml")
+        args += ["--scenario", str(scenario)]
+    assert main(args + ["--out", str(tmp_path / "out"), "--quiet"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+    assert set(os.listdir(tmp_path)) == before
+    return error
+
+
+@pytest.mark.parametrize("verb, text, message", [
+    ("validate", "duration = 1.005\n",
+     r"keys 'duration' and 'dt': 1.005 s must be a whole number .* steps of 0.01 s"),
+    ("validate", "worst_case_times = []\n", r"key 'worst_case_times': expected at least 1"),
+    ("validate", "worst_case_times = [1.0, 4.0]\n",
+     r"key 'worst_case_times\[1\]' = 4 is beyond 'duration' = 3"),
+    ("validate", "[[case]]\nstart = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]\n",
+     r"key 'case\[0\].goal': missing key"),
+    ("validate", "samples = 10000000000\n", r"keys 'samples', 'duration', 'dt': .* GB"),
+    ("validate", "duration = 1e7\n", r"keys 'duration' and 'dt': .* more than the 1e\+08"),
+    ("validate", "duration = 1e308\n", r"keys 'duration' and 'dt'"),
+    ("plan", "duration = 1e7\n", r"keys 'duration' and 'dt': .* more than the 1e\+08"),
+    ("plan", "sensitivity_dt = 0.015\n", r"key 'sensitivity_dt' = 0.015 s must be a whole multiple"),
+    ("residual", "calibration_repeats = 100000000\n", r"keys 'calibration_repeats'.* GB"),
+    ("residual", "duration = 1e308\n", r"keys 'duration' \+ 'hold' and 'dt'"),
+    ("residual", "[[calibration]]\ngoal = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]\n",
+     r"key 'calibration\[0\].start': missing key"),
+])
+def test_scenario_mistakes_name_the_file_and_the_key(tmp_path, capsys, verb, text, message):
+    error = one_line_error(capsys, [verb], tmp_path, text)
+    assert str(tmp_path / "bad.toml") in error
+    assert re.search(message, error), error
+
+
+def test_samples_from_the_command_line_are_checked_against_memory(tmp_path, capsys):
+    error = one_line_error(capsys, ["validate", "--samples", "1000000000000"], tmp_path)
+    assert "<defaults>: keys 'samples'" in error and "GB" in error
+
+
+def test_memory_is_refused_with_the_estimate():
+    estimate = memory_estimate(300, 1000)
+    with pytest.raises(ScenarioError, match=rf"x.toml: keys 'samples': .*{estimate / 1e9:.3g} GB"):
+        check_memory("x.toml", "'samples'", 300, 1000, available=estimate - 1)
+    assert check_memory("x.toml", "'samples'", 300, 1000, available=estimate) == estimate
+
+
+def test_the_memory_estimate_covers_what_a_run_holds():
+    # A Tilthex run: the nominal trajectory with every sensitivity, and a few perturbed
+    # runs kept whole. What they hold must be within the estimate, and not far below it.
+    from sensitube.campaign import Perturbations, simulate_batches
+    from sensitube.references import rest_to_rest
+    from sensitube.robots import tilthex
+
+    system = tilthex.make_system(residual_wrench=True)
+    p = tilthex.nominal_parameters(True)
+    q0 = tilthex.hover_state([0, 0, 1], [0, 0, 0])
+    reference = rest_to_rest([0, 0, 1, 0, 0, 0], [0.3, 0, 1, 0, 0, 0], 0.2)
+    nominal = system.propagate(q0, p, reference, 0.02, 10)
+    held = sum(getattr(nominal, name).nbytes for name in
+               ("t", "q", "xi", "u", "Pi", "Psi", "Theta", "Phi", "Pi_xi", "Psi_xi")
+               if getattr(nominal, name) is not None)
+    runs = Perturbations.around(q0, p, np.zeros((5, 18)), np.zeros((5, p.size)))
+    q, u = simulate_batches(system, runs, reference, 0.02, 10)
+    held += q.nbytes + u.nbytes
+    estimate = memory_estimate(10, 5)
+    assert held <= estimate <= 4 * held
+
+
+def test_a_diverging_case_is_named_in_one_line(tmp_path, capsys):
+    # A mass fraction of 5 lets some plant masses go negative: the closed loop diverges.
+    error = one_line_error(capsys, ["validate"], tmp_path, TINY.replace("duration = 0.2", "duration = 1.0")
+                           .replace("[0.2]", "[1.0]").replace("samples = 2", "samples = 6")
+                           + "[uncertainty]\nmass = 5.0\n")
+    assert re.search(r"case 0 \(.*\): closed loop diverged for sample \d+: non-finite state "
+                     r"at step \d+ \(t = [\d.]+ s\)", error), error
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0,
+                    reason="root reads every file; needs a user that is not root")
+def test_an_unreadable_scenario_is_one_line(tmp_path, capsys):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("samples = 2\n")
+    scenario.chmod(0)
+    assert main(["validate", "--scenario", str(scenario), "--out", str(tmp_path / "o")]) == 2
+    assert "cannot read the scenario file" in capsys.readouterr().err
+
+
+def test_an_unreadable_scenario_is_one_line_whoever_runs(tmp_path, capsys, monkeypatch):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("samples = 2\n")
+    original = Path.read_text
+
+    def refuse(self, *args, **kwargs):
+        if self == scenario:
+            raise PermissionError(13, "Permission denied", str(self))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "read_text", refuse)
+    error = one_line_error(capsys, ["validate", "--scenario", str(scenario)], tmp_path)
+    assert f"{scenario}: cannot read the scenario file (Permission denied)" in error
+
+
+def test_os_errors_while_writing_are_one_line(tmp_path, capsys, monkeypatch):
+    # A disk that fills up (or a folder made read-only) while the run writes.
+    import sensitube.commands.validate as validate
+
+    def full_disk(args):
+        raise OSError(28, "No space left on device", str(tmp_path / "out" / "case0.png"))
+
+    monkeypatch.setattr(validate, "run", full_disk)
+    error = one_line_error(capsys, ["validate"], tmp_path)
+    assert error.endswith("No space left on device: " + str(tmp_path / "out" / "case0.png"))
+
+
+def cli(*args, cwd, timeout=300):
+    env = dict(os.environ, PYTHONPATH=SRC)
+    return subprocess.run([sys.executable, "-m", "sensitube.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_a_garbage_scheduler_is_one_line_and_exits_at_once(tmp_path):
+    pytest.importorskip("distributed")
+    (tmp_path / "tiny.toml").write_text(TINY)
+    result = cli("validate", "--scenario", "tiny.toml", "--out", "o", "--scheduler", "garbage",
+                 cwd=tmp_path, timeout=50)  # a malformed client used to wait 60 s
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        "sensitube validate: error: --scheduler 'garbage': not a scheduler address such as "
+        "tcp://host:8786 (missing port number in address 'garbage')"]
+    assert sorted(os.listdir(tmp_path)) == ["tiny.toml"]
+
+
+def test_json_into_a_closed_pipe_ends_quietly(tmp_path):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    env = dict(os.environ, PYTHONPATH=SRC)
+    child = subprocess.Popen([sys.executable, "-m", "sensitube.cli", "validate", "--scenario",
+                              "tiny.toml", "--out", "o", "--quiet", "--json"], cwd=tmp_path,
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    child.stdout.close()  # as `| head -0` does, before anything is printed
+    stderr = child.stderr.read().decode()
+    assert child.wait(timeout=300) == 0, stderr
+    assert stderr == ""
+    assert (tmp_path / "o" / "summary.json").exists()
