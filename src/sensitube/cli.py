@@ -87,7 +87,13 @@ def main(argv: list[str] | None = None) -> int:
 
     with interrupts.handled():
         try:
-            return _run(argv)
+            try:
+                return _run(argv)
+            except Exception:
+                # A signal can surface as another error (CasADi turns a KeyboardInterrupt
+                # raised inside its argument conversion into a NotImplementedError).
+                interrupts.checkpoint()
+                raise
         except KeyboardInterrupt:
             print("sensitube: interrupted; nothing was written", file=sys.stderr)
             return 130
@@ -97,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(argv: list[str] | None) -> int:
+    from . import interrupts
     from .output import current_work, working_on
     from .system import DivergenceError
 
@@ -104,6 +111,7 @@ def _run(argv: list[str] | None) -> int:
     working_on(None)
 
     def fail(message) -> int:
+        interrupts.checkpoint()  # an error caused by Ctrl-C is an interrupt
         work = current_work()
         prefix = f"{work}: " if work else ""
         print(f"sensitube {args.verb}: error: {prefix}{message}", file=sys.stderr)
