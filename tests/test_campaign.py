@@ -59,6 +59,18 @@ def test_the_reducer_sees_each_run_as_simulated_alone(msd_runs):
         np.testing.assert_array_equal(alone[0][0], q_b[0])
 
 
+def test_long_horizons_get_smaller_batches_with_the_same_runs(msd_runs):
+    system, runs, reference = msd_runs
+    run_bytes = 8 * (N_STEPS + 1) * (2 * 2 + 1 + 1)  # x (n_q + n_xi), u, and q copied out
+    seen = []
+    reduce_batches(system, runs, reference, DT, N_STEPS,
+                   lambda start, q, u: seen.append((start, q.copy())),
+                   max_batch_bytes=3 * run_bytes + 1)
+    assert [len(q) for _, q in seen] == [3] * 7 + [2]
+    np.testing.assert_array_equal(np.concatenate([q for _, q in seen]),
+                                  simulate_batches(system, runs, reference, DT, N_STEPS)[0])
+
+
 def test_batch_size_is_checked():
     with pytest.raises(ValueError, match="batch_size must be >= 1"):
         reduce_batches(None, None, None, DT, N_STEPS, lambda *a: None, batch_size=0)

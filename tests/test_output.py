@@ -177,3 +177,23 @@ def test_cli_checks_out_before_reading_the_scenario(tmp_path, capsys):
     (tmp_path / "f").write_text("x")
     assert main(["plan", "--out", str(tmp_path / "f" / "out"), "--quiet"]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("out", [".", "", ".."])
+def test_cli_never_replaces_the_project_folder(tmp_path, monkeypatch, capsys, out):
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "scenario.toml").write_text("samples = 2\n")
+    (project / MARKER).write_text(json.dumps({"sensitube_output": 1}))  # even when marked
+    monkeypatch.chdir(project)
+    assert main(["validate", "--scenario", "scenario.toml", "--out", out]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "--out" in error
+    assert sorted(os.listdir(project)) == [MARKER, "scenario.toml"]
+    assert sorted(os.listdir(tmp_path)) == ["project"]
+
+
+def test_a_name_of_250_characters_is_written(tmp_path):
+    # The scratch folder's name does not grow with the target's.
+    write_run(tmp_path / ("a" * 250), "run")
+    assert (tmp_path / ("a" * 250) / "summary.json").read_text() == "run"

@@ -7,14 +7,17 @@ times, cuts the runs into batches, simulates each batch in one call
 to a *reducer* that keeps only what the caller needs (counts, maxima, envelopes, a few
 runs for a figure): memory is O(batch_size), not O(runs). :func:`simulate_batches` is
 the reducer that keeps everything, ``q (B, N+1, n_q)`` and ``u (B, N+1, n_u)``, at
-``8 (N+1)(n_q + n_u)`` bytes a run (0.4 MB for the Tilthex at N = 300).
+``8 (N+1)(n_q + n_u)`` bytes a run (58 kB for the Tilthex at N = 300, 3.8 MB at
+N = 20000).
+
+Each run is computed on its own (batches only group calls), so the outcome does not
+depend on the batch size or on where the batches ran: with ``scheduler`` set, the
+batches go to the workers of a dask.distributed cluster (see
+:mod:`sensitube._distributed` and ``docs/performance.md``) and come back identical.
 
 :func:`sample_deviations` draws sample ``i`` from its own random stream (the ``i``-th
 child of a :class:`numpy.random.SeedSequence`), so a campaign of 100 runs is the first
-100 runs of one of 500 with the same generator. Each run is computed on its own (batches only group calls), so the outcome does
-not depend on the batch size or on where the batches ran: with ``scheduler`` set, the
-batches go to the workers of a dask.distributed cluster (see
-:mod:`sensitube._distributed` and ``docs/performance.md``) and come back identical.
+100 runs of one of 500 with the same generator.
 """
 
 from __future__ import annotations
@@ -29,6 +32,9 @@ from .sampling import sample_ellipsoid
 from .system import ClosedLoopSystem, DivergenceError
 
 __all__ = ["Perturbations", "Reducer", "reduce_batches", "sample_deviations", "simulate_batches"]
+
+#: The most memory one batch's arrays may take (bytes): long horizons get smaller batches.
+MAX_BATCH_BYTES = 256 * 2**20
 
 #: ``reducer(start, q, u)``: runs ``start .. start + len(q) - 1`` of the campaign, with
 #: ``q (b, N+1, n_q)`` and ``u (b, N+1, n_u)``; called once per batch, in run order.
@@ -94,13 +100,16 @@ def reduce_batches(
     batch_size: int = 250,
     scheduler=None,
     advance: Callable[[int], None] = lambda n: None,
+    max_batch_bytes: int = MAX_BATCH_BYTES,
 ) -> None:
     """Simulate every run, batch by batch, and hand each batch to ``reducer``.
 
     ``reducer(start, q, u)`` receives the runs ``start .. start + len(q) - 1`` (see
     :data:`Reducer`) in the order of ``perturbations`` and keeps what it needs; the
-    batch's arrays are dropped when it returns. Peak memory is that of one batch
-    (``8 batch_size (N+1)(n_q + n_xi + n_u)`` bytes and the kernel's work arrays) plus
+    batch's arrays are dropped when it returns. A batch has ``batch_size`` runs, or
+    fewer where its arrays (``8 (N+1)(2 n_q + n_xi + n_u)`` bytes a run: the kernel's
+    state and input, and the plant state copied out) would exceed ``max_batch_bytes``
+    (256 MiB: 33 Tilthex runs of 20 000 steps). Peak memory is that of one batch plus
     what the reducer keeps; with ``scheduler``, of at most twice the workers' threads
     in batches. Each run is computed on its own, so what the reducer sees does not
     depend on ``batch_size`` or on where the batches ran.
@@ -129,6 +138,8 @@ def reduce_batches(
         raise TypeError(f"batch_size must be an integer, got {type(batch_size).__name__}")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    run_bytes = 8 * (n_steps + 1) * (2 * system.n_q + system.n_xi + system.n_u)
+    batch_size = int(max(1, min(batch_size, max_batch_bytes // run_bytes)))
     stages = system.reference_stages(reference, dt, n_steps)
     bounds = [(i, min(i + batch_size, len(perturbations)))
               for i in range(0, len(perturbations), batch_size)]

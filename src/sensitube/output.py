@@ -36,13 +36,14 @@ import numpy as np
 from . import interrupts
 
 __all__ = ["MARKER", "OutputFolderError", "check_output_folder", "staged_output",
-           "working_on", "current_work", "write_json", "to_jsonable", "run_metadata",
-           "Stopwatch"]
+           "sweep_stale_scratch", "working_on", "current_work", "write_json", "to_jsonable",
+           "run_metadata", "Stopwatch"]
 
 #: The file that marks a folder as a sensitube output (JSON: format and version).
 MARKER = ".sensitube-output"
 _MARKER_FORMAT = 1
-_SCRATCH = re.compile(r"^\.sensitube-(?:scratch|old)-(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)-[0-9a-f]+$")
+_SCRATCH = re.compile(
+    r"^\.sensitube-(?:scratch|old)-(?P<host>[A-Za-z0-9_]+)-(?P<pid>\d+)-[0-9a-f]+$")
 
 
 class OutputFolderError(ValueError):

@@ -141,7 +141,8 @@ def resolve(data: dict, schema: dict, source: str, prefix: str = "") -> dict:
         elif key in data:
             resolved[key] = _value(data[key], source, prefix + key, spec)
         elif spec.required:
-            raise ScenarioError(f"{where}: missing key (required{': ' + spec.help if spec.help else ''})")
+            what = f": {spec.help}" if spec.help else ""
+            raise ScenarioError(f"{where}: missing key (required{what})")
         else:
             resolved[key] = spec.default
     return resolved
