@@ -5,6 +5,7 @@ import os
 import stat
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -128,6 +129,17 @@ def test_an_unwritable_parent_is_refused(tmp_path):
             check_output_folder(locked / "out")
     finally:
         locked.chmod(0o700)
+
+
+def test_an_unwritable_parent_is_refused_whoever_runs(tmp_path, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: Path(path) != locked
+                        and access(path, mode))
+    with pytest.raises(OutputFolderError, match=f"{locked} is not writable"):
+        check_output_folder(locked / "new" / "out")
+    assert list(locked.iterdir()) == []
 
 
 def test_output_folders_follow_the_umask(tmp_path):

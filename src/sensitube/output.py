@@ -69,7 +69,10 @@ def _protected(target: Path) -> str | None:
         return "it is the working directory"
     if cwd.is_relative_to(target):
         return "it holds the working directory"
-    home = Path.home().resolve()
+    try:
+        home = Path.home().resolve()
+    except (RuntimeError, KeyError):  # no home folder known
+        return None
     if target == home or home.is_relative_to(target):
         return "it is or holds the home folder"
     return None
@@ -162,12 +165,6 @@ def sweep_stale_scratch(parent: Path) -> list[Path]:
             shutil.rmtree(entry, ignore_errors=True)
             removed.append(entry)
     return removed
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def _scratch_name(kind: str) -> str:
