@@ -74,14 +74,18 @@ def report_summary(args: argparse.Namespace, summary: dict,
 def memory_estimate(n_steps: int, runs_held: int, trajectories_held: int = 1) -> int:
     """Bytes a Tilthex study holds, to within a small factor: ``runs_held`` perturbed runs
     kept whole (the kernel's state ``x``, the input ``u`` and the state ``q`` copied out
-    of ``x``) and ``trajectories_held`` nominal trajectories with their sensitivities
-    (state and input rows against parameters, initial state and controller state, and
-    as much again for the tubes computed from them), all float64 on ``N + 1`` grid
-    times. A campaign reduced batch by batch (:func:`sensitube.campaign.reduce_batches`)
-    holds ``batch_size`` runs, not all of them."""
+    of ``x``, and as much again for what the study derives from them: deviations, the
+    lines of a figure) and ``trajectories_held`` nominal trajectories with their
+    sensitivities (state and input rows against parameters, initial state and
+    controller state, and as much again for the tubes computed from them), all float64
+    on ``N + 1`` grid times. A campaign reduced batch by batch
+    (:func:`sensitube.campaign.reduce_batches`) holds ``batch_size`` runs, not all.
+
+    Measured: ``sensitube validate`` with one case of 200 samples (218 runs) at
+    N = 20 000 peaks at 3.33 GB (``/usr/bin/time -v``); this gives 3.86 GB."""
     n_x = tilthex.N_STATES + tilthex.N_CONTROLLER_STATES
     n_columns = tilthex.N_PARAMETERS + tilthex.N_RESIDUAL_WRENCH + n_x
-    per_run = n_x + tilthex.N_INPUTS + tilthex.N_STATES
+    per_run = 2 * (n_x + tilthex.N_INPUTS + tilthex.N_STATES)
     per_trajectory = 2 * (n_x + tilthex.N_INPUTS) * (n_columns + 1)
     return 8 * (n_steps + 1) * (runs_held * per_run + trajectories_held * per_trajectory)
 
