@@ -25,7 +25,7 @@ SRC = str(Path(__file__).resolve().parents[1] / "src")
 LONG = """
 duration = 1.0
 dt = 0.01
-samples = 3000
+samples = 5000
 worst_case_times = [1.0]
 [[case]]
 start = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
@@ -85,13 +85,14 @@ def test_an_interrupt_lost_inside_casadi_conversion_is_raised_at_the_checkpoint(
         with interrupts.handled():
             timer = threading.Timer(0.01, os.kill, (os.getpid(), signal.SIGINT))
             timer.start()
-            try:
+            try:  # convert until the signal has been handled (raised, then maybe lost)
                 began = time.perf_counter()
-                while time.perf_counter() - began < 0.1:
+                while interrupts.pending() is None and time.perf_counter() - began < 30:
                     ca.DM(vector)
             except (KeyboardInterrupt, NotImplementedError):
                 pass
             timer.join()
+            assert interrupts.pending() == signal.SIGINT
             with pytest.raises(KeyboardInterrupt):
                 interrupts.checkpoint()
 
@@ -122,7 +123,7 @@ def wait_for_scratch(tmp_path, child, timeout=120.0):
 def test_a_signal_mid_run_exits_cleanly_and_leaves_nothing(tmp_path, signum, code, word):
     child = start_cli(tmp_path)
     wait_for_scratch(tmp_path, child)
-    time.sleep(0.5)
+    time.sleep(0.1)
     child.send_signal(signum)
     try:
         stdout, stderr = child.communicate(timeout=120)

@@ -1,7 +1,7 @@
 """Campaign batches on a dask.distributed cluster (``--scheduler ADDRESS``).
 
-:func:`map_batches` is what :func:`sensitube.campaign.simulate_batches` calls when it
-is given a scheduler. The system is pickled once (its traced CasADi functions and
+:func:`iterate_batches` is what :func:`sensitube.campaign.reduce_batches` (and so
+:func:`~sensitube.campaign.simulate_batches`) calls when it is given a scheduler. The system is pickled once (its traced CasADi functions and
 sizes, see :meth:`ClosedLoopSystem.__getstate__`) and scattered to every worker with
 the stage references; each task then carries only its rows of perturbations. A worker
 builds the C kernels on first use, loading them from its own cache directory (or
@@ -12,9 +12,8 @@ Given an address, each call opens a client and closes it when its batches are ba
 (a campaign makes a few calls, each of seconds or more); given a ``distributed.Client``,
 it uses that one and leaves it open.
 
-:func:`iterate_batches` keeps at most ``window`` batches submitted or waiting to be
-handed over, so a campaign reduced batch by batch
-(:func:`sensitube.campaign.reduce_batches`) holds O(window x batch) results, not all.
+It keeps at most ``window`` batches submitted or waiting to be handed over in order,
+so a campaign reduced batch by batch holds O(window x batch) results, not all of them.
 """
 
 from __future__ import annotations
@@ -24,7 +23,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["map_batches", "iterate_batches", "connect", "check_address"]
+__all__ = ["iterate_batches", "connect", "check_address"]
 
 
 def _import_distributed():
@@ -85,13 +84,6 @@ def _run_batch(system, q0, p, p_controller, stages, dt, n_steps, offset):
     from .campaign import simulate_rows
 
     return simulate_rows(system, q0, p, p_controller, stages, dt, n_steps, offset)
-
-
-def map_batches(system, perturbations, bounds, stages, dt, n_steps, advance, scheduler):
-    """Simulate the batches ``perturbations.rows(start, stop)`` for ``(start, stop)`` in
-    ``bounds`` on the cluster; their ``(q, u)`` in the order of ``bounds``."""
-    return [result for _, result in iterate_batches(system, perturbations, bounds, stages, dt,
-                                                    n_steps, advance, scheduler)]
 
 
 def iterate_batches(system, perturbations, bounds, stages, dt, n_steps, advance, scheduler,
