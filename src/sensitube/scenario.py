@@ -40,8 +40,8 @@ class Field:
 
     ``kind`` is ``"float"``, ``"int"``, ``"bool"``, ``"str"`` or ``"vector"`` (a list
     of floats of ``length`` entries, any length of at least ``min_length`` when
-    ``length`` is ``None``). ``minimum`` and ``maximum`` bound numbers and vector
-    entries; ``exclusive`` makes the lower bound strict. A ``required`` key has no
+    ``length`` is ``None``). ``minimum`` bounds numbers and vector entries from below;
+    ``exclusive`` makes the bound strict. A ``required`` key has no
     default: leaving it out is an error.
     """
 
@@ -52,7 +52,6 @@ class Field:
     length: int | None = None
     choices: tuple[str, ...] | None = None
     help: str = ""
-    maximum: float | None = None
     min_length: int = 0
     required: bool = False
 
@@ -77,8 +76,6 @@ def _number(value, where: str, field: Field) -> float:
         if too_small:
             relation = ">" if field.exclusive else ">="
             raise ScenarioError(f"{where}: must be {relation} {field.minimum:g}, got {value!r}")
-    if field.maximum is not None and value > field.maximum:
-        raise ScenarioError(f"{where}: must be <= {field.maximum:g}, got {value!r}")
     return int(value) if field.kind == "int" else float(value)
 
 
@@ -108,8 +105,7 @@ def _value(value, source: str, key: str, field: Field):
         if len(value) < field.min_length:
             raise ScenarioError(f"{where}: expected at least {field.min_length} number(s), "
                                 f"got {len(value)}")
-        entry = Field("float", minimum=field.minimum, exclusive=field.exclusive,
-                      maximum=field.maximum)
+        entry = Field("float", minimum=field.minimum, exclusive=field.exclusive)
         return [_number(v, _where(source, f"{key}[{i}]"), entry) for i, v in enumerate(value)]
     raise AssertionError(f"unknown field kind {field.kind!r}")
 
