@@ -48,7 +48,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .campaign import Perturbations, simulate_batches
+from .campaign import Perturbations, sample_deviations, simulate_batches
 from .input_limits import input_limit_report
 from .system import ClosedLoopSystem
 from .trajectory import Trajectory
@@ -133,6 +133,7 @@ def validate_case(
     name: str = "case",
     scheduler: str | None = None,
     advance: Callable[[int], None] = lambda n: None,
+    batch_size: int = 250,
 ) -> CaseResult:
     """Run one case: tubes, ``samples`` random perturbations and the linear worst cases.
 
@@ -146,7 +147,7 @@ def validate_case(
     tubes = position_tubes(nominal, uncertainty, axes)
     centre = nominal.q[:, axes]
 
-    d_p, d_q0 = uncertainty.sample(rng, samples)
+    d_p, d_q0 = sample_deviations(uncertainty, rng, samples)  # sample i: its own stream
     random_runs = Perturbations.around(q0, nominal_parameters, d_q0, d_p)
     steps = np.unique(np.clip(np.rint(np.asarray(worst_case_times) / dt).astype(int), 1, n_steps))
     n_axes = centre.shape[1]
@@ -163,7 +164,7 @@ def validate_case(
         (random_runs.q0, worst_runs.q0), (random_runs.p, worst_runs.p),
         (random_runs.p_controller, worst_runs.p_controller))))
     q, u = simulate_batches(system, runs, reference, dt, n_steps, scheduler=scheduler,
-                            advance=advance)
+                            advance=advance, batch_size=batch_size)
     samples_q, worst_q = q[:samples, :, axes], q[samples:, :, axes]
 
     deviation = np.abs(samples_q - centre)
@@ -221,7 +222,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
     symmetric-log axis) through a staged folder, and returns the summary.
     """
     from .commands.common import gains_from
-    from .output import Stopwatch, run_metadata, staged_output, write_json
+    from .output import Stopwatch, run_metadata, staged_output, working_on, write_json
     from .progress import progress
     from .references import rest_to_rest
     from .report.validation import plot_case, plot_deviation
@@ -245,6 +246,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
     with staged_output(out) as folder, progress("validate: simulations", per_case * len(scenario["case"]),
                                                 quiet) as advance:
         for index, case in enumerate(scenario["case"]):
+            working_on(f"case {index} ({case['start']} -> {case['goal']})")
             reference = rest_to_rest(case["start"], case["goal"], duration)
             q0 = tilthex.hover_state(case["start"][:3], case["start"][3:])
             with watch("campaign"):
@@ -253,7 +255,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                     rng=rng, dt=dt, n_steps=n_steps,
                     worst_case_times=np.array(scenario["worst_case_times"]),
                     input_limits=(lower, upper), name=f"validate case {index}",
-                    scheduler=scheduler, advance=advance)
+                    scheduler=scheduler, advance=advance, batch_size=scenario["batch_size"])
             with watch("figures"):
                 title = f"case {index}: {case['start']} -> {case['goal']}"
                 plot_case(result, folder / f"case{index}.png", title=title)
