@@ -6,7 +6,9 @@ A Closed-Loop State Sensitivity Approach", RA-L 2024.
 
 from importlib.metadata import PackageNotFoundError, version
 
+from .adversarial import NonlinearWorstCase, nonlinear_worst_case
 from .sampling import WorstCase, linear_worst_case, sample_ellipsoid
+from .sets import Box, Ellipsoid, ProductSet, Superquadric, UncertaintySet
 from .system import ClosedLoopSystem, DivergenceError, stage_times
 from .trajectory import OutputSensitivity, Trajectory, output_sensitivity
 from .tubes import Uncertainty, legacy_tube_radius, tube_radius
@@ -17,14 +19,21 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 __all__ = [
+    "Box",
     "ClosedLoopSystem",
     "DivergenceError",
+    "Ellipsoid",
+    "NonlinearWorstCase",
     "OutputSensitivity",
+    "ProductSet",
+    "Superquadric",
     "Trajectory",
     "Uncertainty",
+    "UncertaintySet",
     "WorstCase",
     "legacy_tube_radius",
     "linear_worst_case",
+    "nonlinear_worst_case",
     "output_sensitivity",
     "sample_ellipsoid",
     "stage_times",
