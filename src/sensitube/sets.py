@@ -75,15 +75,19 @@ class UncertaintySet(ABC):
         return self.semi_axes.size
 
     # ------------------------------------------------------------------ checks
-    def _mapped(self, G, n) -> tuple[np.ndarray, bool]:
-        """``z = D G^T n`` as ``(..., k, m)`` (``k = rows`` for ``n=None``) and whether
-        one direction was given (the ``k`` axis is then dropped from the result)."""
+    def _check_sensitivity(self, G) -> np.ndarray:
         G = as_finite_array("G", G)
         if G.ndim < 2:
             raise ValueError(f"G must have shape (..., rows, m), got {G.shape}")
         if G.shape[-1] != self.size:
             raise ValueError(f"G must have m = {self.size} columns (one per semi-axis of the "
                              f"{type(self).__name__}), got shape {G.shape}")
+        return G
+
+    def _mapped(self, G, n) -> tuple[np.ndarray, bool]:
+        """``z = D G^T n`` as ``(..., k, m)`` (``k = rows`` for ``n=None``) and whether
+        one direction was given (the ``k`` axis is then dropped from the result)."""
+        G = self._check_sensitivity(G)
         if n is not None:
             n = as_finite_array("n", n)
             if n.ndim > 2 or n.shape[-1] != G.shape[-2]:
@@ -219,11 +223,11 @@ class Ellipsoid(UncertaintySet):
 
     def radius(self, G, n=None) -> np.ndarray:
         """Eq. (17), :math:`\\sqrt{n^T G W G^T n}` (see :meth:`UncertaintySet.radius`)."""
-        return tube_radius(G, self.W, n)
+        return tube_radius(self._check_sensitivity(G), self.W, n)
 
     def legacy_radius(self, G, n=None, rcond: float = 1e-9) -> np.ndarray:
         """The radius of [11], :math:`1/\\sqrt{n^T K^\\dagger n}` (:func:`sensitube.legacy_tube_radius`)."""
-        return legacy_tube_radius(G, self.W, n, rcond)
+        return legacy_tube_radius(self._check_sensitivity(G), self.W, n, rcond)
 
     def radius_casadi(self, G, n=None, epsilon: float = 0.0):
         r""":math:`\sqrt{n^T G W G^T n + \varepsilon^2}`: smooth for :math:`\varepsilon > 0`;
@@ -233,7 +237,7 @@ class Ellipsoid(UncertaintySet):
 
     def worst_case(self, G, n) -> np.ndarray:
         """:math:`W^{1/2} \\sigma^*`, :math:`\\sigma^* = W^{1/2}G^Tn/\\|W^{1/2}G^Tn\\|`."""
-        return linear_worst_case(G, self.W, n).delta
+        return linear_worst_case(self._check_sensitivity(G), self.W, n).delta
 
     def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
         """Uniform in the ellipsoid (:func:`sensitube.sample_ellipsoid`)."""
