@@ -25,8 +25,6 @@ def test_gradient_at_a_perturbed_point_matches_finite_differences_of_simulate(an
     stages = system.reference_stages(reference, DT, N_STEPS)
     objective = _DeviationObjective(system, q0, p, stages[:120], DT)
     n = np.array([0.6, -0.8])
-    weights = np.zeros((1, system.n_x, 120))
-    weights[0, : system.n_q, 119] = n  # n^T q(t_120)
     delta = np.concatenate([0.15 * p, [0.04, -0.03]])
 
     def deviation(d):
@@ -34,7 +32,7 @@ def test_gradient_at_a_perturbed_point_matches_finite_differences_of_simulate(an
                               p_controller=p)
         return n @ run.q[120]
 
-    value, gradient = objective(delta[None], weights)
+    value, gradient = objective(delta[None], np.array([120]), n[None])  # n^T q(t_120)
     assert value[0] == pytest.approx(deviation(delta), rel=1e-12, abs=1e-14)
     h = 1e-6
     central = [(deviation(delta + h * e) - deviation(delta - h * e)) / (2 * h)
@@ -47,9 +45,8 @@ def test_gradient_at_the_nominal_is_gamma_transpose_n_from_propagate(any_system)
     nominal = system.propagate(q0, p, reference, DT, N_STEPS)
     stages = system.reference_stages(reference, DT, N_STEPS)
     objective = _DeviationObjective(system, q0, p, stages, DT)
-    weights = np.zeros((2, system.n_x, N_STEPS))
-    weights[0, 0, 59], weights[1, 1, 149] = 1.0, -1.0
-    _, gradient = objective(np.zeros((2, system.n_gamma)), weights)
+    _, gradient = objective(np.zeros((2, system.n_gamma)), np.array([60, 150]),
+                            np.array([[1.0, 0.0], [0.0, -1.0]]))
     Gamma = np.concatenate([nominal.Pi, nominal.Psi], axis=-1)
     np.testing.assert_allclose(gradient[0], Gamma[60, 0], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(gradient[1], -Gamma[150, 1], rtol=1e-9, atol=1e-12)

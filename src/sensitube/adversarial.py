@@ -19,14 +19,13 @@ gradient ascent started at the linear worst case.
   In :math:`\Delta\gamma` this is projected gradient ascent in the metric
   :math:`D^{-2}` (steps :math:`D^2\nabla`), which also makes it invariant to the units
   of each quantity.
-* **Gradients.** :meth:`~sensitube.ClosedLoopSystem.propagate` differentiates a closed
-  loop whose controller shares the plant's parameters (:math:`p_n = p`), which is the
-  right linearisation only at the nominal. Away from it the controller must stay at
-  :math:`p_n`, so the gradient of :math:`n^T q(t_k)` comes from CasADi's reverse mode
-  through :meth:`~sensitube.ClosedLoopSystem.simulation_function`, the same RK4 map
-  that ``simulate`` evaluates (one forward and one backward sweep per evaluation,
-  whatever the number of uncertain quantities). At :math:`\Delta\gamma = 0` it equals
-  :math:`\Gamma(t_k)^T n` from ``propagate``.
+* **Gradients.** :math:`\nabla = \Gamma(t_k; \gamma)^T n` comes from
+  :meth:`~sensitube.ClosedLoopSystem.propagate` at the perturbed point (Π and Ψ there,
+  generated C kernels where available). ``propagate`` gives the controller the plant's
+  parameters, which is the right closed loop only at the nominal, so it runs on
+  :func:`controller_held_system`, the same closed loop with the controller's
+  parameters carried separately and held at :math:`p_n`. One propagation per
+  evaluation gives the value and the gradient, up to the latest time checked.
 * **Steps.** Each search keeps its own step length :math:`s`: the trial
   :math:`P(\sigma + s\, g)` is accepted when it satisfies the Armijo condition
   :math:`f(\sigma^+) \ge f(\sigma) + 10^{-4} g^T(\sigma^+ - \sigma)` (then :math:`s`
@@ -44,7 +43,6 @@ contain every point found.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 
@@ -56,7 +54,7 @@ from .system import ClosedLoopSystem
 from .trajectory import Trajectory
 from .tubes import Uncertainty
 
-__all__ = ["NonlinearWorstCase", "nonlinear_worst_case", "grid_steps"]
+__all__ = ["NonlinearWorstCase", "nonlinear_worst_case", "grid_steps", "controller_held_system"]
 
 _ARMIJO = 1e-4
 
@@ -84,8 +82,8 @@ class NonlinearWorstCase:
     deviation : (K, D) the largest :math:`n^T \Delta q(t_k)` found.
     delta : (K, D, n_p + n_q) the perturbation :math:`(\Delta p, \Delta q_0)` attaining it.
     iterations : (K, D) accepted ascent steps per search.
-    evaluations : total closed-loop evaluations (one forward simulation and one
-        reverse sweep each, value and gradient together).
+    evaluations : total propagations (closed loop and sensitivities, value and
+        gradient together), the linear worst cases' included.
     seconds : wall-clock time of the whole search, nominal propagation included.
     """
 
@@ -141,39 +139,63 @@ class NonlinearWorstCase:
         }
 
 
-class _DeviationObjective:
-    r"""``f(Δγ) = Σ_i w_i^T x(t_{i+1})`` and its gradient in :math:`(\Delta p, \Delta q_0)`,
-    for a batch: plant at ``p + Δp``, initial state ``(q0 + Δq0, 0)``, controller at ``p``.
+def controller_held_system(system: ClosedLoopSystem) -> ClosedLoopSystem:
+    r"""The closed loop with parameters :math:`(p, p_n)`: plant at ``p``, controller at ``p_n``.
 
-    ``w (n_x, N)`` selects :math:`n` at the column of :math:`t_k` (a column per step).
+    :meth:`~sensitube.ClosedLoopSystem.propagate` gives both the plant and the controller
+    its one parameter vector. This augmented loop has the same closed-loop dynamics
+    :math:`F(x, r, p, p_n)`, with ``p_n`` carried as parameters ``n_p .. 2 n_p - 1``, so
+    ``propagate(q0, concatenate([p, p_n]), ...)`` differentiates the run with the plant
+    at ``p`` and the controller held at ``p_n``; its first ``n_p`` columns of Π are
+    :math:`\partial q/\partial p`. (Its "input" carries ``(xi, r, 0)`` to the plant
+    rows; its Θ and Φ mean nothing.)
     """
+    F, n_q, n_p, n_xi, n_r = (system.closed_loop, system.n_q, system.n_p, system.n_xi,
+                              system.n_r)
 
-    def __init__(self, system: ClosedLoopSystem, q0, p, stages: np.ndarray, dt: float):
-        self.system, self.q0, self.p, self.dt = system, q0, p, dt
-        self.stages = ca.DM(stages.T)
-        n_steps = stages.shape[0]
-        x0 = ca.MX.sym("x0", system.n_x)
-        RR = ca.MX.sym("RR", 3 * system.n_r, n_steps)
-        plant, controller = ca.MX.sym("p", system.n_p), ca.MX.sym("p_n", system.n_p)
-        step, weights = ca.MX.sym("dt"), ca.MX.sym("w", system.n_x, n_steps)
-        X = system.simulation_function(n_steps)(x0, RR, plant, controller, step)
-        value = ca.sum1(ca.sum2(weights * X))
-        gradient = ca.vertcat(ca.gradient(value, plant), ca.gradient(value, x0)[: system.n_q])
-        self.function = ca.Function("deviation_objective", [x0, RR, plant, controller, step,
-                                                            weights], [value, gradient])
-        self._mapped = {}
+    def dynamics(q, u, p):
+        return F(ca.vertcat(q, u[:n_xi]), u[n_xi : n_xi + n_r], p[:n_p], p[n_p:])[:n_q]
 
-    def __call__(self, delta: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``delta (B, n_p + n_q)``, ``weights (B, n_x, N)`` -> values ``(B,)``, gradients ``(B, m)``."""
-        system, batch = self.system, delta.shape[0]
-        if batch not in self._mapped:
-            self._mapped[batch] = self.function.map(batch, "thread", os.cpu_count() or 1)
-        x0 = np.zeros((batch, system.n_x))
-        x0[:, : system.n_q] = self.q0 + delta[:, system.n_p :]
-        plant = self.p + delta[:, : system.n_p]
-        W = np.concatenate(list(weights), axis=1)  # (n_x, B N)
-        value, gradient = self._mapped[batch](x0.T, self.stages, plant.T, self.p, self.dt, W)
-        return np.array(value).reshape(-1), np.array(gradient).T
+    def carry(q, xi, r, p):
+        return ca.vertcat(xi, r, 0)
+
+    def controller_dynamics(q, xi, r, p):  # g depends on the controller's p_n only
+        return F(ca.vertcat(q, xi), r, p[n_p:], p[n_p:])[n_q:]
+
+    return ClosedLoopSystem(dynamics, carry, n_q, n_xi + n_r + 1, 2 * n_p, n_r,
+                            controller_dynamics=controller_dynamics if n_xi else None,
+                            n_xi=n_xi, state_names=system.state_names, compile=system.compile)
+
+
+class _DeviationObjective:
+    r"""``n^T q(t_k)`` and its gradient in :math:`(\Delta p, \Delta q_0)` for a batch of
+    perturbations: plant at ``p + Δp``, initial state ``q0 + Δq0``, controller at ``p``,
+    from one :meth:`~sensitube.ClosedLoopSystem.propagate` of
+    :func:`controller_held_system` each (over the ``stages`` given, i.e. up to the
+    latest time of interest), tracking only the columns with a non-zero bound."""
+
+    def __init__(self, system: ClosedLoopSystem, q0, p, stages: np.ndarray, dt: float,
+                 semi_axes=None):
+        self.n_p, self.q0, self.p, self.dt, self.stages = system.n_p, q0, p, dt, stages
+        self.held = controller_held_system(system)
+        active = np.ones(system.n_gamma, dtype=bool) if semi_axes is None else semi_axes > 0
+        self.parameters = np.flatnonzero(active[: system.n_p])
+        self.initial_states = np.flatnonzero(active[system.n_p :])
+
+    def __call__(self, delta: np.ndarray, steps: np.ndarray,
+                 directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``delta (B, n_p + n_q)``, grid ``steps (B,)``, ``directions (B, n_q)`` ->
+        values ``(B,)`` and gradients ``(B, n_p + n_q)``."""
+        n_p = self.n_p
+        values, gradients = np.empty(delta.shape[0]), np.empty(delta.shape)
+        for b, (d, k, n) in enumerate(zip(delta, steps, directions)):
+            run = self.held.propagate(self.q0 + d[n_p:], np.concatenate([self.p + d[:n_p], self.p]),
+                                      self.stages, self.dt, self.stages.shape[0],
+                                      parameters=self.parameters,
+                                      initial_states=self.initial_states)
+            values[b] = n @ run.q[k]
+            gradients[b] = n @ np.concatenate([run.Pi[k][:, :n_p], run.Psi[k]], axis=1)
+        return values, gradients
 
 
 def _directions(directions, axes, n_q: int) -> np.ndarray:
@@ -278,15 +300,12 @@ def nonlinear_worst_case(
                        for i, j in cases])
     centre = np.array([directions[j] @ nominal.q[steps[i]] for i, j in cases])
     scale = np.array([radius[i, j] for i, j in cases])
-    horizon = int(steps.max())
-    weights = np.zeros((len(cases), system.n_x, horizon))
-    for b, (i, j) in enumerate(cases):
-        weights[b, : system.n_q, steps[i] - 1] = directions[j]
-
-    stages = system.reference_stages(reference, dt, n_steps)[:horizon]
-    objective = _DeviationObjective(system, q0, p, stages, dt)
+    case_steps = np.array([steps[i] for i, _ in cases])
+    case_directions = np.array([directions[j] for _, j in cases])
+    stages = system.reference_stages(reference, dt, n_steps)[: int(steps.max())]
+    objective = _DeviationObjective(system, q0, p, stages, dt, semi_axes)
     sigma = the_set.normalised(starts)
-    value, gradient = objective(starts, weights)
+    value, gradient = objective(starts, case_steps, case_directions)
     evaluations = len(cases)
     linear = value - centre
     gradient_sigma = gradient * semi_axes
@@ -301,7 +320,8 @@ def nonlinear_worst_case(
         index, trial = index[moving], trial[moving]
         if index.size == 0:
             break
-        new_value, new_gradient = objective(trial * semi_axes, weights[index])
+        new_value, new_gradient = objective(trial * semi_axes, case_steps[index],
+                                            case_directions[index])
         evaluations += index.size
         gain = new_value - value[index]
         good = gain >= _ARMIJO * np.einsum("bm,bm->b", gradient_sigma[index], trial - sigma[index])
