@@ -12,6 +12,8 @@ sensitivity :math:`G` (e.g. :math:`\Gamma = [\Pi\ \Psi]`) deviates by
   supporting plane with normal :math:`n`.
 * :func:`legacy_tube_radius` is our reading of [11] in Fig. 1: the distance from the
   centre to the ellipsoid's boundary *along* :math:`n`, :math:`1/\sqrt{n^T K^\dagger n}`.
+* :class:`Uncertainty` holds the bounds and the set they describe (the ellipsoid by
+  default; a box or a superquadric, :mod:`sensitube.sets`) and returns the tubes.
 """
 
 from __future__ import annotations
