@@ -33,7 +33,7 @@ gradient ascent started at the linear worst case.
   deviation, so the result is never below the linear worst case's actual deviation.
   A search stops at a fixed point of the projected step, when an accepted step gains
   less than ``tolerance`` times the tube radius, or after ``max_iterations``. All
-  searches advance together, one batched evaluation per iteration.
+  searches advance together, one round of propagations per iteration.
 
 It is a local search: it finds the largest deviation reachable uphill from the linear
 worst case, a lower bound on the true maximum (which the first-order tube is meant to
