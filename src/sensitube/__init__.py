@@ -6,6 +6,8 @@ A Closed-Loop State Sensitivity Approach", RA-L 2024.
 
 from importlib.metadata import PackageNotFoundError, version
 
+from .polynomial import PolynomialReference
+from .robust_problem import Plan, RobustTrajectoryProblem
 from .sampling import WorstCase, linear_worst_case, sample_ellipsoid
 from .system import ClosedLoopSystem, DivergenceError, stage_times
 from .trajectory import OutputSensitivity, Trajectory, output_sensitivity
@@ -20,6 +22,9 @@ __all__ = [
     "ClosedLoopSystem",
     "DivergenceError",
     "OutputSensitivity",
+    "Plan",
+    "PolynomialReference",
+    "RobustTrajectoryProblem",
     "Trajectory",
     "Uncertainty",
     "WorstCase",
