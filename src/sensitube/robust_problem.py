@@ -87,6 +87,7 @@ DEFAULT_OPTIONS = {
     "tol": 1e-6,
     "acceptable_tol": 1e-4,
     "constr_viol_tol": 1e-8,
+    "bound_relax_factor": 0.0,  # IPOPT relaxes bounds by 1e-8 otherwise: margins of -1e-8
     "max_iter": 300,
     "print_level": 0,
     "sb": "yes",
