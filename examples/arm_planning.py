@@ -136,6 +136,7 @@ def main(out: Path) -> None:
 
 def plot(nominal, robust, runs, path: Path) -> None:
     fig, (arm, gap) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.3]})
+    zoom = arm.inset_axes([0.58, 0.04, 0.4, 0.36])
     t = nominal.trajectory.t
     colours = {"nominal": "tab:red", "robust": "tab:blue"}
     for name, plan in (("nominal", nominal), ("robust", robust)):
@@ -144,13 +145,15 @@ def plot(nominal, robust, runs, path: Path) -> None:
         tip = elbow + P_NOMINAL[3] * np.stack([np.cos(q[:, 0] + q[:, 1]),
                                                np.sin(q[:, 0] + q[:, 1])], axis=1)
         arm.plot(tip[:, 0], tip[:, 1], color=colours[name], label=f"{name} plan: tip path")
+        zoom.plot(tip[:, 0], tip[:, 1], color=colours[name])
         for k in np.linspace(0, len(t) - 1, 6).astype(int):
             arm.plot([0, elbow[k, 0], tip[k, 0]], [0, elbow[k, 1], tip[k, 1]], "-o",
                      color=colours[name], alpha=0.25, lw=2, ms=3)
         y, tube = plan.outputs[0], plan.output_tubes[0]
         clear = runs[name] - OBSTACLE_RADIUS
         for b in range(min(60, clear.shape[0])):
-            gap.plot(t, 1e3 * clear[b].min(axis=1), color=colours[name], alpha=0.08, lw=0.8)
+            gap.plot(t, 1e3 * clear[b].min(axis=1), color=colours[name], alpha=0.08, lw=0.8,
+                     label=f"{name}: perturbed runs" if b == 0 else None)
         nearest = np.argmin(y, axis=1)
         rows = np.arange(len(t))
         gap.plot(t, 1e3 * (y[rows, nearest] - OBSTACLE_RADIUS), color=colours[name], lw=2,
@@ -159,6 +162,10 @@ def plot(nominal, robust, runs, path: Path) -> None:
                          1e3 * (y[rows, nearest] + tube[rows, nearest] - OBSTACLE_RADIUS),
                          color=colours[name], alpha=0.2, label=f"{name}: tube (eq. 17)")
     arm.add_patch(plt.Circle(OBSTACLE, OBSTACLE_RADIUS, color="0.4", alpha=0.6, label="obstacle"))
+    zoom.add_patch(plt.Circle(OBSTACLE, OBSTACLE_RADIUS, color="0.4", alpha=0.6))
+    zoom.set(xlim=OBSTACLE[0] + np.array([-0.16, 0.16]), ylim=OBSTACLE[1] + np.array([-0.16, 0.0]),
+             aspect="equal", xticks=[], yticks=[], title="zoom: tip paths at the obstacle")
+    zoom.title.set_fontsize(7)
     arm.plot(0, 0, "ks")
     arm.set(aspect="equal", xlabel="x (m)", ylabel="y (m), gravity along -y",
             title="2-link arm: forearm must clear the obstacle")
