@@ -68,6 +68,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -367,6 +368,7 @@ class RobustTrajectoryProblem:
         return np.asarray(values, dtype=float).reshape(-1)
 
     # ------------------------------------------------------------------ the NLP
+    @cached_property
     def _kept_functions(self):
         """``step(x, S, rr) -> (x+, S+)`` and ``inputs(x, S, r) -> (u, dU)`` on the kept
         columns of ``S`` (the others structural zeros), at ``p_nominal`` and ``dt``."""
@@ -409,7 +411,7 @@ class RobustTrajectoryProblem:
             rows += constraint.bounds.slacks(y, alpha)
         if self._inputs is not None:
             if robust:
-                _, inputs = self._kept_functions()
+                _, inputs = self._kept_functions
                 u, dU = inputs(x, S, r)                          # [Theta Phi], eqs. (5, 10)
                 alpha = smooth_tube_radius(dU, self._weights, self._inputs.epsilon)
             else:
@@ -428,7 +430,7 @@ class RobustTrajectoryProblem:
         RR = ca.vertcat(r_grid[:, :N], reference.map(N)(ca.DM(mid).T, z), r_grid[:, 1:])
         x0 = np.concatenate([self.q0, np.zeros(system.n_xi)])
         if robust:
-            step, _ = self._kept_functions()
+            step, _ = self._kept_functions
             S0 = np.zeros((system.n_x, system.n_gamma))
             S0[: system.n_q, system.n_p:] = np.eye(system.n_q)
             S0 = ca.DM(S0[:, self.columns])
