@@ -162,6 +162,7 @@ def test_bad_arguments_are_named(system):
     for key, value, error in [
         ("system", "arm", TypeError), ("reference", lambda t: t, TypeError),
         ("reference", st.PolynomialReference([0.0, 0.0], [1.0, 1.0], 2.0), ValueError),
+        ("reference", st.PolynomialReference([0.0], [1.0], 2.0, n_free=0), ValueError),
         ("p_nominal", [1.0, 2.0], ValueError), ("q0", [0.0], ValueError),
         ("uncertainty", st.Uncertainty([0.1], [0.0, 0.0]), ValueError),
         ("uncertainty", {"m": 0.1}, TypeError), ("dt", -0.01, ValueError),
@@ -193,3 +194,45 @@ def test_bad_arguments_are_named(system):
         problem.solve(options="fast")
     with pytest.raises(TypeError, match="robust"):
         problem.solve(robust="yes")
+
+
+def test_an_output_mapped_reference_plans_like_the_plain_one(system):
+    """``PolynomialReference(output=...)`` reaches the NLP: a mapping that reorders the
+    layout, undone by the controller, gives the same constraints."""
+    plain = make_problem(system)
+
+    def swapped(q, xi, r, p):  # the controller reads r = (a, v, x)
+        return msd_control(q, xi, ca.vertcat(r[2], r[1], r[0]), p)
+
+    def swapped_integrator(q, xi, r, p):
+        return msd_integrator(q, xi, ca.vertcat(r[2], r[1], r[0]), p)
+
+    other = st.ClosedLoopSystem(msd_dynamics, swapped, n_q=2, n_u=1, n_p=3, n_r=3,
+                                controller_dynamics=swapped_integrator, n_xi=1)
+    reference = st.PolynomialReference([0.0], [1.0], 2.0, output=lambda x, v, a: ca.vertcat(a, v, x))
+    mapped = st.RobustTrajectoryProblem(other, reference, P, Q0, uncertainty(), dt=DT,
+                                        n_steps=N_STEPS)
+    mapped.output_constraint(position, upper=UPPER, name="x")
+    mapped.input_constraint(lower=-20.0, upper=20.0)
+    c = np.array([0.3, -0.2])
+    np.testing.assert_allclose(np.array(mapped.constraint_function()(c)),
+                               np.array(plain.constraint_function()(c)), atol=1e-12)
+
+
+def test_a_loop_without_controller_state(pendulum):
+    """The damped pendulum under feedback linearisation (n_xi = 0): swing 0 -> 1 rad under
+    a speed limit, least torque; the robust plan keeps the speed tube under the limit."""
+    pendulum_system, _, p, _ = pendulum
+    reference = st.PolynomialReference([0.0], [1.0], 1.5)
+    problem = st.RobustTrajectoryProblem(pendulum_system, reference, p, np.zeros(2),
+                                         st.Uncertainty(0.1 * p, [0.02, 0.0]), dt=0.01,
+                                         n_steps=150)
+    problem.minimise(lambda q, u, p: u[0] ** 2)
+    problem.output_constraint(lambda q, p: q[1], upper=1.1, name="omega")
+    nominal = problem.solve(robust=False)
+    robust = problem.solve(robust=True)
+    assert nominal.converged and robust.converged
+    assert -1e-9 <= nominal.nominal_margin < 1e-4 and nominal.margin < 0
+    assert robust.margin >= 0 and robust.nominal_margin > 1e-3
+    summary = robust.summary()
+    assert summary["binding_row"] == "omega[0] <= 1.1" and summary["margin"] == robust.margin

@@ -235,6 +235,19 @@ class Plan:
         k, i = np.unravel_index(np.argmin(self.margins), self.margins.shape)
         return self.row_names[i], float(self.trajectory.t[k])
 
+    def summary(self) -> dict:
+        """The solve and the margins as plain numbers (for ``summary.json``)."""
+        row, time_s = self.binding
+        return {
+            "robust": self.robust, "converged": self.converged, "status": self.status,
+            "iterations": self.iterations, "setup_s": self.setup_s,
+            "solve_time_s": self.solve_time_s, "cost": self.cost, "margin": self.margin,
+            "nominal_margin": self.nominal_margin, "binding_row": row, "binding_time_s": time_s,
+            "max_output_tubes": [float(a.max()) for a in self.output_tubes],
+            "max_input_tubes": self.input_tubes.max(axis=0).tolist(),
+            "coefficients": self.coefficients.tolist(),
+        }
+
 
 class RobustTrajectoryProblem:
     r"""Robust trajectory optimisation over the free coefficients of a reference (problem 25).
@@ -272,6 +285,9 @@ class RobustTrajectoryProblem:
                             f"{type(reference).__name__}")
         if reference.is_symbolic:
             raise ValueError("reference must have numeric coefficients (the initial guess)")
+        if reference.n_free < 1:
+            raise ValueError("reference must have n_free >= 1: the free coefficients are the "
+                             "decision variables")
         if reference.size != system.n_r:
             raise ValueError(f"reference gives {reference.size} entries, the controller takes "
                              f"n_r = {system.n_r}")
@@ -395,7 +411,8 @@ class RobustTrajectoryProblem:
         """``(x, S, r) -> slacks`` at one grid time: every constraint row, tightened by
         the smoothed tubes when ``robust`` (``S`` the kept columns, or empty)."""
         system, m = self.system, self.columns.size if robust else 0
-        x, S, r = ca.SX.sym("x", system.n_x), ca.SX.sym("S", system.n_x, m), ca.SX.sym("r", system.n_r)
+        kind = ca.SX if system._kind is ca.SX else ca.MX  # the closed loop's own symbols
+        x, S, r = kind.sym("x", system.n_x), kind.sym("S", system.n_x, m), kind.sym("r", system.n_r)
         q, p = x[: system.n_q], ca.DM(self.p_nominal)
         n_kept_p = int(np.sum(self.columns < system.n_p)) if robust else 0
         rows = []
@@ -403,7 +420,7 @@ class RobustTrajectoryProblem:
             y, dy_dq, dy_dp = constraint.derivatives(q, p)
             if robust:
                 direct = ca.horzcat(dy_dp[:, self.columns[:n_kept_p].tolist()],
-                                    ca.SX.zeros(y.numel(), m - n_kept_p))
+                                    kind.zeros(y.numel(), m - n_kept_p))
                 G = ca.mtimes(dy_dq, S[: system.n_q, :]) + direct  # eqs. (6, 27)
                 alpha = smooth_tube_radius(G, self._weights, constraint.bounds.epsilon)
             else:
