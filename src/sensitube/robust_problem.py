@@ -52,7 +52,8 @@ Hessian of the Lagrangian is IPOPT's limited-memory BFGS approximation by defaul
 (:data:`DEFAULT_OPTIONS`: an exact Hessian needs third derivatives of the closed loop
 through the whole propagation; on the arm of ``examples/arm_planning.py`` it was
 several times slower per solve). The objective is divided by its value on the initial
-guess (when non-zero), so IPOPT sees O(1) numbers; :attr:`Plan.cost` is unscaled.
+guess (when non-zero) and each constraint row by its ``scale`` (inputs: the largest
+limit), so IPOPT sees O(1) numbers; :attr:`Plan.cost` and the margins are unscaled.
 
 Verification
 ------------
@@ -112,6 +113,10 @@ class _Bounds:
     upper: np.ndarray
     epsilon: float
     names: tuple[str, ...]
+    scale: float
+
+    def row_count(self) -> int:
+        return int(np.isfinite(self.lower).sum() + np.isfinite(self.upper).sum())
 
     def slacks(self, value, radius) -> list:
         """``[value_i - radius_i - lower_i]`` (finite lower), then ``[upper_i - value_i -
@@ -126,8 +131,9 @@ class _Bounds:
                 + [f"{n} <= {up:g}" for n, up in zip(self.names, self.upper) if np.isfinite(up)])
 
 
-def _bounds(name: str, lower, upper, size: int, epsilon, names) -> _Bounds:
-    """Check ``lower``/``upper`` (scalars or ``size`` entries, +-inf allowed) and ``epsilon``."""
+def _bounds(name: str, lower, upper, size: int, epsilon, names, scale) -> _Bounds:
+    """Check ``lower``/``upper`` (scalars or ``size`` entries, +-inf allowed), ``epsilon``
+    and ``scale`` (``None``: the largest finite ``|bound|``, or 1 if that is 0)."""
     if lower is None and upper is None:
         raise ValueError(f"{name}: give lower=, upper= or both")
     values = []
@@ -154,7 +160,11 @@ def _bounds(name: str, lower, upper, size: int, epsilon, names) -> _Bounds:
                          f"upper[{i}] = {upper[i]:g}")
     if not (np.isfinite(lower).any() or np.isfinite(upper).any()):
         raise ValueError(f"{name}: at least one bound must be finite")
-    return _Bounds(lower, upper, as_positive_float(f"{name}: epsilon", epsilon), tuple(names))
+    if scale is None:
+        finite = np.abs(np.concatenate([lower[np.isfinite(lower)], upper[np.isfinite(upper)]]))
+        scale = float(finite.max()) if finite.max() > 0 else 1.0
+    return _Bounds(lower, upper, as_positive_float(f"{name}: epsilon", epsilon), tuple(names),
+                   as_positive_float(f"{name}: scale", scale))
 
 
 @dataclass(frozen=True)
@@ -335,12 +345,13 @@ class RobustTrajectoryProblem:
         return self
 
     def output_constraint(self, f_y: Callable, lower=None, upper=None, *, epsilon: float = 1e-6,
-                          name: str | None = None) -> "RobustTrajectoryProblem":
+                          scale: float = 1.0, name: str | None = None) -> "RobustTrajectoryProblem":
         """Require ``lower <= y - alpha_y`` and ``y + alpha_y <= upper`` at every grid time,
         ``y = f_y(q, p)`` (CasADi columns in, a vector out; ``p`` the plant parameters).
         ``lower``/``upper``: a number or one per entry of ``y`` (``+-inf`` to leave an
-        entry free). ``epsilon`` smooths the tube (see the module docstring); ``name``
-        labels the rows (default ``y<i>``)."""
+        entry free). ``epsilon`` smooths the tube (see the module docstring); IPOPT sees
+        the slacks divided by ``scale`` (a typical size of the margin, in ``y``'s unit);
+        ``name`` labels the rows (default ``y<i>``)."""
         if not callable(f_y):
             raise TypeError(f"f_y must be callable (q, p) -> vector, got {type(f_y).__name__}")
         label = f"y{len(self._outputs)}" if name is None else str(name)
@@ -350,17 +361,19 @@ class RobustTrajectoryProblem:
             raise TypeError(f"f_y: {error}") from error
         n_y = derivatives.numel_out(0)
         bounds = _bounds("output_constraint", lower, upper, n_y, epsilon,
-                         [f"{label}[{i}]" for i in range(n_y)])
+                         [f"{label}[{i}]" for i in range(n_y)], scale)
         self._outputs.append(_OutputConstraint(f_y, derivatives, bounds))
         self._solvers.clear()
         return self
 
     def input_constraint(self, lower=None, upper=None, *,
-                         epsilon: float = 1e-6) -> "RobustTrajectoryProblem":
+                         epsilon: float = 1e-6,
+                         scale: float | None = None) -> "RobustTrajectoryProblem":
         """Require ``lower <= u - alpha_u`` and ``u + alpha_u <= upper`` at every grid time
-        (a number or ``n_u`` numbers each); replaces previous input limits."""
+        (a number or ``n_u`` numbers each); replaces previous input limits. IPOPT sees the
+        slacks divided by ``scale`` (default: the largest finite ``|bound|``)."""
         self._inputs = _bounds("input_constraint", lower, upper, self.system.n_u, epsilon,
-                               self.system.input_names)
+                               self.system.input_names, scale)
         self._solvers.clear()
         return self
 
@@ -369,6 +382,11 @@ class RobustTrajectoryProblem:
         """Names of the constraint rows at one grid time, in the order of the NLP."""
         names = [n for c in self._outputs for n in c.bounds.row_names()]
         return tuple(names + (self._inputs.row_names() if self._inputs else []))
+
+    def _row_scales(self) -> np.ndarray:
+        """The ``scale`` of each row of :attr:`row_names`."""
+        groups = [c.bounds for c in self._outputs] + ([self._inputs] if self._inputs else [])
+        return np.concatenate([np.full(b.row_count(), b.scale) for b in groups])
 
     def _coefficient_vector(self, start) -> np.ndarray:
         shape = (self.reference.n, self.reference.n_free)
@@ -497,8 +515,9 @@ class RobustTrajectoryProblem:
                                  "initial-state uncertainty")
             scale = abs(float(ca.Function("cost", [z], [cost])(guess)))
             objective = cost / scale if scale > 0 else cost
+            row_scales = np.tile(1.0 / self._row_scales(), self.n_steps)
             solver = ca.nlpsol(f"robust_plan_{'robust' if robust else 'nominal'}", "ipopt",
-                               {"x": z, "f": objective, "g": g},
+                               {"x": z, "f": objective, "g": g * ca.DM(row_scales)},
                                {"ipopt": options, "print_time": False})
             self._solvers[key] = (solver, time.perf_counter() - began)
         return self._solvers[key]
