@@ -183,6 +183,8 @@ def test_bad_arguments_are_named(system):
         problem.output_constraint(position, lower=1.0, upper=0.5)
     with pytest.raises(ValueError, match="upper"):
         problem.input_constraint(upper=[1.0, 2.0])
+    with pytest.raises(ValueError, match="scale"):
+        problem.output_constraint(position, upper=1.0, scale=0.0)
     with pytest.raises(TypeError, match="f_y"):
         problem.output_constraint(3.0, lower=0.0)
     with pytest.raises(ValueError, match="no constraints"):
