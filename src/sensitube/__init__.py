@@ -7,6 +7,8 @@ A Closed-Loop State Sensitivity Approach", RA-L 2024.
 from importlib.metadata import PackageNotFoundError, version
 
 from .adversarial import NonlinearWorstCase, nonlinear_worst_case
+from .polynomial import PolynomialReference
+from .robust_problem import Plan, RobustTrajectoryProblem
 from .sampling import WorstCase, linear_worst_case, sample_ellipsoid
 from .sets import Box, Ellipsoid, ProductSet, Superquadric, UncertaintySet
 from .system import ClosedLoopSystem, DivergenceError, stage_times
@@ -27,6 +29,9 @@ __all__ = [
     "OutputSensitivity",
     "ProductSet",
     "Superquadric",
+    "Plan",
+    "PolynomialReference",
+    "RobustTrajectoryProblem",
     "Trajectory",
     "Uncertainty",
     "UncertaintySet",

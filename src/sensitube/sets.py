@@ -10,13 +10,13 @@ function of the set mapped by :math:`G` (eq. 17 for the ellipsoid),
 
 the dual norm :math:`\|\cdot\|_*` of :math:`z = D G^T n`:
 
-==================  ==========================  ==================  ======================
-set                 ball :math:`\|\sigma\|`     radius              extreme point σ*
-==================  ==========================  ==================  ======================
-:class:`Ellipsoid`  :math:`\ell_2` (eq. 13)     :math:`\|z\|_2`     :math:`z/\|z\|_2`
-:class:`Box`        :math:`\ell_\infty`         :math:`\|z\|_1`     :math:`\mathrm{sign}(z)`
-:class:`Superquadric` :math:`\ell_p`, p >= 2    :math:`\|z\|_q`     :math:`\mathrm{sign}(z)|z|^{q-1}/\|z\|_q^{q-1}`
-==================  ==========================  ==================  ======================
+=====================  ==========================  ==================  ===============================================
+set                    ball :math:`\|\sigma\|`     radius              extreme point σ*
+=====================  ==========================  ==================  ===============================================
+:class:`Ellipsoid`     :math:`\ell_2` (eq. 13)     :math:`\|z\|_2`     :math:`z/\|z\|_2`
+:class:`Box`           :math:`\ell_\infty`         :math:`\|z\|_1`     :math:`\mathrm{sign}(z)`
+:class:`Superquadric`  :math:`\ell_p`, p >= 2      :math:`\|z\|_q`     :math:`\mathrm{sign}(z)|z|^{q-1}/\|z\|_q^{q-1}`
+=====================  ==========================  ==================  ===============================================
 
 with :math:`1/p + 1/q = 1`. :class:`ProductSet` stacks sets over consecutive blocks of
 :math:`\Delta\gamma` (e.g. a box of parameters and an ellipsoid of initial states); its
