@@ -21,7 +21,7 @@ def small_problem(**changes) -> pl.PlanningProblem:
     return pl.PlanningProblem(**(settings | changes))
 
 
-def experiment_set(initial_position=0.005):
+def experiment_set(initial_position=0.02):
     return th.uncertainty(mass=0.15 / th.NOMINAL_MODEL.mass, initial_position=initial_position,
                           residual_wrench=RESIDUAL)
 
@@ -33,11 +33,14 @@ def system():
 
 @pytest.fixture(scope="module")
 def solved(system):
-    problem = small_problem()
+    """Both plans of the small problem, the robust one with its sensitivities on a grid
+    twice as coarse as the constraints (so the fine-grid repair is exercised)."""
+    problem = small_problem(sensitivity_dt=0.1)
     nominal_to = pl.TrajectoryOptimisation(problem, pl.NominalConstraints(), system=system)
+    nominal = nominal_to.solve()
     robust_to = pl.TrajectoryOptimisation(problem, pl.TubeConstraints(experiment_set()),
-                                          system=system)
-    return problem, (nominal_to, nominal_to.solve()), (robust_to, robust_to.solve())
+                                          system=system, warm_start=True)
+    return problem, (nominal_to, nominal), (robust_to, robust_to.solve(nominal))
 
 
 def central_differences(function, z, h=1e-6):
@@ -64,7 +67,7 @@ def test_constraint_and_objective_gradients_match_finite_differences(system, dt,
     # the rows that hold the tubes are not trivially zero
     assert np.abs(exact[12::18]).max() > 1e-2
     # the threaded Jacobian IPOPT gets is the same Jacobian
-    _, threaded = optimisation._parallel_jacobian(2)(z, [])
+    _, threaded = optimisation._parallel_jacobian(2)(z, np.zeros(12 * problem.n_steps))
     np.testing.assert_allclose(np.array(threaded), exact, rtol=1e-12, atol=1e-12 * scale)
     f = optimisation.objective_function
     gradient = np.array(f.jacobian()(z, 0)).ravel()
@@ -73,12 +76,13 @@ def test_constraint_and_objective_gradients_match_finite_differences(system, dt,
 
 
 @pytest.mark.parametrize("dt, sensitivity_dt, early, late",
-                         [(0.05, None, 1e-9, 1e-9), (0.025, 0.05, 5e-4, 2e-5)])
+                         [(0.05, None, 1e-9, 1e-9), (0.025, 0.05, 2e-2, 5e-3)])
 def test_tube_rows_match_the_engine_tubes(system, dt, sensitivity_dt, early, late):
     """The kept-column propagation gives the tubes of the full propagation (eqs. 17, 27);
     on a coarser sensitivity grid, up to the linear interpolation of the output
     sensitivities (largest in the first tenths of a second, where the initial-state
-    sensitivities change fastest)."""
+    sensitivities change fastest). ``early`` and ``late`` are relative to the largest
+    distance tube; the fine-grid repair of ``solve`` removes what is left."""
     problem = small_problem(dt=dt, sensitivity_dt=sensitivity_dt)
     uncertainty = experiment_set()
     strategy = pl.TubeConstraints(uncertainty, epsilon_distance=1e-12, epsilon_input=1e-9)
@@ -87,7 +91,8 @@ def test_tube_rows_match_the_engine_tubes(system, dt, sensitivity_dt, early, lat
     g = np.array(optimisation.constraint_function(free.reshape(-1, order="F"))).reshape(-1, 18)
     evaluation = pl.evaluate_plan(problem, problem.reference(free), uncertainty, problem.dt,
                                   system=system)
-    error = np.abs(0.1 * g[:, 12:] - evaluation.margins[1:]).max(axis=1)
+    error = (np.abs(0.1 * g[:, 12:] - evaluation.margins[1:]).max(axis=1)
+             / evaluation.distance_tubes.max())
     later = evaluation.trajectory.t[1:] > 0.5
     assert error.max() < early and error[later].max() < late
     if sensitivity_dt is not None:  # the sensitivities really were interpolated
@@ -119,23 +124,133 @@ def test_nominal_grazes_and_robust_keeps_the_tube_clear(solved, system):
     straight = np.array(nominal_to.constraint_function(np.zeros(12))).reshape(-1, 18)
     assert straight[:, 12:].min() < -0.1  # the straight line hits the obstacle
     g_nominal = np.array(nominal_to.constraint_function(nominal.free.reshape(-1, order="F")))
-    g_robust = np.array(robust_to.constraint_function(robust.free.reshape(-1, order="F")))
+    g_robust = np.array(robust_to.tightened_constraint_function(
+        robust.free.reshape(-1, order="F"), robust.tube_offsets.reshape(-1)))
     assert g_nominal.min() > -1e-6 and g_robust.min() > -1e-6
     assert abs(g_nominal.reshape(-1, 18)[:, 12:].min()) < 1e-4  # active: it grazes
+    assert abs(g_robust.reshape(-1, 18)[:, 12:].min()) < 1e-4  # active: the tube touches
     uncertainty = experiment_set()
     on_grid = {name: pl.evaluate_plan(problem, plan.reference, uncertainty, problem.dt,
                                       system=system).summary
                for name, plan in (("nominal", nominal), ("robust", robust))}
-    assert on_grid["robust"]["min_margin_m"] > -1e-6
+    # the fine-grid margin with the tubes of the full propagation, after the repair
+    assert on_grid["robust"]["min_margin_m"] >= -1e-6
     assert on_grid["nominal"]["min_margin_m"] < -0.5 * on_grid["nominal"]["tube_at_min_margin_m"]
-    # the robust plan keeps a tube-sized extra clearance (tubes here are 0.1-0.4 mm)
-    assert on_grid["robust"]["min_clearance_m"] > on_grid["nominal"]["min_clearance_m"] + 5e-5
+    # the robust plan keeps a tube-sized extra clearance (tubes here are about 3 cm)
+    tube = on_grid["robust"]["tube_radius_at_closest_m"]
+    assert tube > 0.01
+    assert on_grid["robust"]["clearance_m"] > on_grid["nominal"]["clearance_m"] + 0.8 * tube
+    assert on_grid["robust"]["clearance_m"] >= tube - 1e-6
+
+
+def test_fine_grid_repair_removes_the_interpolation_shortfall(solved, system):
+    """With the sensitivities on a coarser grid, the interpolated radii fall short of the
+    fine-grid radii somewhere (the defect the repair fixes): without the offsets the
+    solution would show it, with them its fine-grid margin is >= 0 up to 1e-7 m."""
+    problem, _, (robust_to, robust) = solved
+    c = robust.free.reshape(-1, order="F")
+    shortfall = robust_to._interpolation_shortfall(c)
+    assert shortfall[:, 6:].max() > 1e-6  # the interpolation alone would under-tighten
+    assert np.all(robust.tube_offsets >= 0)
+    evaluation = pl.evaluate_plan(problem, robust.reference, experiment_set(), problem.dt,
+                                  system=system)
+    assert evaluation.margins.min() >= -1e-7
+    # the offsets cover the shortfall at the solution wherever the constraint binds
+    assert np.all(robust.tube_offsets[:, 6:] >= shortfall[:, 6:] - 1e-7
+                  + np.minimum(evaluation.margins[1:], 0.0))
+
+
+def _propeller_clearance(q: np.ndarray, problem: pl.PlanningProblem) -> np.ndarray:
+    """Clearance ``d_i - r_obs - r_props`` (..., 6) for states ``(..., >= 18)``, from
+    first principles: propeller ``i`` sits at ``p + R L Rz(theta_i) e1`` with
+    ``theta_i = (i - 1) 60 deg`` (the hexagon of the Tilthex), ``R`` stored column-major
+    in ``q[3:12]``."""
+    theta = np.arange(6) * np.pi / 3
+    arms = th.NOMINAL_MODEL.arm_length * np.stack([np.cos(theta), np.sin(theta),
+                                                   np.zeros(6)])  # body frame, (3, 6)
+    position = q[..., 0:3]
+    R = q[..., 3:12].reshape(q.shape[:-1] + (3, 3), order="F")
+    propellers = position[..., None] + R @ arms  # (..., 3, 6)
+    offsets = propellers - problem.obstacle.centre[:, None]
+    return np.linalg.norm(offsets, axis=-2) - problem.safe_distance
+
+
+def _distance_tube_first_principles(trajectory, problem, uncertainty):
+    """Distance tubes ``(N+1, 6)`` and rows ``G_d (N+1, 6, n_gamma)`` with ``dd/dq`` of
+    the geometry of :func:`_propeller_clearance` written out: ``dd/dp = n``,
+    ``dd/dvec(R) = a_i (x) n`` (``n`` the unit vector obstacle -> propeller, ``a_i`` the
+    body-frame arm), zero for the velocities; ``alpha = sqrt(G_d W G_d^T)`` (eq. 17)."""
+    theta = np.arange(6) * np.pi / 3
+    arms = th.NOMINAL_MODEL.arm_length * np.stack([np.cos(theta), np.sin(theta), np.zeros(6)])
+    q = trajectory.q
+    R = q[:, 3:12].reshape(-1, 3, 3, order="F")
+    offsets = q[:, None, 0:3] + np.einsum("kab,bi->kia", R, arms) - problem.obstacle.centre
+    n = offsets / np.linalg.norm(offsets, axis=-1, keepdims=True)  # (N+1, 6, 3)
+    dd_dq = np.zeros(n.shape[:2] + (18,))
+    dd_dq[..., 0:3] = n
+    dd_dq[..., 3:12] = np.einsum("ib,kia->kiba", arms.T, n).reshape(n.shape[:2] + (9,))
+    Gamma = np.concatenate([trajectory.Pi, trajectory.Psi], axis=-1)  # (N+1, 18, 46)
+    G_d = dd_dq @ Gamma
+    return np.sqrt(np.einsum("kij,j->ki", G_d**2, uncertainty.semi_axes**2)), G_d
+
+
+def test_robust_plan_holds_against_independently_computed_clearances(solved, system):
+    """Issue 16, item 3: fly the robust plan with perturbed parameters (random draws and
+    the linear worst case of its tightest constraint) and compute the propeller
+    clearances with the geometry above, not the planner's constraint function.
+
+    - The nominal flight keeps at least the tube of clearance on the plan's grid.
+    - Every random run keeps clear, and stays above ``d - alpha_d`` (up to 10 % of the
+      tube, second order).
+    - The linear worst case of the binding constraint lands on the tube's edge (to 10 %
+      of the tube) and still keeps clear to first order.
+    With the tube removed from the planner's constraints these fail: the nominal plan
+    grazes the line, so its worst case violates by about one tube radius.
+    """
+    problem, _, (_, robust) = solved
+    uncertainty = experiment_set()
+    p = th.nominal_parameters(True)
+    q0 = problem.initial_state
+    N = problem.n_steps
+    nominal = system.propagate(q0, p, robust.reference, problem.dt, N)
+    clearance = _propeller_clearance(nominal.q, problem)
+    tube, G_d = _distance_tube_first_principles(nominal, problem, uncertainty)
+    # the library's tube of eq. 27 agrees with the one of the written-out geometry
+    evaluation = pl.evaluate_plan(problem, robust.reference, uncertainty, problem.dt,
+                                  system=system)
+    np.testing.assert_allclose(evaluation.distance_tubes, tube, rtol=1e-6, atol=1e-9)
+    margin = clearance - tube
+    assert margin.min() >= -1e-6
+    assert tube.max() > 0.01  # centimetre tubes: the check has something to check
+
+    # random perturbations from the uncertainty set
+    d_p, d_q0 = uncertainty.sample(np.random.default_rng(7), 40)
+    runs = system.simulate(q0 + d_q0, p + d_p, robust.reference, problem.dt, N, p_controller=p)
+    run_clearance = _propeller_clearance(runs.q, problem)
+    assert run_clearance.min() >= 0.0
+    assert (run_clearance - (clearance - tube)).min() >= -0.1 * tube.max()
+
+    # the linear worst case of the tightest constraint: sigma* = -W G^T / alpha
+    k, i = np.unravel_index(np.argmin(margin[1:]), margin[1:].shape)
+    k += 1
+    g = G_d[k, i]
+    delta = -(uncertainty.semi_axes**2) * g / tube[k, i]
+    n_p = p.size
+    worst = system.simulate(q0 + delta[n_p:], p + delta[:n_p], robust.reference, problem.dt, N,
+                            p_controller=p)
+    worst_clearance = _propeller_clearance(worst.q, problem)
+    assert abs(worst_clearance[k, i] - margin[k, i]) <= 0.1 * tube[k, i]  # it reaches the edge
+    assert worst_clearance[k, i] >= -0.1 * tube[k, i]  # ... and stays clear to first order
+    assert worst_clearance.min() >= -0.1 * tube.max()
 
 
 def test_a_too_large_initial_position_bound_is_reported(system):
+    # Phi(0) gives about 876 rad^2/s^2 of input tube per mm (the same on each axis) at
+    # hover, where the margin to u_min is 1.18e5 rad^2/s^2: 0.2 m cannot be planned for
+    far = small_problem(obstacle=pl.Obstacle([0.6, 3.0, 1.0], 0.45))
     with pytest.raises(ValueError, match="initial_position"):
-        pl.TrajectoryOptimisation(small_problem(), pl.TubeConstraints(experiment_set(0.05)),
-                                  system=system)
+        pl.TrajectoryOptimisation(far, pl.TubeConstraints(experiment_set(0.2)), system=system)
+    pl.TrajectoryOptimisation(far, pl.TubeConstraints(experiment_set(0.1)), system=system)
 
 
 def test_problem_and_strategies_check_their_arguments():
@@ -172,9 +287,9 @@ def test_count_violations():
 SCENARIO = """
 duration = 2.0
 dt = 0.05
-sensitivity_dt = 0.05
-verification_dt = 0.025
-samples = 6
+sensitivity_dt = 0.1
+verification_dt = 0.05
+samples = 40
 start = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
 goal = [1.2, 0.0, 1.0, 0.0, 0.0, 0.2]
 [obstacle]
@@ -188,6 +303,9 @@ residual_wrench = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1]
 @pytest.mark.slow
 @pytest.mark.parametrize("truth", [True, False])
 def test_plan_command_writes_the_summary_and_figures(tmp_path, monkeypatch, truth):
+    """A reduced setting that binds: the straight line hits the obstacle, so the nominal
+    plan grazes it and a share of its perturbed runs violate, while the robust plan
+    keeps its tube (about 3 cm here) of clearance and none of them violate."""
     if not truth:  # as when sensitube.robots.truth is not installed
         monkeypatch.setattr(pl, "_truth_model", lambda: None)
     scenario = tmp_path / "plan.toml"
@@ -196,19 +314,74 @@ def test_plan_command_writes_the_summary_and_figures(tmp_path, monkeypatch, trut
     assert main(["plan", "--scenario", str(scenario), "--out", str(out), "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert (summary["robust"]["mc_truth"] is None) is not truth
-    if truth:
-        assert summary["robust"]["mc_truth"]["samples"] == 6
+    simulators = ("mc", "mc_truth") if truth else ("mc",)
     for name in ("robust", "nominal"):
         entry = summary[name]
-        for key in ("converged", "setup_s", "solve_time_s", "iterations", "cost", "min_margin_m"):
+        for key in ("converged", "setup_s", "solve_time_s", "iterations", "cost", "min_margin_m",
+                    "clearance_m", "tube_radius_at_closest_m", "nominal_input_min",
+                    "nominal_input_max", "nominal_inputs_within_limits", "input_plus_tube_max",
+                    "input_minus_tube_min"):
             assert key in entry
         assert entry["converged"] is True
-        assert entry["mc"]["samples"] == 6 and 0 <= entry["mc"]["violations"] <= 6
-    assert summary["robust"]["min_margin_m"] > summary["nominal"]["min_margin_m"]
-    assert summary["scenario"]["samples"] == 6 and "sensitube_version" in summary
+        assert entry["nominal_inputs_within_limits"] is True
+        assert summary["input_limits"][0] <= entry["nominal_input_min"]
+        assert entry["nominal_input_max"] <= summary["input_limits"][1]
+        for key in simulators:
+            assert entry[key]["samples"] == 40
+    robust, nominal = summary["robust"], summary["nominal"]
+    for key in simulators:
+        assert robust[key]["violations"] == 0, key
+        assert nominal[key]["violations"] > 0, key
+    assert robust["min_margin_m"] >= -1e-6
+    assert abs(nominal["clearance_m"]) < 1e-4  # the nominal plan grazes
+    assert robust["clearance_m"] >= robust["tube_radius_at_closest_m"] - 1e-6 > 0.01
+    assert summary["input_limits"] == list(th.input_bounds()[0][:1]) + list(th.input_bounds()[1][:1])
+    assert summary["controller"]["position_pole"] == 2.0
+    assert summary["controller"]["gains"]["position_p"] == pytest.approx(12.0)
+    assert summary["scenario"]["samples"] == 40 and "sensitube_version" in summary
     assert summary["uncertainty"]["residual_wrench_source"] == "scenario"
     for figure in ("distances.png", "paths.png", "inputs.png"):
         assert (out / figure).stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("truth", [True, False])
+def test_the_study_flies_the_scenario_controller(monkeypatch, truth):
+    """[controller] reaches the systems of the study: from a 5 cm hover offset, the
+    nominal closed loop follows the triple-pole error dynamics of the scenario's pole
+    (z = (xi, e, de/dt), dz/dt = A z, closed form expm(A t)), and the truth model with
+    the softer pole is further from the reference after 1 s."""
+    from scipy.linalg import expm
+
+    from sensitube.commands.plan import SCHEMA
+    from sensitube.references import rest_to_rest
+    from sensitube.scenario import resolve
+
+    if not truth:
+        monkeypatch.setattr(pl, "_truth_model", lambda: None)
+    nominal, flown = {}, {}
+    for pole in (2.0, 3.5):
+        scenario = resolve({"controller": {"position_pole": pole}}, SCHEMA, "t")
+        gains, system, truth_system = pl._study_systems(scenario)
+        assert gains == th.TilthexGains.critically_damped(pole, 6.0)
+        assert (truth_system is None) is not truth
+        q0 = th.hover_state([0.05, 0.0, 1.0])
+        pose = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+        reference = rest_to_rest(pose, pose, 1.0)  # hover 5 cm from where it starts
+        run = system.simulate(q0, th.nominal_parameters(True), reference, 0.01, 100)
+        A = np.array([[0, 1, 0], [0, 0, 1], [-pole**3, -3 * pole**2, -3 * pole]])
+        for step in (50, 100):
+            expected = (expm(A * 0.01 * step) @ [0.0, 0.05, 0.0])[1]
+            assert run.q[step, 0] == pytest.approx(expected, rel=1e-3, abs=1e-6)
+        nominal[pole] = run.q[50, 0]
+        if truth_system is not None:
+            from sensitube.robots.truth import truth_initial_state
+
+            flown[pole] = truth_system.simulate(truth_initial_state(q0), th.nominal_parameters(),
+                                                reference, 0.01, 100).q[50, 0]
+    # at t = 0.5 s the two poles leave 1.8 cm and -0.3 cm; the truth's drag and lag move
+    # each by less than half of that difference
+    for pole in flown:
+        assert abs(flown[pole] - nominal[pole]) < 0.5 * abs(nominal[2.0] - nominal[3.5])
 
 
 def test_plan_command_rejects_unknown_keys(tmp_path, capsys):
@@ -236,5 +409,5 @@ def test_uncertainty_sets_of_the_scenario():
     np.testing.assert_allclose(bounds[0], 0.1 * nominal[0])
     np.testing.assert_allclose(bounds[1:4], 0.01)
     np.testing.assert_allclose(bounds[4:22], 0.1 * nominal[4:22])
-    assert np.all(bounds[22:28] == 0) and np.all(bounds[28:31] == 0.005)
+    assert np.all(bounds[22:28] == 0) and np.all(bounds[28:31] == 0.02)
     assert info["set"] == "physical"

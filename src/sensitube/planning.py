@@ -127,6 +127,10 @@ N_FREE = 12
 _DISTANCE_SCALE = 0.1
 #: How far (m) a run may leave a distance tube before it counts as outside.
 _TUBE_TOLERANCE_M = 1e-5
+#: Fine-grid shortfalls the repair of :meth:`TrajectoryOptimisation.solve` leaves
+#: (m, rad^2/s^2): a tenth of the 1 µm and 1 rad^2/s^2 of the tube epsilons.
+_REPAIR_TOLERANCE_M = 1e-7
+_REPAIR_TOLERANCE_INPUT = 0.1
 
 #: IPOPT options used unless overridden (see the module docstring).
 DEFAULT_SOLVER_OPTIONS = {
@@ -389,6 +393,8 @@ class Plan:
     objective: float
     initial_guess: str
     multipliers: np.ndarray = field(repr=False, default=None)
+    tube_offsets: np.ndarray = field(repr=False, default=None)
+    repair_rounds: int = 0
 
 
 class TrajectoryOptimisation:
@@ -429,7 +435,7 @@ class TrajectoryOptimisation:
 
     def __init__(self, problem: PlanningProblem, constraints, *, solver_options=None,
                  warm_start: bool = False, system: ClosedLoopSystem | None = None,
-                 threads: int | None = None):
+                 threads: int | None = None, max_repair_rounds: int = 4):
         started = time.perf_counter()
         if not isinstance(problem, PlanningProblem):
             raise TypeError(f"problem must be a PlanningProblem, got {type(problem).__name__}")
@@ -440,20 +446,33 @@ class TrajectoryOptimisation:
         self.system = system or tilthex.make_system(residual_wrench=True)
         self.nominal_parameters = tilthex.nominal_parameters(self.system.n_p > tilthex.N_PARAMETERS)
         self.warm_start = bool(warm_start)
+        self.max_repair_rounds = as_count("max_repair_rounds", max_repair_rounds)
         self._build()
-        options = dict(DEFAULT_SOLVER_OPTIONS, **(solver_options or {}))
-        if self.warm_start:
-            options.update(warm_start_init_point="yes", mu_init=1e-5,
-                           warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
-        options.setdefault("print_level", 0)
-        options.setdefault("sb", "yes")
-        self._iterations = _IterationCounter(self._nlp["x"].numel(), self._nlp["g"].numel())
-        solver = {"ipopt": options, "print_time": False, "iteration_callback": self._iterations}
+        self._options = dict(DEFAULT_SOLVER_OPTIONS, **(solver_options or {}))
+        self._options.setdefault("print_level", 0)
+        self._options.setdefault("sb", "yes")
+        self._iterations = _IterationCounter(self._nlp["x"].numel(), self._nlp["g"].numel(),
+                                             self._nlp["p"].numel())
         self.threads = _jacobian_threads() if threads is None else as_count("threads", threads)
-        if self.threads > 1:
-            solver["jac_g"] = self._parallel_jacobian(self.threads)
-        self._solver = ca.nlpsol(f"plan_{constraints.name}", "ipopt", self._nlp, solver)
+        self._jacobian = self._parallel_jacobian(self.threads) if self.threads > 1 else None
+        self._solvers = {}
+        self._solver_for(self.warm_start)
         self.setup_s = time.perf_counter() - started
+
+    def _solver_for(self, warm: bool):
+        """The IPOPT instance, cold or configured for warm starts (built once each)."""
+        if warm not in self._solvers:
+            options = dict(self._options)
+            if warm:
+                options.update(warm_start_init_point="yes", mu_init=1e-5,
+                               warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
+            solver = {"ipopt": options, "print_time": False,
+                      "iteration_callback": self._iterations}
+            if self._jacobian is not None:
+                solver["jac_g"] = self._jacobian
+            self._solvers[warm] = ca.nlpsol(f"plan_{self.constraints.name}", "ipopt", self._nlp,
+                                            solver)
+        return self._solvers[warm]
 
     # ---------------------------------------------------------------- building
     def _build(self):
@@ -505,14 +524,21 @@ class TrajectoryOptimisation:
             radii = alpha.map(N + 1)(rows)
             alpha_u, alpha_d = radii[:6, :], radii[6:, :]
 
+        # Fine-grid repair offsets (12 per grid time k = 1..N, see solve()).
+        offsets = ca.MX.sym("tube_offsets", 12 * N)
+        delta = ca.horzcat(ca.MX.zeros(12, 1), ca.reshape(offsets, 12, N))
+        delta_u, delta_d = delta[:6, :], delta[6:, :]
         u_min, u_max = (ca.DM(b) for b in tilthex.input_bounds())
         scale = float(u_max[0])
-        stacked = ca.vertcat((u - alpha_u - ca.repmat(u_min, 1, N + 1)) / scale,
-                             (ca.repmat(u_max, 1, N + 1) - u - alpha_u) / scale,
-                             (d - alpha_d - problem.safe_distance) / _DISTANCE_SCALE)
-        initial = ca.Function("initial_constraints", [z], [stacked[:, 0]])
-        self._check_initial_constraints(np.array(initial(np.zeros(N_FREE))).reshape(-1), alpha0)
+        stacked = ca.vertcat((u - alpha_u - delta_u - ca.repmat(u_min, 1, N + 1)) / scale,
+                             (ca.repmat(u_max, 1, N + 1) - u - alpha_u - delta_u) / scale,
+                             (d - alpha_d - delta_d - problem.safe_distance) / _DISTANCE_SCALE)
+        initial = ca.Function("initial_constraints", [z, offsets], [stacked[:, 0]])
+        self._check_initial_constraints(
+            np.array(initial(np.zeros(N_FREE), np.zeros(12 * N))).reshape(-1), alpha0)
         g = ca.vec(stacked[:, 1:])
+        self._radii_function = ca.Function("tube_radii_on_grid", [z], [ca.vertcat(
+            alpha_u + ca.DM.zeros(6, N + 1), alpha_d + ca.DM.zeros(6, N + 1))])
 
         # Objective: energy on the nominal closed loop (trapezoidal rule).
         k_tau = ca.DM(p[tilthex.PARAMETER_SLICES["drag_coefficients"]])
@@ -523,8 +549,12 @@ class TrajectoryOptimisation:
         objective = energy / self.hover_energy
 
         self.objective_function = ca.Function("objective", [z], [objective], ["c"], ["E_rel"])
-        self.constraint_function = ca.Function("constraints", [z], [g], ["c"], ["g"])
-        self._nlp = {"x": z, "f": objective, "g": g}
+        self.tightened_constraint_function = ca.Function(
+            "tightened_constraints", [z, offsets], [g], ["c", "tube_offsets"], ["g"])
+        self.constraint_function = ca.Function(
+            "constraints", [z], [self.tightened_constraint_function(z, ca.DM.zeros(12 * N))],
+            ["c"], ["g"])
+        self._nlp = {"x": z, "f": objective, "g": g, "p": offsets}
 
     def _tube_functions(self, inputs: ca.Function, columns) -> tuple[ca.Function, ca.Function]:
         """``(x, S, r) -> G = [vec [Theta Phi]; vec Gamma_d]`` (the output sensitivities at
@@ -551,11 +581,12 @@ class TrajectoryOptimisation:
         """``(x, p) -> (g, dg/dx)`` with the 12 forward directions split over ``threads``
         threads (CasADi ``map`` in ``thread`` mode): the same numbers as CasADi's own
         Jacobian, about ``threads`` times faster on as many cores."""
-        z, g = self._nlp["x"], self._nlp["g"]
+        z, g, offsets = self._nlp["x"], self._nlp["g"], self._nlp["p"]
         seeds = ca.MX.sym("seeds", N_FREE, N_FREE // threads)
-        directions = ca.Function("constraint_directions", [z, seeds], [ca.jtimes(g, z, seeds)])
-        jacobian = directions.map(threads, "thread", threads)(z, ca.DM.eye(N_FREE))
-        return ca.Function("nlp_jac_g", [z, ca.MX.sym("p", 0)], [g, jacobian], ["x", "p"],
+        directions = ca.Function("constraint_directions", [z, offsets, seeds],
+                                 [ca.jtimes(g, z, seeds)])
+        jacobian = directions.map(threads, "thread", threads)(z, offsets, ca.DM.eye(N_FREE))
+        return ca.Function("nlp_jac_g", [z, offsets], [g, jacobian], ["x", "p"],
                            ["g", "jac_g_x"])
 
     def _check_initial_constraints(self, values: np.ndarray, alpha0: np.ndarray):
@@ -579,7 +610,14 @@ class TrajectoryOptimisation:
         """Solve from ``initial``: ``None`` (the straight-line minimum-jerk reference,
         ``free = 0``), an array ``(6, 2)`` of free coefficients, or a :class:`Plan`
         (its point, and its multipliers when it has the same constraints).
-        ``advance()`` is called after each IPOPT iteration."""
+        ``advance()`` is called after each IPOPT iteration.
+
+        With tubes on a coarser sensitivity grid, the solution is then checked on the
+        constraint grid with the tubes of the full propagation there and repaired where
+        the interpolated tubes fell short (the fine-grid repair of the module docstring):
+        ``Plan.repair_rounds`` re-solves, ``Plan.iterations`` and ``Plan.solve_time_s``
+        over all of them.
+        """
         self._iterations.advance = advance
         multipliers, guess = None, "straight line (free = 0)"
         if initial is None:
@@ -595,31 +633,79 @@ class TrajectoryOptimisation:
                 raise ValueError(f"initial must have shape (6, 2), got {start.shape}")
             start = start.reshape(-1, order="F")
             guess = "given free coefficients"
-        arguments = dict(x0=start, lbg=0.0, ubg=np.inf)
-        if multipliers is not None:
-            arguments["lam_g0"] = multipliers
         began = time.perf_counter()
-        result = self._solver(**arguments)
+        repairing = self.constraints.tubes and self.problem.sensitivity_dt != self.problem.dt
+        offsets = (self._interpolation_shortfall(start) if repairing
+                   else np.zeros((self.problem.n_steps, 12)))
+        solver = self._solver_for(self.warm_start)
+        result, stats = self._run(solver, start, multipliers, offsets)
+        iterations, rounds = int(stats["iter_count"]), 0
+        while repairing and rounds < self.max_repair_rounds:
+            shortfall = self._interpolation_shortfall(result["x"])
+            if not self._needs_repair(result["x"], offsets, shortfall):
+                break
+            offsets = np.maximum(offsets, shortfall)
+            result, stats = self._run(self._solver_for(True), np.array(result["x"]).reshape(-1),
+                                      np.array(result["lam_g"]).reshape(-1), offsets)
+            iterations, rounds = iterations + int(stats["iter_count"]), rounds + 1
         elapsed = time.perf_counter() - began
-        stats = self._solver.stats()
         free = np.array(result["x"]).reshape(6, 2, order="F")
         return Plan(
             strategy=self.constraints.name, free=free, reference=self.problem.reference(free),
             converged=bool(stats["success"]), status=str(stats["return_status"]),
-            iterations=int(stats["iter_count"]), setup_s=self.setup_s, solve_time_s=elapsed,
+            iterations=iterations, setup_s=self.setup_s, solve_time_s=elapsed,
             objective=float(result["f"]), initial_guess=guess,
             multipliers=np.array(result["lam_g"]).reshape(-1),
+            tube_offsets=offsets, repair_rounds=rounds,
         )
+
+    def _run(self, solver, start, multipliers, offsets):
+        arguments = dict(x0=start, lbg=0.0, ubg=np.inf, p=offsets.reshape(-1))
+        if multipliers is not None:
+            arguments["lam_g0"] = multipliers
+        self._iterations.started = False
+        result = solver(**arguments)
+        return result, solver.stats()
+
+    def _fine_grid_tubes(self, c) -> np.ndarray:
+        """``(N, 12)``: at ``t_1..t_N``, the input and distance tubes of the full
+        propagation on the constraint grid, with the epsilon of the NLP's radii."""
+        problem, strategy = self.problem, self.constraints
+        free = np.array(c).reshape(6, 2, order="F")
+        evaluation = evaluate_plan(problem, problem.reference(free), strategy.uncertainty,
+                                   problem.dt, system=self.system)
+        return np.hstack([np.hypot(evaluation.input_tubes, strategy.epsilon_input),
+                          np.hypot(evaluation.distance_tubes, strategy.epsilon_distance)])[1:]
+
+    def _interpolation_shortfall(self, c) -> np.ndarray:
+        """``(N, 12)``: how much the NLP's (interpolated) radii fall short of the fine-grid
+        radii at ``c`` (>= 0; 0 where the interpolation over-estimates)."""
+        nlp = np.array(self._radii_function(c)).T[1:]
+        return np.maximum(self._fine_grid_tubes(c) - nlp, 0.0)
+
+    def _needs_repair(self, c, offsets: np.ndarray, shortfall: np.ndarray) -> bool:
+        """Whether the constraints at ``c`` with the fine-grid radii (the NLP's radii plus
+        ``shortfall``, instead of plus ``offsets``) fall below zero by more than the
+        repair tolerances."""
+        shortfall = shortfall - offsets
+        g = np.array(self.tightened_constraint_function(c, offsets.reshape(-1))).reshape(-1, 18)
+        scale = tilthex.input_bounds()[1][0]
+        fine_input = np.minimum(g[:, :6], g[:, 6:12]) * scale - shortfall[:, :6]
+        fine_distance = g[:, 12:] * _DISTANCE_SCALE - shortfall[:, 6:]
+        return bool(fine_input.min() < -_REPAIR_TOLERANCE_INPUT
+                    or fine_distance.min() < -_REPAIR_TOLERANCE_M)
 
 
 class _IterationCounter(ca.Callback):
-    """IPOPT's ``iteration_callback``: calls :attr:`advance` once per iteration (for the
-    progress bar of :func:`run_plan`); it never stops the solver."""
+    """IPOPT's ``iteration_callback``: calls :attr:`advance` once per iteration after the
+    starting point, so a solve advances by ``iter_count`` (for the progress bar of
+    :func:`run_plan`); it never stops the solver."""
 
-    def __init__(self, n_x: int, n_g: int):
+    def __init__(self, n_x: int, n_g: int, n_p: int):
         ca.Callback.__init__(self)
-        self.n_x, self.n_g = n_x, n_g
+        self.n_x, self.n_g, self.n_p = n_x, n_g, n_p
         self.advance = lambda: None
+        self.started = False
         self.construct("ipopt_iterations", {})
 
     def get_n_in(self):
@@ -635,12 +721,15 @@ class _IterationCounter(ca.Callback):
         return "ret"
 
     def get_sparsity_in(self, i):
-        sizes = {"f": 1, "x": self.n_x, "lam_x": self.n_x, "g": self.n_g, "lam_g": self.n_g}
+        sizes = {"f": 1, "x": self.n_x, "lam_x": self.n_x, "g": self.n_g, "lam_g": self.n_g,
+                 "lam_p": self.n_p}
         size = sizes.get(ca.nlpsol_out(i), 0)
         return ca.Sparsity.dense(size, 1) if size else ca.Sparsity(0, 0)
 
     def eval(self, arg):
-        self.advance()
+        if self.started:  # IPOPT calls it for the starting point (iteration 0) too
+            self.advance()
+        self.started = True
         return [0]
 
 
@@ -680,15 +769,21 @@ def evaluate_plan(problem: PlanningProblem, reference: PoseReference, uncertaint
     power = np.maximum(trajectory.u, 0.0) ** 1.5 @ k_tau
     cost = float(dt * (power.sum() - 0.5 * (power[0] + power[-1])))
     body = np.linalg.norm(trajectory.q[:, :3] - problem.obstacle.centre, axis=1)
+    clearance = output.y - problem.safe_distance
+    k_closest, i_closest = np.unravel_index(np.argmin(clearance), clearance.shape)
     k, i = np.unravel_index(np.argmin(margins), margins.shape)
     summary = {
+        "clearance_m": float(clearance[k_closest, i_closest]),
+        "tube_radius_at_closest_m": float(tubes[k_closest, i_closest]),
+        "closest_time_s": float(trajectory.t[k_closest]),
+        "closest_propeller": int(i_closest) + 1,
         "cost": cost,
         "min_margin_m": float(margins.min()),
         "min_margin_time_s": float(trajectory.t[k]),
         "min_margin_propeller": int(i) + 1,
         "tube_at_min_margin_m": float(tubes[k, i]),
         "max_distance_tube_m": float(tubes.max()),
-        "min_clearance_m": float((output.y - problem.safe_distance).min()),
+        "min_clearance_m": float(clearance.min()),
         "min_input_margin": float(input_margin.min()),
         "body_clearance_m": float((body - problem.obstacle.radius).min()),
         "max_reference_roll_pitch_rad": float(np.abs(reference.rpy(trajectory.t)[:, :2]).max()),
@@ -783,7 +878,25 @@ def _truth_model():
     return make_truth_system, truth_initial_state
 
 
-def _plan_summary(plan: Plan, evaluation: PlanEvaluation, nlp_margin: float) -> dict:
+def _study_systems(scenario: dict):
+    """``(gains, system, truth_system)`` of a resolved scenario: the controller of its
+    ``[controller]`` table (:func:`sensitube.commands.common.gains_from`) in the nominal
+    closed loop with W_residual (the planner, the evaluation and the Monte Carlo runs)
+    and in the truth model (``None`` when :mod:`sensitube.robots.truth` is missing)."""
+    from .commands.common import gains_from
+
+    gains = gains_from(scenario)
+    system = tilthex.make_system(residual_wrench=True, gains=gains)
+    truth = _truth_model()
+    return gains, system, None if truth is None else truth[0](gains=gains)
+
+
+def _plan_summary(name: str, plan: Plan, evaluation: PlanEvaluation, nlp_margin: float) -> dict:
+    from .input_limits import input_limit_report
+
+    u_min, u_max = tilthex.input_bounds()
+    trajectory = evaluation.trajectory
+    offsets = plan.tube_offsets
     return {
         "converged": plan.converged,
         "status": plan.status,
@@ -793,7 +906,11 @@ def _plan_summary(plan: Plan, evaluation: PlanEvaluation, nlp_margin: float) -> 
         "initial_guess": plan.initial_guess,
         "objective": plan.objective,
         **evaluation.summary,
+        **input_limit_report(f"plan {name}", trajectory.t, trajectory.u, u_min, u_max,
+                             tube=evaluation.input_tubes),
         "min_margin_nlp_m": nlp_margin,
+        "fine_grid_repair_rounds": plan.repair_rounds,
+        "max_fine_grid_offset_m": 0.0 if offsets is None else float(offsets[:, 6:].max()),
         "free": plan.free,
     }
 
@@ -821,6 +938,8 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     4. Figures and ``out/summary.json`` (written whole, with
        :func:`sensitube.output.run_metadata`). Returns the summary.
     """
+    from dataclasses import asdict
+
     from .campaign import Perturbations
     from .output import Stopwatch, run_metadata, staged_output, to_jsonable, write_json
     from .progress import progress
@@ -832,23 +951,23 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     problem = problem_from(scenario)
     options = _solver_options(scenario)
     with watch("build"):
-        system = tilthex.make_system(residual_wrench=True)
+        gains, system, truth_system = _study_systems(scenario)
 
     _say(f"nominal TO ({problem.n_steps} steps of {problem.dt} s)", quiet)
     iterations = options["max_iter"]
     with watch("nominal_solve"):
         nominal_to = TrajectoryOptimisation(problem, NominalConstraints(), solver_options=options,
                                             system=system)
-        with progress("plan: nominal TO, IPOPT iterations (of at most)", iterations,
-                      quiet) as advance:
+        with progress("plan: nominal TO, IPOPT iterations", iterations, quiet,
+                      at_most=True) as advance:
             nominal = nominal_to.solve(advance=advance)
     warm = scenario["solver"]["warm_start"] == "nominal"
     _say(f"robust TO (from the {'nominal plan' if warm else 'straight line'})", quiet)
     with watch("robust_solve"):
         robust_to = TrajectoryOptimisation(problem, TubeConstraints(uncertainty),
                                            solver_options=options, warm_start=warm, system=system)
-        with progress("plan: robust TO, IPOPT iterations (of at most)", iterations,
-                      quiet) as advance:
+        with progress("plan: robust TO, IPOPT iterations", iterations, quiet,
+                      at_most=True) as advance:
             robust = robust_to.solve(nominal if warm else None, advance=advance)
     plans = {"robust": (robust, robust_to), "nominal": (nominal, nominal_to)}
 
@@ -856,9 +975,9 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     with watch("evaluate"):
         evaluations = {name: evaluate_plan(problem, plan.reference, uncertainty, dt, system=system)
                        for name, (plan, _) in plans.items()}
-    nlp_margins = {name: float(np.array(to.constraint_function(plan.free.reshape(-1, order="F"))
-                                        ).reshape(-1, 18)[:, 12:].min() * _DISTANCE_SCALE)
-                   for name, (plan, to) in plans.items()}
+    nlp_margins = {name: float(np.array(to.tightened_constraint_function(
+        plan.free.reshape(-1, order="F"), plan.tube_offsets.reshape(-1))).reshape(-1, 18)[:, 12:]
+        .min() * _DISTANCE_SCALE) for name, (plan, to) in plans.items()}
 
     rng = np.random.default_rng(scenario["seed"])
     samples = scenario["samples"]
@@ -866,11 +985,10 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     p = tilthex.nominal_parameters(True)
     q0 = problem.initial_state
     runs = {"mc": (system, Perturbations.around(q0, p, d_q0, d_p))}
-    truth = _truth_model()
-    if truth is not None:
-        make_truth_system, truth_initial_state = truth
+    if truth_system is not None:
+        _, truth_initial_state = _truth_model()
         p22 = p[: tilthex.N_PARAMETERS]
-        runs["mc_truth"] = (make_truth_system(), Perturbations(
+        runs["mc_truth"] = (truth_system, Perturbations(
             truth_initial_state(q0 + d_q0), p22 + d_p[:, : tilthex.N_PARAMETERS],
             np.broadcast_to(p22, (samples, tilthex.N_PARAMETERS)).copy()))
     distances = {}
@@ -884,7 +1002,7 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
 
     summary = {}
     for name, (plan, _) in plans.items():
-        entry = _plan_summary(plan, evaluations[name], nlp_margins[name])
+        entry = _plan_summary(name, plan, evaluations[name], nlp_margins[name])
         for key in ("mc", "mc_truth"):
             entry[key] = (count_violations(distances[name, key], evaluations[name], problem)
                           if (name, key) in distances else None)
@@ -900,7 +1018,9 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
                                      for c in robust_to.columns],
     }
     summary["uncertainty"] = uncertainty_info
-    summary["truth_model"] = "sensitube.robots.truth" if truth is not None else \
+    summary["controller"] = {**scenario["controller"], "gains": asdict(gains)}
+    summary["input_limits"] = [float(b[0]) for b in tilthex.input_bounds()]
+    summary["truth_model"] = "sensitube.robots.truth" if truth_system is not None else \
         "not installed: mc_truth not run"
 
     with staged_output(out) as folder:
@@ -933,9 +1053,11 @@ def benchmark_solve(scenario: dict | None = None) -> dict:
     uncertainty, _ = uncertainty_from(scenario)
     uncertainty_s = time.perf_counter() - began
     problem = problem_from(scenario)
+    _, system, _ = _study_systems(scenario)
     optimisation = TrajectoryOptimisation(problem, TubeConstraints(uncertainty),
-                                          solver_options=_solver_options(scenario))
+                                          solver_options=_solver_options(scenario), system=system)
     plan = optimisation.solve()
     return {"setup_s": optimisation.setup_s, "solve_time_s": plan.solve_time_s,
             "converged": plan.converged, "iterations": plan.iterations,
+            "fine_grid_repair_rounds": plan.repair_rounds,
             "uncertainty_s": uncertainty_s, "dt": problem.dt, "n_steps": problem.n_steps}

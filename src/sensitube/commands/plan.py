@@ -62,7 +62,7 @@ SCHEMA = {
         "set": Field("str", "experiment", choices=("experiment", "physical"),
                      help="experiment: mass, W_residual, initial position; physical: Sect. V-A"),
         "mass_bound_kg": Field("float", 0.15, minimum=0.0, help="experiment set: +-kg on m"),
-        "initial_position": Field("float", 0.005, minimum=0.0, help="m, each component"),
+        "initial_position": Field("float", 0.02, minimum=0.0, help="m, each component"),
         "residual_wrench": Field("vector", None, length=6, minimum=0.0,
                                  help="experiment set: W_residual bounds (N, N m); "
                                       "default: identify_residual_bounds(seed)"),

@@ -15,6 +15,8 @@ __all__ = ["plot_distances", "plot_inputs", "plot_paths"]
 _PLANS = {"robust": "robust TO, with tubes (Fig. 5a)", "nominal": "nominal TO, no tubes (Fig. 5b)"}
 _RUNS = {"mc": ("nominal simulator", "tab:blue"), "mc_truth": ("truth model", "tab:green")}
 _SHOWN = 60
+#: Runs drawn in the overview (six curves each).
+_SHOWN_TOP = 25
 #: The zoom shows the times where the clearance is within this many tube radii of its minimum.
 _ZOOM_TUBES = 6.0
 _COLOURS = plt.get_cmap("tab10")
@@ -23,56 +25,68 @@ _COLOURS = plt.get_cmap("tab10")
 def _title(name: str, entry: dict) -> str:
     counts = [f"{entry[key]['violations']}/{entry[key]['samples']} runs violate ({label})"
               for key, (label, _) in _RUNS.items() if entry.get(key)]
-    return f"{_PLANS[name]}\n" + "; ".join(counts)
+    return (f"{_PLANS[name]}\nclearance {100 * entry['clearance_m']:.2f} cm, tube there "
+            f"{100 * entry['tube_radius_at_closest_m']:.2f} cm\n" + "; ".join(counts))
 
 
 def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: Path) -> None:
     """Fig. 5: ``d_{p_i}(t)`` of both plans with tubes, the constraint line and the runs.
 
-    Top row: the six distances over the whole flight (nominal, tubes as red bands, first
-    runs in grey, ``r_obs + r_props`` in black); tubes narrower than the line width are
-    not visible there. Bottom row: a zoom on the propeller and time of the smallest
-    tube-tightened margin, in mm above the constraint line, with the Monte Carlo runs of
-    each simulator (runs that cross the line in red), over the times where the clearance
-    is within a few tube radii of its minimum.
+    Top row: the six distances over the whole flight (nominal in colour, tubes
+    ``d ± alpha_d`` as red bands with dashed edges, ``r_obs + r_props`` in black) and the
+    first Monte Carlo runs of the nominal simulator, grey where a propeller stays clear
+    and red where it crosses the line. Bottom row: a zoom on the propeller and time of
+    the closest approach (``clearance_m``), in mm above the constraint line, with the
+    runs of each simulator (runs that cross the line in red), over the times where the
+    clearance is within a few tube radii of its minimum; both zooms share the y axis.
     """
     safe = problem.safe_distance
-    figure, axes = plt.subplots(2, len(evaluations), figsize=(6.2 * len(evaluations), 8.6))
-    zoom_limits = []
+    figure, axes = plt.subplots(2, len(evaluations), figsize=(6.4 * len(evaluations), 9.4),
+                                squeeze=False)
+    zoom_limits, top_limits = [], []
     for column, (name, evaluation) in enumerate(evaluations.items()):
         t = evaluation.trajectory.t
         top, bottom = axes[0, column], axes[1, column]
-        for key in runs[name]:
-            for run in runs[name][key][:_SHOWN // len(runs[name])]:
-                top.plot(t, run, color="0.6", lw=0.4, alpha=0.4)
+        first = next(iter(runs[name].values()), None)
+        if first is not None:
+            for run in first[:_SHOWN_TOP]:
+                for i in range(6):
+                    bad = run[:, i].min() < safe
+                    top.plot(t, run[:, i], color="tab:red" if bad else "0.55",
+                             lw=0.6 if bad else 0.4, alpha=0.6 if bad else 0.35,
+                             zorder=3 if bad else 1)
         for i in range(6):
             d, alpha = evaluation.distances[:, i], evaluation.distance_tubes[:, i]
-            top.fill_between(t, d - alpha, d + alpha, color="tab:red", alpha=0.35, lw=0)
-            top.plot(t, d, color=_COLOURS(i), lw=1.3, label=f"$d_{{p_{i + 1}}}$")
-        top.axhline(safe, color="k", lw=1.4, label="$r_{obs} + r_{props}$")
-        top.fill_between([], [], [], color="tab:red", alpha=0.35, lw=0, label="tube $\\pm\\alpha_{d}$")
-        top.plot([], [], color="0.6", lw=0.8, label="perturbed runs (a few)")
-        top.set_title(_title(name, summary[name]), fontsize=10)
-        low, high = top.get_ylim()
-        top.set_ylim(low, high + 0.3 * (high - low))
+            top.fill_between(t, d - alpha, d + alpha, color="tab:red", alpha=0.18, lw=0)
+            top.plot(t, d - alpha, "--", color="tab:red", lw=0.7)
+            top.plot(t, d + alpha, "--", color="tab:red", lw=0.7)
+            top.plot(t, d, color=_COLOURS(i), lw=1.3, label=f"$d_{{p_{i + 1}}}$", zorder=4)
+        top.axhline(safe, color="k", lw=1.6, label="$r_{obs} + r_{props}$", zorder=5)
+        top.fill_between([], [], [], color="tab:red", alpha=0.18, lw=0,
+                         label="tube $\\pm\\alpha_{d}$ (eqs. 17, 27)")
+        if first is not None:
+            top.plot([], [], color="0.55", lw=0.8,
+                     label=f"runs, nominal simulator (first {min(_SHOWN_TOP, len(first))})")
+            top.plot([], [], color="tab:red", lw=0.8, label="runs that cross the line")
+        top.set_title(_title(name, summary[name]), fontsize=9.5)
         top.set_xlabel("t [s]")
         top.set_ylabel("propeller-obstacle distance $d_{p_i}$ [m]")
         top.grid(alpha=0.3)
-        top.legend(fontsize=7, ncol=5, loc="upper center")
+        top_limits.append(top.get_ylim())
 
-        k, i = np.unravel_index(np.argmin(evaluation.margins), evaluation.margins.shape)
-        clearance_i = evaluation.distances[:, i] - safe
-        scale = max(evaluation.distance_tubes[k, i], abs(clearance_i[k]), 1e-5)
+        clearance_all = evaluation.distances - safe
+        k, i = np.unravel_index(np.argmin(clearance_all), clearance_all.shape)
+        clearance_i = clearance_all[:, i]
+        scale = max(evaluation.distance_tubes[k, i], abs(clearance_i[k]), 1e-4)
         window = np.abs(clearance_i - clearance_i[k]) <= _ZOOM_TUBES * scale
         window |= np.abs(np.arange(t.size) - k) <= 3
         centre = 1e3 * clearance_i[window]
-        alpha_k = evaluation.distance_tubes[k, i]
         alpha = 1e3 * evaluation.distance_tubes[window, i]
         for key, (label, colour) in _RUNS.items():
             if key not in runs[name]:
                 continue
             clearance = 1e3 * (runs[name][key][:, window, i] - safe)
-            crossing = clearance.min(axis=1) < 0
+            crossing = runs[name][key].min(axis=(1, 2)) < safe
             for run, bad in list(zip(clearance, crossing))[:_SHOWN]:
                 bottom.plot(t[window], run, color="tab:red" if bad else colour,
                             lw=0.6, alpha=0.35)
@@ -84,20 +98,27 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
                     label="tube $\\pm\\alpha_d$")
         bottom.plot(t[window], centre - alpha, "--", color="tab:red", lw=1.4)
         bottom.axhline(0.0, color="k", lw=2.0, label="constraint (eq. 26)")
-        bottom.plot([], [], color="tab:red", lw=0.8, label="runs that cross it")
-        bottom.set_title(f"zoom, propeller {i + 1} at t = {t[k]:.2f} s: margin with tube "
-                         f"{1e6 * evaluation.margins[k, i]:.2f} µm, tube {1e6 * alpha_k:.0f} µm",
-                         fontsize=10)
+        bottom.plot([], [], color="tab:red", lw=0.8, label="runs that violate (any propeller)")
+        bottom.set_title(f"zoom, propeller {i + 1} near t = {t[k]:.2f} s: clearance "
+                         f"{1e3 * clearance_i[k]:.1f} mm, tube {1e3 * evaluation.distance_tubes[k, i]:.1f} mm"
+                         f"\nmargin with tube (fine grid) {1e6 * evaluation.margins.min():.2f} µm",
+                         fontsize=9.5)
         bottom.set_xlabel("t [s]")
         bottom.set_ylabel("clearance above $r_{obs} + r_{props}$ [mm]")
         bottom.grid(alpha=0.3)
         bottom.legend(fontsize=7, loc="upper center")
         zoom_limits.append(bottom.get_ylim())
+    low = min(lim[0] for lim in top_limits)
+    high = max(lim[1] for lim in top_limits)
+    for column in range(len(evaluations)):
+        axes[0, column].set_ylim(low, high + 0.35 * (high - low))
+        axes[0, column].legend(fontsize=7, ncol=4, loc="upper center")
     low = min(lim[0] for lim in zoom_limits)
     high = max(lim[1] for lim in zoom_limits)
     for column in range(len(evaluations)):
-        axes[1, column].set_ylim(low, high)
-    figure.suptitle("Propeller-obstacle distances, sensitivity tubes and perturbed runs (Sect. VI)")
+        axes[1, column].set_ylim(low, high + 0.25 * (high - low))
+    figure.suptitle("Fig. 5: propeller-obstacle distances, sensitivity tubes and perturbed runs "
+                    "(Sect. VI)")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
@@ -181,8 +202,8 @@ def plot_paths(problem, evaluations: dict, path: Path, straight_line=None) -> No
         view.set_title(title, fontsize=10)
         view.grid(alpha=0.3)
     side.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    figure.suptitle("Paths past the obstacle (Sect. VI); the robust and nominal plans differ "
-                    "by the tube width (sub-mm here)")
+    figure.suptitle("Paths past the obstacle (Sect. VI); the robust plan keeps the tube width "
+                    "(a few cm) more clearance than the nominal plan")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
