@@ -52,19 +52,44 @@ CasADi prunes, giving the exact RK4 sensitivities of the kept columns at a fract
 the cost (10 of 46 columns for the experiment set). When the engine functions cannot
 be called with ``SX`` (e.g. compiled), it falls back to the full ``MX`` evaluation.
 
-Two grids
----------
+Two grids and the fine-grid repair
+----------------------------------
 The nominal closed loop and all constraints live on the grid ``dt`` (default 0.01 s,
 the grid of the verification and of the Monte Carlo runs): between grid points a
 grazing distance dips by up to :math:`\tfrac{h^2}{8}\max|\ddot d|`, about 0.3 mm for
-h = 0.03 s at this speed, more than the tubes themselves, so the constraints must be
-on the fine grid. The sensitivities, the expensive part (a ``24 x 10`` matrix per step
-against the state's 24), are propagated with the coarser step ``sensitivity_dt``
-(default 0.03 s); the output sensitivities :math:`[\Theta\ \Phi]` and
-:math:`\Gamma_d` (smooth in time, unlike the radii, which have a kink wherever a
-sensitivity crosses zero) are interpolated linearly onto the ``dt`` grid and the radii
-computed there. :func:`evaluate_plan` recomputes every tube on the fine grid from the
-full propagation, and ``sensitube plan`` reports both margins.
+h = 0.03 s at this speed, so the constraints must be on the fine grid. The
+sensitivities, the expensive part (a ``24 x 10`` matrix per step against the state's
+24), are propagated with the coarser step ``sensitivity_dt`` (default 0.03 s); the
+output sensitivities :math:`[\Theta\ \Phi]` and :math:`\Gamma_d` (smooth in time,
+unlike the radii, which have a kink wherever a sensitivity crosses zero) are
+interpolated linearly onto the ``dt`` grid and the radii computed there.
+
+Linear interpolation of a smooth :math:`\Gamma_d` errs by up to
+:math:`\tfrac{h^2}{8}\max|\ddot\Gamma_d|` between nodes, so the interpolated radius
+:math:`\hat\alpha` can fall short of the fine-grid radius :math:`\alpha` of the full
+propagation (by about 30 µm against a 2.9 cm tube for the default problem), and a
+plan that meets :math:`d - \hat\alpha \ge r_{obs} + r_{props}` with equality would
+violate the fine-grid constraint by that much. :meth:`TrajectoryOptimisation.solve`
+removes this defect with constant offsets :math:`\delta \ge 0` per grid point and
+constraint (a parameter of the NLP, so no rebuild):
+
+.. math::
+
+    d_{p_i}(t_k) - \hat\alpha_{d_{p_i}}(t_k) - \delta_{d,ik} \ge r_{obs} + r_{props},
+    \qquad \delta \leftarrow \max\bigl(\delta,\ \alpha(c) - \hat\alpha(c)\bigr),
+
+(the same for the input rows). The offsets start at the shortfall at the initial
+guess; after each solve, the fine-grid tubes at the solution :math:`c` are computed
+from the full propagation, and where the fine-grid margin is below
+:math:`-10^{-7}` m (or :math:`-0.1` rad²/s²) the offsets are raised to the shortfall at
+``c`` and the problem is re-solved from ``c`` with a warm start. Since the shortfall is
+a smooth function of ``c`` and the re-solve moves ``c`` little, the fine-grid margin
+after a round is the change of the shortfall, second order; ``max_repair_rounds``
+(default 4) bounds the rounds, and from the nominal plan the default problem needs
+none after the initial offsets. The offsets never loosen a constraint (where the
+interpolation over-estimates they stay 0). :func:`evaluate_plan` recomputes every tube
+on the fine grid from the full propagation, and ``sensitube plan`` reports both margins
+and the rounds (``fine_grid_repair_rounds``, ``max_fine_grid_offset_m``).
 
 Derivatives and solver
 ----------------------
@@ -172,8 +197,8 @@ class PlanningProblem:
         RK4 step of the nominal closed loop and the grid of the constraints (s).
     sensitivity_dt : float, optional
         RK4 step of the sensitivities behind the tube radii (s), a whole multiple of
-        ``dt`` (default ``dt``); the radii are interpolated linearly onto the ``dt`` grid
-        (see the module docstring).
+        ``dt`` (default ``dt``); the output sensitivities are interpolated linearly onto the
+        ``dt`` grid and the interpolation error repaired (see the module docstring).
     propeller_radius : float
         ``r_props`` (m), the sphere around each propeller centre.
     """
@@ -379,7 +404,10 @@ class Plan:
     """A solved problem (25): the free coefficients and how the solve went.
 
     ``objective`` is the scaled objective :math:`E/E_{hover}` on the constraint grid;
-    ``multipliers`` are IPOPT's constraint multipliers (for warm starts).
+    ``multipliers`` are IPOPT's constraint multipliers (for warm starts);
+    ``tube_offsets (N, 12)`` the fine-grid repair offsets the plan was solved with (6
+    input offsets in rad^2/s^2, 6 distance offsets in m per grid time ``t_1..t_N``,
+    zeros without tubes) and ``repair_rounds`` the re-solves they took.
     """
 
     strategy: str
@@ -414,6 +442,9 @@ class TrajectoryOptimisation:
     threads : int, optional
         Threads for the constraint Jacobian (a divisor of 12; default: the largest one
         not above the number of cores, at most 4). 1 uses CasADi's own Jacobian.
+    max_repair_rounds : int
+        Most re-solves of the fine-grid repair (see the module docstring); 0 keeps
+        only the offsets from the initial guess.
 
     Attributes
     ----------
@@ -423,8 +454,12 @@ class TrajectoryOptimisation:
         ``c (12) -> E/E_hover`` and ``c (12) -> g (18 N)``, the scaled constraints
         ``g >= 0``, grid-major: at each ``t_k`` (k = 1..N) the 6 lower input margins,
         the 6 upper input margins (units of ``u_max``) and the 6 obstacle margins
-        (units of 0.1 m). ``c`` is ``free`` flattened column-major (``free[:, 0]``
-        first).
+        (units of 0.1 m), without repair offsets. ``c`` is ``free`` flattened
+        column-major (``free[:, 0]`` first).
+    tightened_constraint_function : casadi.Function
+        ``(c, offsets (12 N)) -> g``, the same with the fine-grid repair offsets
+        (``Plan.tube_offsets (N, 12)`` flattened: per ``t_k`` 6 input offsets in
+        rad^2/s^2, then 6 distance offsets in m) subtracted from the margins.
 
     Raises
     ------
@@ -446,7 +481,7 @@ class TrajectoryOptimisation:
         self.system = system or tilthex.make_system(residual_wrench=True)
         self.nominal_parameters = tilthex.nominal_parameters(self.system.n_p > tilthex.N_PARAMETERS)
         self.warm_start = bool(warm_start)
-        self.max_repair_rounds = as_count("max_repair_rounds", max_repair_rounds)
+        self.max_repair_rounds = as_count("max_repair_rounds", max_repair_rounds, minimum=0)
         self._build()
         self._options = dict(DEFAULT_SOLVER_OPTIONS, **(solver_options or {}))
         self._options.setdefault("print_level", 0)

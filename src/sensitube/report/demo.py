@@ -61,8 +61,10 @@ def _residual_section(folder: Path, summary: dict) -> Section:
 
 def plan_views(scenario: dict, summary: dict) -> dict:
     """Per plan: body path, per-axis position tube and propeller centres on the
-    verification grid, recomputed from the plans' free coefficients in ``summary``."""
+    verification grid, recomputed from the plans' free coefficients in ``summary`` with
+    the scenario's ``[controller]`` gains."""
     from .. import planning
+    from ..commands.common import gains_from
     from ..robots import tilthex
 
     resolved = copy.deepcopy(scenario)
@@ -70,11 +72,12 @@ def plan_views(scenario: dict, summary: dict) -> dict:
         resolved["uncertainty"]["residual_wrench"] = summary["uncertainty"]["residual_wrench"]
     uncertainty, _ = planning.uncertainty_from(resolved)
     problem = planning.problem_from(resolved)
+    system = tilthex.make_system(residual_wrench=True, gains=gains_from(resolved))
     views = {}
     for name in ("robust", "nominal"):
         reference = problem.reference(np.asarray(summary[name]["free"], dtype=float))
         evaluation = planning.evaluate_plan(problem, reference, uncertainty,
-                                            scenario["verification_dt"])
+                                            scenario["verification_dt"], system=system)
         q = evaluation.trajectory.q
         views[f"{name} plan"] = {
             "position": q[:, :3],
@@ -86,12 +89,14 @@ def plan_views(scenario: dict, summary: dict) -> dict:
 
 def _plan_section(folder: Path, scenario: dict, summary: dict) -> Section:
     rows = [["plan", "converged", "setup [s]", "solve [s]", "iterations", "cost",
-             "min margin [m]", "violations (nominal simulator)", "violations (truth model)"]]
+             "clearance [m]", "tube at the closest approach [m]", "min margin [m]",
+             "violations (nominal simulator)", "violations (truth model)"]]
     for name in ("robust", "nominal"):
         entry = summary[name]
         truth = entry.get("mc_truth")
         rows.append([name, entry["converged"], _fmt(entry["setup_s"]), _fmt(entry["solve_time_s"]),
-                     entry["iterations"], _fmt(entry["cost"], 5), _fmt(entry["min_margin_m"]),
+                     entry["iterations"], _fmt(entry["cost"], 5), _fmt(entry["clearance_m"]),
+                     _fmt(entry["tube_radius_at_closest_m"]), _fmt(entry["min_margin_m"]),
                      f"{entry['mc']['violations']}/{entry['mc']['samples']}",
                      f"{truth['violations']}/{truth['samples']}" if truth else "not run"])
     problem = summary["problem"]
@@ -102,7 +107,9 @@ def _plan_section(folder: Path, scenario: dict, summary: dict) -> Section:
         "the nominal plan is the same problem without tubes (Fig. 5b).",
         f"Obstacle: sphere at {problem['obstacle']['centre']} m of radius "
         f"{problem['obstacle']['radius_m']} m; r_props = {problem['propeller_radius_m']} m. "
-        "A run violates when any propeller centre comes closer than r_obs + r_props.",
+        "A run violates when any propeller centre comes closer than r_obs + r_props. "
+        "Clearance is the smallest d_pi - r_obs - r_props of the plan's nominal closed loop; "
+        "the robust plan keeps at least its distance tube there, the nominal plan grazes.",
     ]
     views = plan_views(scenario, summary)
     figure = plan_figure(views, problem["obstacle"]["centre"], problem["obstacle"]["radius_m"],

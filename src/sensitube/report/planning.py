@@ -20,6 +20,10 @@ _SHOWN_TOP = 25
 #: The zoom shows the times where the clearance is within this many tube radii of its minimum.
 _ZOOM_TUBES = 6.0
 _COLOURS = plt.get_cmap("tab10")
+#: Propeller colours: tab10 without red (tubes), orange (violating runs) and grey (runs).
+_PROPELLERS = [_COLOURS(j) for j in (0, 2, 4, 5, 6, 8)]
+#: Runs that cross the constraint line.
+_VIOLATING = "tab:orange"
 
 
 def _title(name: str, entry: dict) -> str:
@@ -35,9 +39,9 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
     Top row: the six distances over the whole flight (nominal in colour, tubes
     ``d ± alpha_d`` as red bands with dashed edges, ``r_obs + r_props`` in black) and the
     first Monte Carlo runs of the nominal simulator, grey where a propeller stays clear
-    and red where it crosses the line. Bottom row: a zoom on the propeller and time of
+    and orange where it crosses the line. Bottom row: a zoom on the propeller and time of
     the closest approach (``clearance_m``), in mm above the constraint line, with the
-    runs of each simulator (runs that cross the line in red), over the times where the
+    runs of each simulator (runs that cross the line in orange), over the times where the
     clearance is within a few tube radii of its minimum; both zooms share the y axis.
     """
     safe = problem.safe_distance
@@ -52,22 +56,22 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
             for run in first[:_SHOWN_TOP]:
                 for i in range(6):
                     bad = run[:, i].min() < safe
-                    top.plot(t, run[:, i], color="tab:red" if bad else "0.55",
-                             lw=0.6 if bad else 0.4, alpha=0.6 if bad else 0.35,
-                             zorder=3 if bad else 1)
+                    top.plot(t, run[:, i], color=_VIOLATING if bad else "0.55",
+                             lw=0.8 if bad else 0.4, alpha=0.8 if bad else 0.35,
+                             zorder=6 if bad else 1)
         for i in range(6):
             d, alpha = evaluation.distances[:, i], evaluation.distance_tubes[:, i]
             top.fill_between(t, d - alpha, d + alpha, color="tab:red", alpha=0.18, lw=0)
             top.plot(t, d - alpha, "--", color="tab:red", lw=0.7)
             top.plot(t, d + alpha, "--", color="tab:red", lw=0.7)
-            top.plot(t, d, color=_COLOURS(i), lw=1.3, label=f"$d_{{p_{i + 1}}}$", zorder=4)
+            top.plot(t, d, color=_PROPELLERS[i], lw=1.3, label=f"$d_{{p_{i + 1}}}$", zorder=4)
         top.axhline(safe, color="k", lw=1.6, label="$r_{obs} + r_{props}$", zorder=5)
         top.fill_between([], [], [], color="tab:red", alpha=0.18, lw=0,
                          label="tube $\\pm\\alpha_{d}$ (eqs. 17, 27)")
         if first is not None:
             top.plot([], [], color="0.55", lw=0.8,
                      label=f"runs, nominal simulator (first {min(_SHOWN_TOP, len(first))})")
-            top.plot([], [], color="tab:red", lw=0.8, label="runs that cross the line")
+            top.plot([], [], color=_VIOLATING, lw=0.8, label="runs that cross the line")
         top.set_title(_title(name, summary[name]), fontsize=9.5)
         top.set_xlabel("t [s]")
         top.set_ylabel("propeller-obstacle distance $d_{p_i}$ [m]")
@@ -88,8 +92,8 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
             clearance = 1e3 * (runs[name][key][:, window, i] - safe)
             crossing = runs[name][key].min(axis=(1, 2)) < safe
             for run, bad in list(zip(clearance, crossing))[:_SHOWN]:
-                bottom.plot(t[window], run, color="tab:red" if bad else colour,
-                            lw=0.6, alpha=0.35)
+                bottom.plot(t[window], run, color=_VIOLATING if bad else colour,
+                            lw=0.6, alpha=0.5 if bad else 0.35)
             bottom.plot([], [], color=colour, lw=0.8,
                         label=f"{label}: first {min(_SHOWN, len(clearance))} runs")
         bottom.plot(t[window], centre, color="tab:purple", lw=2.0,
@@ -98,7 +102,7 @@ def plot_distances(problem, evaluations: dict, runs: dict, summary: dict, path: 
                     label="tube $\\pm\\alpha_d$")
         bottom.plot(t[window], centre - alpha, "--", color="tab:red", lw=1.4)
         bottom.axhline(0.0, color="k", lw=2.0, label="constraint (eq. 26)")
-        bottom.plot([], [], color="tab:red", lw=0.8, label="runs that violate (any propeller)")
+        bottom.plot([], [], color=_VIOLATING, lw=0.8, label="runs that violate (any propeller)")
         bottom.set_title(f"zoom, propeller {i + 1} near t = {t[k]:.2f} s: clearance "
                          f"{1e3 * clearance_i[k]:.1f} mm, tube {1e3 * evaluation.distance_tubes[k, i]:.1f} mm"
                          f"\nmargin with tube (fine grid) {1e6 * evaluation.margins.min():.2f} µm",
@@ -219,9 +223,9 @@ def plot_inputs(evaluations: dict, path: Path) -> None:
     for axis, (name, evaluation) in zip(np.atleast_1d(axes), evaluations.items()):
         t, u, alpha = evaluation.trajectory.t, evaluation.trajectory.u, evaluation.input_tubes
         for i in range(6):
-            axis.plot(t, u[:, i], color=_COLOURS(i), lw=1.2, label=f"$u_{i + 1}$")
-            axis.plot(t, u[:, i] + alpha[:, i], ":", color=_COLOURS(i), lw=0.8)
-            axis.plot(t, u[:, i] - alpha[:, i], ":", color=_COLOURS(i), lw=0.8)
+            axis.plot(t, u[:, i], color=_PROPELLERS[i], lw=1.2, label=f"$u_{i + 1}$")
+            axis.plot(t, u[:, i] + alpha[:, i], ":", color=_PROPELLERS[i], lw=0.8)
+            axis.plot(t, u[:, i] - alpha[:, i], ":", color=_PROPELLERS[i], lw=0.8)
         axis.axhline(u_min[0], color="k", lw=1.2, label="$u_{min}$, $u_{max}$")
         axis.axhline(u_max[0], color="k", lw=1.2)
         axis.plot([], [], ":", color="k", lw=0.8, label="tube $\\pm\\alpha_u$")
