@@ -40,7 +40,25 @@ def solved(system):
     nominal = nominal_to.solve()
     robust_to = pl.TrajectoryOptimisation(problem, pl.TubeConstraints(experiment_set()),
                                           system=system, warm_start=True)
-    return problem, (nominal_to, nominal), (robust_to, robust_to.solve(nominal))
+    calls = []
+    robust = robust_to.solve(nominal, advance=lambda: calls.append(1))
+    robust_to.advance_calls = len(calls)  # for test_the_progress_bar_ends_at_the_iterations_used
+    return problem, (nominal_to, nominal), (robust_to, robust)
+
+
+def test_the_progress_bar_ends_at_the_iterations_used(solved, capsys):
+    """``advance`` is called once per IPOPT iteration (not for the starting point), over
+    all repair rounds, and an ``at_most`` bar ends at that count, not at max_iter."""
+    from sensitube.progress import progress
+
+    _, _, (robust_to, robust) = solved
+    assert robust_to.advance_calls == robust.iterations > 0
+    with progress("plan: robust TO, IPOPT iterations", 200, at_most=True) as advance:
+        for _ in range(robust.iterations):
+            advance()
+    err = capsys.readouterr().err
+    assert f"plan: robust TO, IPOPT iterations: {robust.iterations}/{robust.iterations} done" in err
+    assert "200/200" not in err
 
 
 def central_differences(function, z, h=1e-6):
