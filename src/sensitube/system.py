@@ -562,7 +562,7 @@ class ClosedLoopSystem:
         return Trajectory(
             t=dt * np.arange(n_steps + 1), p=p, p_controller=p,
             state_names=self.state_names, input_names=self.input_names,
-            parameter_names=self.parameter_names, **fields,
+            parameter_names=self.parameter_names, reference_stages=stages, **fields,
         )
 
     def _propagate_kernel(self, kernel, x0, p, stages, dt, n_steps, columns_p,

@@ -28,6 +28,9 @@ class Trajectory:
     Theta, Phi : ``du/dp (N+1, n_u, n_p)`` (eq. 5) and ``du/dq0 (N+1, n_u, n_q)`` (eq. 9).
     Pi_xi, Psi_xi : the controller-state sensitivities (eqs. 5 and 11).
         The sensitivities are ``None`` for trajectories from ``simulate``.
+    reference_stages : ``(N, 3 n_r)`` stage references the trajectory was propagated
+        with (see ``ClosedLoopSystem.reference_stages``; set by ``propagate``), which
+        the per-step linearisation of :mod:`sensitube.signals` needs.
     """
 
     t: np.ndarray
@@ -45,6 +48,7 @@ class Trajectory:
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
     parameter_names: tuple[str, ...] = ()
+    reference_stages: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
