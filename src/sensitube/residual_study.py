@@ -81,13 +81,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .campaign import Perturbations, simulate_batches
+from .input_limits import input_limit_report
 from .references import rest_to_rest
 from .residual import estimate_residual
 from .robots import tilthex
+from .robots.tilthex import DEFAULT_GAINS, TilthexGains
 from .robots.truth import DEFAULT_TRUTH, TruthModel, make_truth_system, truth_initial_state
 from .robots.truth import true_residual
 from .sampling import sample_ellipsoid
-from .tubes import Uncertainty
+from .signals import BoundedSignal
 
 __all__ = [
     "DEFAULT_CALIBRATION",
@@ -101,8 +103,8 @@ __all__ = [
     "compare_flights",
     "flight_tubes",
     "identify_residual_bounds",
+    "residual_signal",
     "run_residual",
-    "time_varying_residual_radius",
 ]
 
 #: Calibration trajectories [x, y, z, roll, pitch, yaw] (m, rad): other directions,
@@ -119,6 +121,9 @@ DEFAULT_FLIGHT = {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
                   "goal": [1.5, -1.0, 1.8, 0.03, -0.03, 0.4]}
 #: Controller mass offsets of the five flights (kg), Sect. V-B.
 DEFAULT_MASS_OFFSETS = (0.0, -0.08, 0.08, -0.15, 0.15)
+#: The tubes' plant-mass bound (kg): the plant equivalent of -150 g in the controller,
+#: m_n 0.15 / (m_n - 0.15) = 161.5 g, the largest of the flown offsets (see below).
+DEFAULT_MASS_BOUND = tilthex.NOMINAL_MODEL.mass * 0.15 / (tilthex.NOMINAL_MODEL.mass - 0.15)
 
 DEFAULT_DURATION = 3.0
 DEFAULT_HOLD = 1.0
@@ -140,7 +145,7 @@ class FlightSettings:
     ``dt`` the RK4 step and observer sample time (s); ``observer_gain`` :math:`K_O`
     (1/s); ``initial_position`` the bound (m) on each initial-position component, used
     for the tubes and for drawing the flights' initial offsets; ``truth`` the simulated
-    robot.
+    robot; ``gains`` the controller's, the same in the truth's loop and the tubes'.
     """
 
     duration: float = DEFAULT_DURATION
@@ -149,6 +154,7 @@ class FlightSettings:
     observer_gain: float = DEFAULT_GAIN
     initial_position: float = DEFAULT_INITIAL_POSITION
     truth: TruthModel = DEFAULT_TRUTH
+    gains: TilthexGains = DEFAULT_GAINS
 
     def __post_init__(self):
         for name in ("duration", "dt", "observer_gain"):
@@ -161,6 +167,8 @@ class FlightSettings:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if not isinstance(self.truth, TruthModel):
             raise TypeError(f"truth must be a TruthModel, got {type(self.truth).__name__}")
+        if not isinstance(self.gains, TilthexGains):
+            raise TypeError(f"gains must be TilthexGains, got {type(self.gains).__name__}")
         total = self.duration + self.hold
         if self.n_steps < 2 or abs(self.n_steps * self.dt - total) > 1e-9 * total:
             raise ValueError(f"duration + hold = {total} s must be a whole number (>= 2) of "
@@ -173,6 +181,14 @@ class FlightSettings:
     def reference(self, trajectory: dict):
         """The rest-to-rest reference of ``{"start": pose, "goal": pose}``."""
         return rest_to_rest(trajectory["start"], trajectory["goal"], self.duration)
+
+    def truth_system(self):
+        """The truth in closed loop with the nominal controller at these gains."""
+        return make_truth_system(self.truth, gains=self.gains)
+
+    def nominal_system(self, residual_wrench: bool = False):
+        """The nominal Tilthex in closed loop at these gains."""
+        return tilthex.make_system(residual_wrench=residual_wrench, gains=self.gains)
 
 
 DEFAULT_SETTINGS = FlightSettings()
@@ -195,7 +211,9 @@ class Calibration:
     ``estimates[j]`` and ``true[j]`` are ``(repeats, N+1, 6)`` for trajectory ``j``
     (observer output and the truth's actual residual); ``bounds (6,)``;
     ``saturated_fraction[j]`` per flight, the share of grid times with a commanded
-    input outside the motor range.
+    input outside the motor range; ``nominal_inputs[j]`` the
+    :func:`~sensitube.input_limits.input_limit_report` of trajectory ``j`` flown by the
+    nominal model from its start.
     """
 
     t: np.ndarray
@@ -205,6 +223,7 @@ class Calibration:
     true: tuple[np.ndarray, ...]
     bounds: np.ndarray
     saturated_fraction: tuple[list, ...] = ()
+    nominal_inputs: tuple[dict, ...] = ()
 
 
 def _fly(system, settings: FlightSettings, trajectory: dict, d_q0: np.ndarray,
@@ -249,10 +268,17 @@ def calibrate(
         if not (np.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
-    system = make_truth_system(settings.truth)
+    system = settings.truth_system()
     p = tilthex.nominal_parameters()
-    estimates, actual, offsets, saturated = [], [], [], []
-    for trajectory in calibration:
+    estimates, actual, offsets, saturated, inputs = [], [], [], [], []
+    nominal_system = settings.nominal_system()
+    lower, upper = tilthex.input_bounds()
+    for j, trajectory in enumerate(calibration):
+        nominal = nominal_system.simulate(_start_state(trajectory["start"]), p,
+                                          settings.reference(trajectory), settings.dt,
+                                          settings.n_steps)
+        inputs.append(input_limit_report(f"residual calibration trajectory {j + 1}",
+                                         nominal.t, nominal.u, lower, upper))
         d_q0 = _offsets(rng, settings.initial_position, repeats)
         q, u = _fly(system, settings, trajectory, d_q0, np.tile(p, (repeats, 1)), scheduler,
                     advance)
@@ -268,7 +294,8 @@ def calibrate(
     return Calibration(t=settings.dt * np.arange(settings.n_steps + 1),
                        trajectories=tuple(dict(f) for f in calibration),
                        initial_offsets=tuple(offsets), estimates=tuple(estimates),
-                       true=tuple(actual), bounds=bounds, saturated_fraction=tuple(saturated))
+                       true=tuple(actual), bounds=bounds, saturated_fraction=tuple(saturated),
+                       nominal_inputs=tuple(inputs))
 
 
 def identify_residual_bounds(seed: int = DEFAULT_SEED, *,
@@ -293,11 +320,16 @@ def _ratio(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class FlightResult:
-    """The test flights against both tubes.
+    """The test flights against the tubes.
 
-    ``deviation (F, N+1, 3)``: flight position minus the nominal (m); ``tubes`` maps
-    ``"with_residual"`` / ``"without_residual"`` to ``(N+1, 3)`` radii (m);
-    ``estimates (F, N+1, 6)``: the observer on each test flight.
+    ``nominal (N+1, 3)``: the nominal position (m); ``deviation (F, N+1, 3)``: flight
+    position minus the nominal (m); ``tubes`` maps ``"with_residual"``,
+    ``"without_residual"`` and ``"time_varying_residual"`` to ``(N+1, 3)`` radii (m);
+    ``residual_only_tube`` and ``signal_only_tube``: the radius of W_residual alone as a
+    constant parameter and as a bounded signal; ``estimates (F, N+1, 6)``: the observer
+    on each test flight; ``true_residual (F, N+1, 6)``: the truth's actual residual;
+    ``nominal_inputs``: :func:`~sensitube.input_limits.input_limit_report` of the
+    nominal flight.
     """
 
     t: np.ndarray
@@ -305,28 +337,18 @@ class FlightResult:
     deviation: np.ndarray
     tubes: dict
     residual_only_tube: np.ndarray
+    signal_only_tube: np.ndarray
     estimates: np.ndarray
+    true_residual: np.ndarray
+    nominal_inputs: dict
     flights: list
 
 
-def time_varying_residual_radius(nominal, bounds, axes: slice = slice(0, 3)) -> np.ndarray:
-    r"""First-order radius ``(N+1, 3)`` of the deviation that *any* residual with
-    :math:`|W_j(t)| \le b_j` at all times can cause (diagnostic, not in the paper).
-
-    The closed loop linearised about the nominal is time invariant in the directions
-    W_residual drives: feedback linearisation cancels the model exactly, so the error
-    dynamics are the constant-gain PID channels driven by :math:`M^{-1}W`. The response
-    to a residual switched on at time :math:`s` is then :math:`\Pi_W(t - s)`, with
-    :math:`\Pi_W` the sensitivity to the constant parameter (switched on at 0), and
-    :math:`\Delta q_i(t) = \sum_j \int_0^t \dot\Pi_{ij}(t - s)\, W_j(s)\, ds`. Its
-    supremum over the box of bounded signals is
-    :math:`\sum_j b_j \int_0^t |\dot\Pi_{ij}|\, d\tau`, the total variation of
-    :math:`\Pi_{ij}` on :math:`[0, t]` (summed on the grid).
-    """
-    Pi = nominal.Pi[:, axes, tilthex.PARAMETER_SLICES["residual_wrench"]]
-    variation = np.concatenate([np.zeros((1,) + Pi.shape[1:]),
-                                np.cumsum(np.abs(np.diff(Pi, axis=0)), axis=0)])
-    return variation @ np.asarray(bounds, dtype=float)
+def residual_signal(bounds) -> BoundedSignal:
+    r"""W_residual as a bounded signal, :math:`|W_j(t)| \le b_j`, on the parameters of
+    ``tilthex.make_system(residual_wrench=True)`` (:class:`~sensitube.BoundedSignal`)."""
+    indices = range(tilthex.N_PARAMETERS, tilthex.N_PARAMETERS + 6)
+    return BoundedSignal(list(indices), bounds)
 
 
 def _gamma_norm(mass_offset, mass_bound, initial_offset, initial_bound) -> float | None:
@@ -348,32 +370,38 @@ def _inside(deviation, radius) -> np.ndarray:
 
 
 def flight_tubes(bounds, *, settings: FlightSettings = DEFAULT_SETTINGS,
-                 flight=DEFAULT_FLIGHT, mass_bound: float = 0.15):
+                 flight=DEFAULT_FLIGHT, mass_bound: float = DEFAULT_MASS_BOUND):
     """The nominal flight and its position tubes.
 
-    Returns ``(nominal, tubes, residual_only)``: the propagated nominal
-    :class:`~sensitube.Trajectory` (28 parameters), a dict of ``(N+1, 3)`` radii (m)
-    ``with_residual`` (Fig. 3a), ``without_residual`` (Fig. 3b) and the diagnostic
-    ``time_varying_residual``, and the radius of ``W_residual`` alone.
+    Returns ``(nominal, tubes, residual_only, signal_only, input_tube)``: the propagated
+    nominal :class:`~sensitube.Trajectory` (28 parameters); a dict of ``(N+1, 3)`` radii
+    (m): ``with_residual`` (Fig. 3a, W_residual a constant parameter in the ellipsoid),
+    ``without_residual`` (Fig. 3b) and ``time_varying_residual`` (mass and initial
+    state as in Fig. 3b, plus W_residual as a bounded signal, :func:`residual_signal`;
+    the support function of a sum of sets is the sum); the radius of W_residual alone
+    as a constant and as a signal; and the input tube ``(N+1, 6)`` of the last kind.
     """
     m_n = tilthex.NOMINAL_MODEL.mass
     if not (np.isfinite(mass_bound) and mass_bound >= 0):
         raise ValueError(f"mass_bound must be a finite number >= 0 (kg), got {mass_bound!r}")
-    system = tilthex.make_system(residual_wrench=True)
+    system = settings.nominal_system(residual_wrench=True)
     nominal = system.propagate(_start_state(flight["start"]), tilthex.nominal_parameters(True),
                                settings.reference(flight), settings.dt, settings.n_steps)
 
-    def tube(mass, wrench, initial):
-        uncertainty = tilthex.uncertainty(mass=mass / m_n, residual_wrench=wrench,
-                                          initial_position=initial)
-        return uncertainty.state_tubes(nominal)[:, :3]
+    def uncertainty(mass, wrench, initial):
+        return tilthex.uncertainty(mass=mass / m_n, residual_wrench=wrench,
+                                   initial_position=initial)
 
     bound_q0 = settings.initial_position
-    tubes = {"with_residual": tube(mass_bound, bounds, bound_q0),
-             "without_residual": tube(mass_bound, np.zeros(6), bound_q0)}
-    tubes["time_varying_residual"] = (tubes["without_residual"]
-                                      + time_varying_residual_radius(nominal, bounds))
-    return nominal, tubes, tube(0.0, bounds, 0.0)
+    constant = uncertainty(mass_bound, np.zeros(6), bound_q0)
+    signal = residual_signal(bounds)
+    signal_only = signal.state_radius(system, nominal)[:, :3]
+    tubes = {"with_residual": uncertainty(mass_bound, bounds, bound_q0).state_tubes(nominal)[:, :3],
+             "without_residual": constant.state_tubes(nominal)[:, :3]}
+    tubes["time_varying_residual"] = tubes["without_residual"] + signal_only
+    input_tube = constant.input_tubes(nominal) + signal.input_radius(system, nominal)
+    residual_only = uncertainty(0.0, bounds, 0.0).state_tubes(nominal)[:, :3]
+    return nominal, tubes, residual_only, signal_only, input_tube
 
 
 def _saturated_fraction(u: np.ndarray) -> float:
@@ -383,7 +411,7 @@ def _saturated_fraction(u: np.ndarray) -> float:
     return float(np.any((u < lower) | (u > upper), axis=-1).mean())
 
 
-def _flight_row(t, deviation, tubes, estimate, bounds) -> dict:
+def _flight_row(t, deviation, tubes, estimate, true, bounds) -> dict:
     row = {}
     for kind, radius in tubes.items():
         ratio = _ratio(np.abs(deviation), radius)
@@ -398,6 +426,11 @@ def _flight_row(t, deviation, tubes, estimate, bounds) -> dict:
     row["max_abs_residual_estimate"] = np.abs(estimate).max(axis=0).tolist()
     row["residual_estimate_within_bounds"] = bool(
         np.all(np.abs(estimate) <= bounds * (1 + _TOLERANCE) + 1e-12))
+    row["max_abs_true_residual"] = np.abs(true).max(axis=0).tolist()
+    row["true_residual_within_bounds"] = bool(
+        np.all(np.abs(true) <= bounds * (1 + _TOLERANCE) + 1e-12))
+    # the bounded-signal tube, under the name of the reported result (issue 10)
+    row["inside_with_time_varying_residual"] = row["inside_time_varying_residual"]
     return row
 
 
@@ -419,7 +452,7 @@ def compare_flights(
     settings: FlightSettings = DEFAULT_SETTINGS,
     flight=DEFAULT_FLIGHT,
     mass_offsets=DEFAULT_MASS_OFFSETS,
-    mass_bound: float = 0.15,
+    mass_bound: float = DEFAULT_MASS_BOUND,
     scheduler: str | None = None,
     advance: Callable[[int], None] = lambda n: None,
 ) -> FlightResult:
@@ -430,18 +463,22 @@ def compare_flights(
         raise ValueError(f"bounds must be 6 finite numbers >= 0, got {bounds}")
     offsets = _mass_offsets(mass_offsets)
     m_n = tilthex.NOMINAL_MODEL.mass
-    nominal, tubes, residual_tube = flight_tubes(bounds, settings=settings, flight=flight,
-                                                 mass_bound=mass_bound)
+    nominal, tubes, residual_tube, signal_tube, input_tube = flight_tubes(
+        bounds, settings=settings, flight=flight, mass_bound=mass_bound)
+    lower, upper = tilthex.input_bounds()
+    inputs = input_limit_report("residual test flight", nominal.t, nominal.u, lower, upper,
+                                tube=input_tube)
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
     d_q0 = _offsets(rng, settings.initial_position, offsets.size)
     p = tilthex.nominal_parameters()
     p_controller = np.tile(p, (offsets.size, 1))
     p_controller[:, 0] += offsets
-    q, u = _fly(make_truth_system(settings.truth), settings, flight, d_q0, p_controller,
-                scheduler, advance)
+    q, u = _fly(settings.truth_system(), settings, flight, d_q0, p_controller, scheduler,
+                advance)
     centre = nominal.q[:, :3]
     deviation = q[..., :3] - centre
     estimates = estimate_residual(q, u, settings.dt, settings.observer_gain, p)
+    true = true_residual(q, u, p, truth=settings.truth)
     flights = []
     for i, offset in enumerate(offsets):
         equivalent = -offset * m_n / (m_n + offset)
@@ -452,9 +489,12 @@ def compare_flights(
             "known_gamma_norm": _gamma_norm(equivalent, mass_bound, d_q0[i],
                                             settings.initial_position),
             "saturated_fraction": _saturated_fraction(u[i]),
-            **_flight_row(nominal.t, deviation[i], tubes, estimates[i], bounds)})
+            **{key: value for key, value in inputs.items() if key.startswith("nominal_")},
+            **_flight_row(nominal.t, deviation[i], tubes, estimates[i], true[i], bounds)})
     return FlightResult(t=nominal.t, nominal=centre, deviation=deviation, tubes=tubes,
-                        residual_only_tube=residual_tube, estimates=estimates, flights=flights)
+                        residual_only_tube=residual_tube, signal_only_tube=signal_tube,
+                        estimates=estimates, true_residual=true, nominal_inputs=inputs,
+                        flights=flights)
 
 
 # --------------------------------------------------------------------------- the study
@@ -474,6 +514,7 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
     each tube, Fig. 3a/3b) and ``out/fig3_flights.png`` (each flight with both tubes)
     through a staged folder, and returns the summary.
     """
+    from .commands.common import gains_from
     from .output import Stopwatch, run_metadata, staged_output, write_json
     from .progress import progress
     from .report.residual import plot_calibration, plot_flight_grid, plot_tubes
@@ -483,7 +524,8 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
     noise = scenario["measurement_noise"]
     settings = FlightSettings(duration=scenario["duration"], hold=scenario["hold"],
                               dt=scenario["dt"], observer_gain=scenario["observer_gain"],
-                              initial_position=scenario["initial_position"], truth=truth)
+                              initial_position=scenario["initial_position"], truth=truth,
+                              gains=gains_from(scenario))
     common = dict(settings=settings, scheduler=scheduler)
     _mass_offsets(scenario["mass_offsets_kg"])
     n_calibration = len(scenario["calibration"]) * scenario["calibration_repeats"]
@@ -506,6 +548,7 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
             plot_flight_grid(result, folder / "fig3_flights.png")
         bounds = calibration.bounds
         kinds = tuple(result.tubes)
+        lower, upper = tilthex.input_bounds()
         summary = {
             "residual_bounds": bounds.tolist(),
             "residual_bound_names": list(tilthex.RESIDUAL_WRENCH_NAMES),
@@ -517,6 +560,7 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
             "tubes": {f"max_radius_{kind}_m": result.tubes[kind].max(axis=0).tolist()
                       for kind in kinds}
             | {"max_radius_residual_only_m": result.residual_only_tube.max(axis=0).tolist(),
+               "max_radius_signal_only_m": result.signal_only_tube.max(axis=0).tolist(),
                "mass_bound_kg": scenario["mass_bound_kg"],
                "initial_position_bound_m": scenario["initial_position"]},
             "calibration": {
@@ -525,14 +569,17 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
                      "initial_position_offsets_m": offsets.tolist(),
                      "max_abs_residual_estimate": np.abs(e).max(axis=(0, 1)).tolist(),
                      "max_abs_true_residual": np.abs(w).max(axis=(0, 1)).tolist(),
-                     "saturated_fraction": saturated}
-                    for c, offsets, e, w, saturated in zip(
+                     "saturated_fraction": saturated, **inputs}
+                    for c, offsets, e, w, saturated, inputs in zip(
                         calibration.trajectories, calibration.initial_offsets,
                         calibration.estimates, calibration.true,
-                        calibration.saturated_fraction)],
+                        calibration.saturated_fraction, calibration.nominal_inputs)],
                 "observer_gain_per_s": scenario["observer_gain"],
             },
             "truth": truth.as_dict(),
+            "gains": dataclasses.asdict(settings.gains),
+            "input_limits": [float(lower.min()), float(upper.max())],
+            "test_flight_inputs": result.nominal_inputs,
             **run_metadata(scenario, scenario["seed"], watch.times),
         }
         write_json(folder / "summary.json", summary)

@@ -4,8 +4,11 @@ Without ``--scenario`` it runs our version of the paper's experiment on the trut
 simulator (:mod:`sensitube.robots.truth`): bounds on W_residual from the momentum
 observer on 4 calibration trajectories x 2 flights, then the test trajectory flown 5
 times with the controller's mass off by 0, -80, +80, -150 and +150 g, each compared with
-the tubes of mass (+-150 g) + W_residual + initial position (Fig. 3a) and without
-W_residual (Fig. 3b). The paper does not give its trajectories, its initial-state bound
+the tubes of mass + W_residual + initial position (Fig. 3a), without W_residual
+(Fig. 3b), and with W_residual as a bounded signal |W_j(t)| <= b_j
+(``sensitube.BoundedSignal``). The tubes' mass bound defaults to 161.5 g, the plant
+equivalent of -150 g in the controller; ``[controller]`` sets the gains of the truth's
+loop and of the tubes alike. The paper does not give its trajectories, its initial-state bound
 or its observer gain; ours are below (``residual_study.DEFAULT_*``).
 
 ``--samples N`` sets the number of calibration flights per ``[[calibration]]``
@@ -40,7 +43,9 @@ def _schema() -> dict:
                                help="K_O in 1/s"),
         "initial_position": Field("float", rs.DEFAULT_INITIAL_POSITION, minimum=0.0,
                                   help="m, bound on each initial-position component"),
-        "mass_bound_kg": Field("float", 0.15, minimum=0.0, help="tube's plant-mass bound"),
+        "mass_bound_kg": Field("float", rs.DEFAULT_MASS_BOUND, minimum=0.0,
+                               help="tube's plant-mass bound; default: the plant equivalent "
+                                    "of -150 g in the controller, 161.5 g"),
         "mass_offsets_kg": Field("vector", list(rs.DEFAULT_MASS_OFFSETS),
                                  help="controller mass offset of each test flight"),
         "calibration_repeats": Field("int", rs.DEFAULT_REPEATS, minimum=1,
@@ -102,7 +107,7 @@ def print_table(summary: dict) -> None:
     console.print(bounds)
     flights = Table(title="Truth flights vs position tubes (Sect. V-B, Fig. 3)")
     kinds = (("with_residual", "with W (3a)"), ("without_residual", "without W (3b)"),
-             ("time_varying_residual", "time-varying W (diagnostic)"))
+             ("time_varying_residual", "W(t) bounded signal"))
     flights.add_column(escape("mass offset [g]"), justify="right")
     for _, label in kinds:
         flights.add_column(escape(f"{label}: inside / worst ratio / max excess [mm]"),

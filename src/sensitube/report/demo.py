@@ -42,17 +42,20 @@ def _residual_section(folder: Path, summary: dict) -> Section:
     names = [f"{n} [{u}]" for n, u in zip(summary["residual_bound_names"],
                                           summary["residual_bound_units"])]
     rows = [["mass offset in the controller [g]", "inside with W (3a)", "worst ratio with W",
-             "inside without W (3b)", "inside, time-varying W (diagnostic)", "max |dev| [mm]"]]
+             "inside without W (3b)", "inside, W as a bounded signal", "max |dev| [mm]"]]
     for f in summary["flights"]:
         rows.append([f"{1000 * f['mass_offset_kg']:+.0f}", f["inside_with_residual"],
                      _fmt(f["worst_ratio_with_residual"]), f["inside_without_residual"],
-                     f["inside_time_varying_residual"], _fmt(1000 * max(f["max_abs_deviation_m"]))])
+                     f["inside_with_time_varying_residual"],
+                     _fmt(1000 * max(f["max_abs_deviation_m"]))])
     bounds = ", ".join(f"{n} = {b:.3g}" for n, b in zip(names, summary["residual_bounds"]))
     text = [
         "W_residual bounds from a momentum observer run on calibration flights of the truth "
         f"model (motor lag, drag, constant disturbance): {bounds}.",
         "Five flights of a rest-to-rest trajectory on the truth model, each with the "
-        "controller's mass offset as in Sect. V-B, against the tubes with and without W_residual.",
+        "controller's mass offset as in Sect. V-B, against the tubes with and without W_residual "
+        "as a constant parameter (the paper's), and with W_residual as a bounded signal "
+        "|W_j(t)| <= b_j (sensitube.BoundedSignal).",
     ]
     images = [p for p in (folder / "residual_calibration.png", folder / "fig3_tubes.png",
                           folder / "fig3_flights.png") if p.exists()]
