@@ -10,6 +10,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from sensitube import BoundedSignal
 from sensitube.cli import main
 from sensitube.references import rest_to_rest
 from sensitube.residual import estimate_residual, first_order_filter, momentum_terms
@@ -195,8 +196,9 @@ def test_observer_follows_the_filtered_true_residual_of_a_truth_flight():
 
 
 # --------------------------------------------------------------------------- bounds
-REDUCED_SETTINGS = FlightSettings(duration=1.0, hold=0.3, dt=0.02)
-ONE_CALIBRATION = ({"start": [0, 0, 1, 0, 0, 0], "goal": [-0.8, 0.6, 1.3, 0, 0, -0.4]},)
+# A reduced but flyable setting: 2 s moves, whose nominal inputs stay inside the limits.
+REDUCED_SETTINGS = FlightSettings(duration=2.0, hold=0.6, dt=0.02)
+ONE_CALIBRATION = ({"start": [0, 0, 1, 0, 0, 0], "goal": [-0.6, 0.4, 1.2, 0, 0, -0.3]},)
 
 
 def test_bounds_are_deterministic_for_a_seed():
@@ -229,8 +231,8 @@ def test_a_controller_mass_offset_is_an_exact_plant_mass_offset():
 
 # --------------------------------------------------------------------------- CLI
 REDUCED = """
-duration = 1.0
-hold = 0.3
+duration = 2.0
+hold = 0.6
 dt = 0.02
 seed = 11
 calibration_repeats = 1
@@ -238,12 +240,15 @@ mass_offsets_kg = [0.0, -0.15]
 
 [[calibration]]
 start = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
-goal = [-0.8, 0.6, 1.3, 0.0, 0.0, -0.4]
+goal = [-0.6, 0.4, 1.2, 0.0, 0.0, -0.3]
 
 [flight]
 start = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
-goal = [0.8, -0.5, 1.4, 0.02, -0.02, 0.4]
+goal = [0.6, -0.4, 1.3, 0.02, -0.02, 0.3]
 """
+REDUCED_FLIGHT = {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                  "goal": [0.6, -0.4, 1.3, 0.02, -0.02, 0.3]}
+STEPS = 130  # (2.0 + 0.6) / 0.02
 
 
 @pytest.fixture(scope="module")
@@ -256,37 +261,124 @@ def reduced_run(tmp_path_factory):
     return out, json.loads((out / "summary.json").read_text())
 
 
+def _truth_flights(trajectory, initial_offsets, controller_mass_offsets,
+                   gains=th.DEFAULT_GAINS):
+    """The truth flown here, independently of the study: hover at the start plus the
+    initial offsets, the rest-to-rest reference, the nominal controller with its mass
+    offset."""
+    start, goal = np.asarray(trajectory["start"]), np.asarray(trajectory["goal"])
+    starts = np.tile(th.hover_state(start[:3], start[3:]), (len(initial_offsets), 1))
+    starts[:, :3] += np.asarray(initial_offsets)
+    p = th.nominal_parameters()
+    p_controller = np.tile(p, (len(initial_offsets), 1))
+    p_controller[:, 0] += controller_mass_offsets
+    return tr.make_truth_system(gains=gains).simulate(tr.truth_initial_state(starts), p,
+                                           rest_to_rest(start, goal, 2.0), 0.02, STEPS,
+                                           p_controller=p_controller)
+
+
+def test_bounds_cover_the_filtered_true_residual_of_the_calibration_flights(reduced_run):
+    _, summary = reduced_run
+    bounds = np.array(summary["residual_bounds"])
+    calibration = summary["calibration"]["flights"][0]
+    run = _truth_flights(ONE_CALIBRATION[0], calibration["initial_position_offsets_m"], [0.0])
+    true = tr.true_residual(run.q, run.u)
+    # what an exact observer with bandwidth K_O sees: the low-pass copy of W (interval
+    # means through exp(-K_O dt), the observer's own discretisation)
+    a = np.exp(-20.0 * 0.02)
+    filtered = first_order_filter((1 - a) * 0.5 * (true[:, :-1] + true[:, 1:]), a)
+    largest = np.abs(filtered).max(axis=(0, 1))
+    scale = np.abs(true).max(axis=(0, 1))
+    assert np.all(largest > 0.1 * scale)  # there is a residual to bound
+    # the observer tracks the filtered truth to within its discretisation, well under
+    # 1 % of the scale here (2 % in the test above, on a faster flight)
+    assert np.all(bounds >= largest - 0.01 * scale), (bounds, largest)
+    assert np.all(bounds <= largest + 0.01 * scale), (bounds, largest)
+    np.testing.assert_allclose(calibration["max_abs_true_residual"], scale, rtol=1e-9)
+
+
+def _nominal_flight(gains=th.DEFAULT_GAINS):
+    start = np.asarray(REDUCED_FLIGHT["start"])
+    return th.make_system(residual_wrench=True, gains=gains).propagate(
+        th.hover_state(start[:3]), th.nominal_parameters(True),
+        rest_to_rest(start, REDUCED_FLIGHT["goal"], 2.0), 0.02, STEPS)
+
+
 def test_reduced_residual_run_end_to_end(reduced_run):
     out, summary = reduced_run
     for figure in ("residual_calibration.png", "fig3_tubes.png", "fig3_flights.png"):
         assert (out / figure).stat().st_size > 10_000
-    bounds = summary["residual_bounds"]
-    assert len(bounds) == 6 and all(isinstance(b, float) and b > 0 for b in bounds)
-    settings = FlightSettings(duration=1.0, hold=0.3, dt=0.02)
-    np.testing.assert_allclose(bounds, identify_residual_bounds(
-        11, settings=settings, calibration=ONE_CALIBRATION, repeats=1), rtol=1e-12)
+    bounds = np.array(summary["residual_bounds"])
     flights = summary["flights"]
     assert [f["mass_offset_kg"] for f in flights] == [0.0, -0.15]
-    for flight in flights:
-        for kind in ("with_residual", "without_residual"):
-            assert isinstance(flight[f"inside_{kind}"], bool)
-            assert flight[f"worst_ratio_{kind}"] > 0
-        # the tube with W_residual contains the one without it
-        assert flight["worst_ratio_with_residual"] <= flight["worst_ratio_without_residual"] + 1e-12
-        offset = np.array(flight["initial_position_offset_m"])
-        assert np.linalg.norm(offset) <= summary["scenario"]["initial_position"] + 1e-15
     assert flights[1]["equivalent_plant_mass_offset_kg"] == pytest.approx(0.15 * 2.1 / 1.95)
     assert summary["seed"] == 11 and summary["scenario"]["calibration_repeats"] == 1
     assert summary["totals"]["flights"] == 2 and summary["sensitube_version"]
+    assert summary["gains"] == dataclasses.asdict(th.TilthexGains.critically_damped(2.0, 6.0))
+    # a flyable setting: nominal inputs inside the motor range
+    lower, upper = th.input_bounds()
+    assert summary["input_limits"] == [lower[0], upper[0]]
+    for row in flights + summary["calibration"]["flights"]:
+        assert row["nominal_inputs_within_limits"] is True
+        assert lower[0] <= row["nominal_input_min"] < row["nominal_input_max"] <= upper[0]
+
+    # the figure data are the truth flights minus the nominal, flown here again
+    data = np.load(out / "fig3_data.npz")
+    offsets = [f["initial_position_offset_m"] for f in flights]
+    for offset in offsets:
+        assert np.linalg.norm(offset) <= summary["scenario"]["initial_position"] + 1e-15
+    run = _truth_flights(REDUCED_FLIGHT, offsets, [0.0, -0.15])
+    system = th.make_system(residual_wrench=True)
+    nominal = _nominal_flight()
+    np.testing.assert_allclose(data["nominal"], nominal.q[:, :3], atol=1e-12)
+    np.testing.assert_allclose(data["deviation"], run.q[..., :3] - nominal.q[:, :3], atol=1e-9)
+    # and its tubes are the paper's ellipsoids and the bounded-signal tube, rebuilt here
+    m = th.nominal_parameters()[0]
+    mass_bound = summary["tubes"]["mass_bound_kg"]
+    assert mass_bound == pytest.approx(m * 0.15 / (m - 0.15))  # covers -150 g in the controller
+
+    def ellipsoid(mass, wrench, initial):
+        set_ = th.uncertainty(mass=mass / m, residual_wrench=wrench, initial_position=initial)
+        return set_.state_tubes(nominal)[:, :3]
+
+    signal = BoundedSignal(list(range(22, 28)), bounds).state_radius(system, nominal)[:, :3]
+    expected = {"with_residual": ellipsoid(mass_bound, bounds, 0.005),
+                "without_residual": ellipsoid(mass_bound, np.zeros(6), 0.005),
+                "time_varying_residual": ellipsoid(mass_bound, np.zeros(6), 0.0)
+                + ellipsoid(0.0, np.zeros(6), 0.005) + signal}
+    for kind, tube in expected.items():
+        np.testing.assert_allclose(data[f"tube_{kind}"], tube, rtol=1e-9, atol=1e-12)
+        shown = np.all(np.abs(data["deviation"]) <= data[f"tube_{kind}"] * (1 + 1e-9) + 1e-12,
+                       axis=(1, 2))
+        assert [f[f"inside_{kind}"] for f in flights] == shown.tolist(), kind
+        ratio = np.abs(data["deviation"]) / data[f"tube_{kind}"]  # > 0: q0 is uncertain
+        excess = np.maximum(np.abs(data["deviation"]) - data[f"tube_{kind}"], 0.0)
+        np.testing.assert_allclose([f[f"worst_ratio_{kind}"] for f in flights],
+                                   ratio.max(axis=(1, 2)), rtol=1e-9)
+        np.testing.assert_allclose([f[f"max_excess_{kind}_m"] for f in flights],
+                                   excess.max(axis=(1, 2)), rtol=1e-9, atol=1e-15)
+    # the claims of Fig. 3, with W_residual a bounded signal: every flight inside, and
+    # the tube without W_residual misses at least one
+    assert all(f["inside_with_time_varying_residual"] for f in flights)
+    assert not all(f["inside_without_residual"] for f in flights)
 
 
 def test_json_flag_prints_the_summary(tmp_path, capsys):
     scenario = tmp_path / "s.toml"
-    scenario.write_text(REDUCED.replace("mass_offsets_kg = [0.0, -0.15]", "mass_offsets_kg = [0.08]"))
+    scenario.write_text(REDUCED.replace("mass_offsets_kg = [0.0, -0.15]", "mass_offsets_kg = [0.08]")
+                        + "\n[controller]\nposition_pole = 2.5\n")
     assert main(["residual", "--scenario", str(scenario), "--out", str(tmp_path / "o"),
                  "--json", "--samples", "1", "--seed", "3"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["seed"] == 3 and len(printed["flights"]) == 1
+    # the [controller] poles reach the truth's loop and the nominal flight
+    gains = th.TilthexGains.critically_damped(2.5, 6.0)
+    assert printed["gains"] == dataclasses.asdict(gains)
+    flight = printed["flights"][0]
+    run = _truth_flights(REDUCED_FLIGHT, [flight["initial_position_offset_m"]], [0.08], gains)
+    deviation = run.q[0, :, :3] - _nominal_flight(gains).q[:, :3]
+    np.testing.assert_allclose(flight["max_abs_deviation_m"], np.abs(deviation).max(axis=0),
+                               rtol=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -303,6 +395,7 @@ def test_json_flag_prints_the_summary(tmp_path, capsys):
         ("[truth]\nbody_drag = [0.1, -0.1, 0.1]\n", r"key 'truth.body_drag\[1\]': must be >= 0"),
         ("[measurement_noise]\nposition = 0.01\n", "unknown key 'measurement_noise.position'"),
         ("duration = 1.0\ndt = 0.3\nhold = 0.0\n", "whole number"),
+        ("[controller]\nposition_pole = 0.0\n", "key 'controller.position_pole': must be > 0"),
     ],
 )
 def test_bad_scenarios_are_one_line_errors_and_write_nothing(tmp_path, capsys, text, message):

@@ -376,10 +376,15 @@ def flight_tubes(bounds, *, settings: FlightSettings = DEFAULT_SETTINGS,
     Returns ``(nominal, tubes, residual_only, signal_only, input_tube)``: the propagated
     nominal :class:`~sensitube.Trajectory` (28 parameters); a dict of ``(N+1, 3)`` radii
     (m): ``with_residual`` (Fig. 3a, W_residual a constant parameter in the ellipsoid),
-    ``without_residual`` (Fig. 3b) and ``time_varying_residual`` (mass and initial
-    state as in Fig. 3b, plus W_residual as a bounded signal, :func:`residual_signal`;
-    the support function of a sum of sets is the sum); the radius of W_residual alone
-    as a constant and as a signal; and the input tube ``(N+1, 6)`` of the last kind.
+    ``without_residual`` (Fig. 3b) and ``time_varying_residual``, the tube of the set
+    the flights are drawn from: the mass in its interval, the initial position in its
+    ball, W_residual a bounded signal (:func:`residual_signal`), each independent of
+    the others. The support function of that product of sets is the sum of theirs, so
+    the radius is the sum of the three; the paper's tubes take one ellipsoid over all
+    the constants instead, which a flight with the mass at its bound *and* an initial
+    offset leaves (``known_gamma_norm > 1``). Also returned: the radius of W_residual
+    alone as a constant and as a signal, and the input tube ``(N+1, 6)`` of the last
+    kind.
     """
     m_n = tilthex.NOMINAL_MODEL.mass
     if not (np.isfinite(mass_bound) and mass_bound >= 0):
@@ -394,12 +399,16 @@ def flight_tubes(bounds, *, settings: FlightSettings = DEFAULT_SETTINGS,
 
     bound_q0 = settings.initial_position
     constant = uncertainty(mass_bound, np.zeros(6), bound_q0)
+    mass_only, initial_only = uncertainty(mass_bound, np.zeros(6), 0.0), \
+        uncertainty(0.0, np.zeros(6), bound_q0)
     signal = residual_signal(bounds)
     signal_only = signal.state_radius(system, nominal)[:, :3]
     tubes = {"with_residual": uncertainty(mass_bound, bounds, bound_q0).state_tubes(nominal)[:, :3],
-             "without_residual": constant.state_tubes(nominal)[:, :3]}
-    tubes["time_varying_residual"] = tubes["without_residual"] + signal_only
-    input_tube = constant.input_tubes(nominal) + signal.input_radius(system, nominal)
+             "without_residual": constant.state_tubes(nominal)[:, :3],
+             "time_varying_residual": (mass_only.state_tubes(nominal)[:, :3]
+                                       + initial_only.state_tubes(nominal)[:, :3] + signal_only)}
+    input_tube = (mass_only.input_tubes(nominal) + initial_only.input_tubes(nominal)
+                  + signal.input_radius(system, nominal))
     residual_only = uncertainty(0.0, bounds, 0.0).state_tubes(nominal)[:, :3]
     return nominal, tubes, residual_only, signal_only, input_tube
 
@@ -511,8 +520,10 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
 
     Writes ``out/summary.json``, ``out/residual_calibration.png`` (the estimated
     :math:`W_{residual}(t)` with its bounds), ``out/fig3_tubes.png`` (all flights against
-    each tube, Fig. 3a/3b) and ``out/fig3_flights.png`` (each flight with both tubes)
-    through a staged folder, and returns the summary.
+    each tube in metres: Fig. 3a, 3b and the bounded-signal tube),
+    ``out/fig3_flights.png`` (the same as deviations in mm) and ``out/fig3_data.npz``
+    (what the two figures draw: ``t``, ``nominal (N+1, 3)``, ``deviation (F, N+1, 3)``,
+    ``tube_<kind> (N+1, 3)``, metres) through a staged folder, and returns the summary.
     """
     from .commands.common import gains_from
     from .output import Stopwatch, run_metadata, staged_output, write_json
@@ -546,6 +557,9 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
             plot_calibration(calibration, folder / "residual_calibration.png")
             plot_tubes(result, folder / "fig3_tubes.png")
             plot_flight_grid(result, folder / "fig3_flights.png")
+            np.savez(folder / "fig3_data.npz", t=result.t, nominal=result.nominal,
+                     deviation=result.deviation,
+                     **{f"tube_{kind}": radius for kind, radius in result.tubes.items()})
         bounds = calibration.bounds
         kinds = tuple(result.tubes)
         lower, upper = tilthex.input_bounds()
