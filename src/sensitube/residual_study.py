@@ -14,16 +14,25 @@ There is no robot here: :mod:`sensitube.robots.truth` plays it. The pipeline is
    observer (:func:`sensitube.residual.estimate_residual`) runs on the measured states
    (optionally with noise on the velocities) and the commanded inputs; the bound on
    component :math:`i` is :math:`\max_t |\hat W_i(t)|` over all of them.
-2. The nominal flight (nominal model, nominal initial state) is propagated with its
-   sensitivities for the 28 parameters of ``tilthex.make_system(residual_wrench=True)``;
-   the tubes are :class:`~sensitube.Uncertainty` radii (eq. 17) built with
-   ``tilthex.uncertainty(mass=mass_bound / m, residual_wrench=bounds or 0,
-   initial_position=...)``.
+2. The nominal flight (nominal model, nominal initial state, the scenario's
+   ``[controller]`` gains, as in the truth's loop) is propagated with its
+   sensitivities for the 28 parameters of ``tilthex.make_system(residual_wrench=True)``.
+   Three position tubes (:func:`flight_tubes`): the paper's two :class:`~sensitube.Uncertainty`
+   radii (eq. 17) of ``tilthex.uncertainty(mass=mass_bound / m, residual_wrench=bounds or
+   0, initial_position=...)``, with W_residual a constant parameter (Fig. 3a) and
+   without it (Fig. 3b); and ``time_varying_residual``, with W_residual a bounded
+   *signal* :math:`|W_j(t)| \le b_j` (:func:`residual_signal`, a
+   :class:`~sensitube.BoundedSignal`), reported per flight as
+   ``inside_with_time_varying_residual``.
 3. The test flights run on the truth model from initial positions drawn uniformly in
    the ball of the initial-position bound (seeded), with the controller's mass offset.
    A flight is *inside* a tube when all three position components stay within it at
    every grid time (as in :mod:`sensitube.validation`); ``worst_ratio`` is the largest
    :math:`|q_i(t) - q_{n,i}(t)| / \alpha_i(t)`.
+
+Every default trajectory (calibration and test) keeps the nominal inputs inside the
+motor range (``nominal_input_min/max``, ``nominal_inputs_within_limits``, from
+:func:`sensitube.input_limits.input_limit_report`).
 
 A controller-mass offset versus a plant-mass bound
 --------------------------------------------------
@@ -34,34 +43,39 @@ only through the translational channel,
 ratio :math:`m_c/m_p` (and :math:`W_f/m_p`, a second-order difference). A controller
 offset :math:`\delta` with the plant nominal gives the ratio :math:`1 + \delta/m_n`,
 exactly the ratio of a plant offset :math:`\delta_p = -\delta\, m_n/(m_n + \delta)`
-with the controller nominal. To first order :math:`\delta_p = -\delta`, and the tube is
-symmetric, so the +-150 g plant bound covers +-150 g in the controller to first order;
-exactly, +150 g corresponds to -140 g (inside) but -150 g to **+161.5 g**, 7.7 % beyond
-the bound. We keep the paper's +-150 g (the scenario's ``mass_bound_kg``) and report the
-equivalent plant offset of every flight, so a flight that leaves its tube by a few per
-cent on the mass-dominated part can be told apart from a real miss.
+with the controller nominal: +150 g in the controller is -140 g in the plant, but
+-150 g is **+161.5 g**. The tubes' plant-mass bound therefore defaults to
+:data:`DEFAULT_MASS_BOUND` = 161.5 g, the smallest symmetric bound that holds every
+flown offset (the paper uses 150 g for both; with it the -150 g flight leaves even the
+bounded-signal tube by about 2.5 mm in z, at its mass-dominated peak). Every flight reports
+its equivalent plant offset.
 
 What the tubes can and cannot promise here
 ------------------------------------------
-Three properties of this experiment limit the paper's claim, whatever the numbers:
-
-* **W_residual is a constant parameter in the tube, not a signal.** :math:`\Pi_W(t)`
-  is the response to a wrench that is switched on at :math:`t = 0` and stays. The
-  Tilthex controller has integral action, which rejects a constant wrench: the
-  :math:`W` part of the tube peaks ~0.25 s into the flight and has vanished after
-  ~1.5 s (closed-loop poles at -8 and -12 rad/s). The truth's residual is not constant
-  (drag follows the velocity, the motor lag follows the rate of the command), so
-  mid-flight deviations caused by it meet a tube that only holds the mass part. The
-  diagnostic tube ``time_varying_residual`` (:func:`time_varying_residual_radius`)
-  bounds, to first order, the effect of *any* signal with :math:`|W_j(t)| \le b_j`.
-* **The perturbation of a +-150 g flight is outside the gamma-ellipsoid.** The tube
-  is the support function of the unit ball in :math:`\sigma`; a flight with the mass
-  at its bound (:math:`|\sigma_m| \ge 1`) *and* an initial offset *and* a residual has
-  :math:`\|\sigma\| > 1`. ``known_gamma_norm`` reports the part that is known.
-* **The residual depends on the closed loop.** The motor-lag part
-  :math:`F(u - u_c) \approx -\tau_m F \dot u_c` grows with the control activity, which
-  a mis-set controller mass or an initial offset increases; calibration flights with
-  the nominal controller need not bound it (``residual_estimate_within_bounds``).
+* **W_residual as a constant parameter (the paper's tube) misses the truth's residual.**
+  :math:`\Pi_W(t)` is the response to a wrench switched on at :math:`t = 0` that stays.
+  The controller's integral action rejects a constant wrench, so the W part of the
+  tube peaks about 1 s into the flight and fades during the hold. The truth's
+  residual is not constant: drag follows the velocity, so it drops by a few tenths of
+  a newton when the robot stops, and the integrator, charged during the motion, pushes
+  the robot off by 5-10 mm during the hold, where the constant-W tube has shrunk to
+  1-2 mm. With the defaults every flight leaves it (by about 7 mm, in x during the hold;
+  11 mm for -150 g, in z).
+* **W_residual as a bounded signal** covers any residual with :math:`|W_j(t)| \le b_j`
+  at all times, to first order (:class:`~sensitube.BoundedSignal`: the L1 norm of the
+  closed loop's impulse response from W to the position, through the transition
+  matrix of the whole closed-loop state; no time invariance is assumed). The tube
+  ``time_varying_residual`` is the tube of the set the flights are drawn from: the
+  mass in its interval, the initial position in its ball, W_residual a bounded signal,
+  independent of each other, so its radius is the sum of the three radii (the support
+  function of a product of sets). The paper's ellipsoid over all the constants is left
+  by a flight with the mass at its bound *and* an initial offset
+  (``known_gamma_norm > 1``).
+* **The bounds come from the observer,** a low-pass copy of the residual with bandwidth
+  :math:`K_O`: fast peaks of the true residual (the motor lag,
+  :math:`F(u - u_c) \approx -\tau_m F \dot u_c`) can exceed them
+  (``true_residual_within_bounds``, ``residual_estimate_within_bounds``); the signal
+  tube holds anyway when such peaks are short.
 
 ``worst_ratio`` is large wherever the tube has a waist (a sensitivity crossing zero);
 ``max_excess_*_m`` gives the absolute exceedance beside it.
