@@ -365,8 +365,8 @@ def test_reduced_residual_run_end_to_end(reduced_run):
 
 def test_json_flag_prints_the_summary(tmp_path, capsys):
     scenario = tmp_path / "s.toml"
-    scenario.write_text(REDUCED.replace("mass_offsets_kg = [0.0, -0.15]", "mass_offsets_kg = [0.08]")
-                        + "\n[controller]\nposition_pole = 2.5\n")
+    text = REDUCED.replace("mass_offsets_kg = [0.0, -0.15]", "mass_offsets_kg = [0.08]")
+    scenario.write_text(text + "\n[controller]\nposition_pole = 2.5\n")
     assert main(["residual", "--scenario", str(scenario), "--out", str(tmp_path / "o"),
                  "--json", "--samples", "1", "--seed", "3"]) == 0
     printed = json.loads(capsys.readouterr().out)

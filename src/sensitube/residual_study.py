@@ -17,9 +17,9 @@ There is no robot here: :mod:`sensitube.robots.truth` plays it. The pipeline is
 2. The nominal flight (nominal model, nominal initial state, the scenario's
    ``[controller]`` gains, as in the truth's loop) is propagated with its
    sensitivities for the 28 parameters of ``tilthex.make_system(residual_wrench=True)``.
-   Three position tubes (:func:`flight_tubes`): the paper's two :class:`~sensitube.Uncertainty`
-   radii (eq. 17) of ``tilthex.uncertainty(mass=mass_bound / m, residual_wrench=bounds or
-   0, initial_position=...)``, with W_residual a constant parameter (Fig. 3a) and
+   Three position tubes (:func:`flight_tubes`): the paper's two
+   :class:`~sensitube.Uncertainty` radii (eq. 17) of ``tilthex.uncertainty(mass=mass_bound
+   / m, residual_wrench=bounds or 0, initial_position=...)``, with W_residual a constant parameter (Fig. 3a) and
    without it (Fig. 3b); and ``time_varying_residual``, with W_residual a bounded
    *signal* :math:`|W_j(t)| \le b_j` (:func:`residual_signal`, a
    :class:`~sensitube.BoundedSignal`), reported per flight as
@@ -584,7 +584,9 @@ def run_residual(scenario: dict, out: str, *, quiet: bool = False,
             "flights": result.flights,
             "totals": {"flights": n_flights,
                        **{f"inside_{kind}": sum(f[f"inside_{kind}"] for f in result.flights)
-                          for kind in kinds}},
+                          for kind in kinds},
+                       "inside_with_time_varying_residual": sum(
+                           f["inside_with_time_varying_residual"] for f in result.flights)},
             "tubes": {f"max_radius_{kind}_m": result.tubes[kind].max(axis=0).tolist()
                       for kind in kinds}
             | {"max_radius_residual_only_m": result.residual_only_tube.max(axis=0).tolist(),

@@ -91,9 +91,8 @@ def _linearisation_function(system, parameters: tuple[int, ...]) -> ca.Function:
         x, rr = kind.sym("x", system.n_x), kind.sym("rr", 3 * system.n_r)
         p, p_n, dt = kind.sym("p", system.n_p), kind.sym("p_n", system.n_p), kind.sym("dt")
         x_next = system.step_function(x, rr, p, p_n, dt)
-        selected = ca.vertcat(*[p[j] for j in parameters])
         return ca.Function("rk4_step_linearisation", [x, rr, p, p_n, dt],
-                           [ca.jacobian(x_next, x), ca.jacobian(x_next, selected)])
+                           [ca.jacobian(x_next, x), ca.jacobian(x_next, p)[:, list(parameters)]])
 
     return _cached(system, ("step", parameters), build)
 
@@ -255,7 +254,8 @@ class BoundedSignal:
         stages = np.asarray(trajectory.reference_stages)
         n_r = system.n_r
         grid_refs = np.vstack([stages[:, :n_r], stages[-1:, 2 * n_r:]])
-        du_dx = _control_jacobian(system).map(x.shape[0])(x.T, grid_refs.T, np.asarray(trajectory.p_controller))
+        du_dx = _control_jacobian(system).map(x.shape[0])(
+            x.T, grid_refs.T, np.asarray(trajectory.p_controller))
         C = np.array(du_dx).reshape(system.n_u, x.shape[0], system.n_x).transpose(1, 0, 2)
         return self.radius(system, trajectory, C)
 

@@ -85,7 +85,8 @@ def _panels(result, path: Path, centre, scale: float, unit: str, title: str) -> 
             axis.plot(t, middle, color="k", lw=1.0, label="nominal" if row == 0 else None)
             for i, flight in enumerate(result.flights):
                 inside = flight[f"inside_{kind}"]
-                shade = (_INSIDE if inside else _OUTSIDE)(0.45 + 0.5 * i / max(len(result.flights) - 1, 1))
+                lightness = 0.45 + 0.5 * i / max(len(result.flights) - 1, 1)
+                shade = (_INSIDE if inside else _OUTSIDE)(lightness)
                 label = None
                 if row == 0:
                     verdict = ("inside" if inside else
