@@ -11,6 +11,7 @@ from .polynomial import PolynomialReference
 from .robust_problem import Plan, RobustTrajectoryProblem
 from .sampling import WorstCase, linear_worst_case, sample_ellipsoid
 from .sets import Box, Ellipsoid, ProductSet, Superquadric, UncertaintySet
+from .signals import BoundedSignal
 from .system import ClosedLoopSystem, DivergenceError, stage_times
 from .trajectory import OutputSensitivity, Trajectory, output_sensitivity
 from .tubes import Uncertainty, legacy_tube_radius, tube_radius
@@ -21,6 +22,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 __all__ = [
+    "BoundedSignal",
     "Box",
     "ClosedLoopSystem",
     "DivergenceError",
