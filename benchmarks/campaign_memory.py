@@ -3,8 +3,8 @@
 Both modes compute what ``sensitube validate`` reports for one case and what its
 figure needs: runs inside the proposed position tube, the largest deviation/radius
 ratio, the envelope of the deviations, and the first ``--keep`` runs. ``materialise``
-stacks every run (:func:`sensitube.campaign.simulate_batches`) and reduces afterwards;
-``reduce`` hands each batch to a reducer (:func:`sensitube.campaign.reduce_batches`).
+stacks every run (:func:`sensitube.core.campaign.simulate_batches`) and reduces afterwards;
+``reduce`` hands each batch to a reducer (:func:`sensitube.core.campaign.reduce_batches`).
 Run it under ``/usr/bin/time -v`` and read "Maximum resident set size"::
 
     /usr/bin/time -v python benchmarks/campaign_memory.py --mode reduce --samples 10000
@@ -22,9 +22,9 @@ import time
 
 import numpy as np
 
-from sensitube.campaign import Perturbations, reduce_batches, sample_deviations, simulate_batches
-from sensitube.references import rest_to_rest
-from sensitube.robots import tilthex
+from sensitube.core.campaign import Perturbations, reduce_batches, sample_deviations, simulate_batches
+from sensitube.robots.tilthex.reference import rest_to_rest
+from sensitube.robots.tilthex import model as tilthex
 
 
 def main() -> None:

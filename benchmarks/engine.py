@@ -21,12 +21,12 @@ import time
 import casadi as ca
 import numpy as np
 
-from sensitube import _codegen
-from sensitube.campaign import Perturbations, simulate_batches
-from sensitube.commands.bench import DT, DURATION, machine, median
-from sensitube.commands.validate import DEFAULT_CASES
-from sensitube.references import rest_to_rest
-from sensitube.robots import tilthex
+from sensitube._engine import codegen as _codegen
+from sensitube.core.campaign import Perturbations, simulate_batches
+from sensitube.cli.bench import DT, DURATION, machine, median
+from sensitube.cli.validate import DEFAULT_CASES
+from sensitube.robots.tilthex.reference import rest_to_rest
+from sensitube.robots.tilthex import model as tilthex
 
 N_STEPS = int(round(DURATION / DT))
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 import sensitube as st
-from sensitube.references import rest_to_rest
-from sensitube.robots import tilthex
+from sensitube.robots.tilthex.reference import rest_to_rest
+from sensitube.robots.tilthex import model as tilthex
 
 
 def main(out: Path) -> None:

@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import brentq
 
 import sensitube as st
-from sensitube.adversarial import _DeviationObjective
+from sensitube.core.adversarial import _DeviationObjective
 
 DT, N_STEPS = 0.01, 150
 SETS = ["ellipsoid", "box", "superquadric"]

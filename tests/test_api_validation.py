@@ -7,7 +7,7 @@ import pytest
 
 import sensitube as st
 from conftest import DT, msd_control, msd_dynamics, msd_integrator, sine_reference
-from sensitube.sampling import linear_worst_case
+from sensitube.core.sampling import linear_worst_case
 
 G = np.array([[1.0, 0.5, 0.0], [0.0, 2.0, -1.0]])
 N = np.array([1.0, 0.0])

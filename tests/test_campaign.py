@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-import sensitube.campaign as campaign
+import sensitube.core.campaign as campaign
 from sensitube import Uncertainty
-from sensitube.campaign import Perturbations, reduce_batches, sample_deviations, simulate_batches
+from sensitube.core.campaign import simulate_rows, Perturbations, reduce_batches, sample_deviations, simulate_batches
 from sensitube.cli import main
 
 DT, N_STEPS = 0.01, 60
@@ -80,7 +80,7 @@ def test_batch_size_is_checked():
 
 def test_on_a_cluster_the_reducer_gets_the_batches_in_order(msd_runs):
     distributed = pytest.importorskip("distributed")
-    from sensitube._distributed import iterate_batches
+    from sensitube.core._distributed import iterate_batches
 
     system, runs, reference = msd_runs
     q, _ = simulate_batches(system, runs, reference, DT, N_STEPS)
@@ -94,7 +94,7 @@ def test_on_a_cluster_the_reducer_gets_the_batches_in_order(msd_runs):
         stages = system.reference_stages(reference, DT, N_STEPS)
         bounds = [(i, min(i + 3, len(runs))) for i in range(0, len(runs), 3)]
         windowed = [index for index, _ in iterate_batches(
-            system, runs, bounds, stages, DT, N_STEPS, lambda n: None,
+            simulate_rows, system, runs, bounds, stages, DT, N_STEPS, lambda n: None,
             cluster.scheduler_address, window=2)]
     assert [start for start, _ in seen] == list(range(0, len(runs), 3))
     np.testing.assert_array_equal(np.concatenate([q_b for _, q_b in seen]), q)
@@ -122,9 +122,9 @@ def test_the_first_samples_do_not_depend_on_the_sample_count():
 
 
 def test_validate_case_runs_do_not_depend_on_the_sample_count():
-    from sensitube.references import rest_to_rest
-    from sensitube.robots import tilthex
-    from sensitube.validation import validate_case
+    from sensitube.robots.tilthex.reference import rest_to_rest
+    from sensitube.robots.tilthex import model as tilthex
+    from sensitube.studies.validation import validate_case
 
     system = tilthex.make_system()
     p, q0 = tilthex.nominal_parameters(), tilthex.hover_state([0, 0, 1])

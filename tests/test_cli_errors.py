@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from sensitube.cli import main
-from sensitube.commands.common import check_memory, memory_estimate
-from sensitube.scenario import ScenarioError
+from sensitube.cli.common import check_memory, memory_estimate
+from sensitube.cli.scenario import ScenarioError
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
@@ -81,9 +81,9 @@ def test_memory_is_refused_with_the_estimate():
 def test_the_memory_estimate_covers_what_a_run_holds():
     # A Tilthex run: the nominal trajectory with every sensitivity, and a few perturbed
     # runs kept whole. What they hold must be within the estimate, and not far below it.
-    from sensitube.campaign import Perturbations, simulate_batches
-    from sensitube.references import rest_to_rest
-    from sensitube.robots import tilthex
+    from sensitube.core.campaign import Perturbations, simulate_batches
+    from sensitube.robots.tilthex.reference import rest_to_rest
+    from sensitube.robots.tilthex import model as tilthex
 
     system = tilthex.make_system(residual_wrench=True)
     p = tilthex.nominal_parameters(True)
@@ -136,7 +136,7 @@ def test_an_unreadable_scenario_is_one_line_whoever_runs(tmp_path, capsys, monke
 
 def test_os_errors_while_writing_are_one_line(tmp_path, capsys, monkeypatch):
     # A disk that fills up (or a folder made read-only) while the run writes.
-    import sensitube.commands.validate as validate
+    import sensitube.cli.validate as validate
 
     def full_disk(args):
         raise OSError(28, "No space left on device", str(tmp_path / "out" / "case0.png"))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import sensitube as st
-from sensitube import _codegen
+from sensitube._engine import codegen as _codegen
 from conftest import DT, N_STEPS, msd_control, msd_dynamics, msd_integrator, sine_reference
 
 needs_compiler = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
@@ -160,8 +160,8 @@ def test_tracked_columns_are_the_full_columns_and_the_rest_zeros(compile, parame
 
 
 def test_tracked_columns_give_the_same_tubes_for_zero_bounds():
-    from sensitube.robots import tilthex
-    from sensitube.references import rest_to_rest
+    from sensitube.robots.tilthex import model as tilthex
+    from sensitube.robots.tilthex.reference import rest_to_rest
 
     system = tilthex.make_system()
     uncertainty = tilthex.physical_uncertainty()

@@ -6,7 +6,7 @@ import pytest
 
 from browser import render
 from sensitube.cli import main
-from sensitube.commands import demo
+from sensitube.cli import demo
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ distributed = pytest.importorskip(
     "distributed", reason="dask.distributed is not installed (pip install 'sensitube[dask]')")
 
 import sensitube as st  # noqa: E402
-from sensitube.campaign import Perturbations, simulate_batches  # noqa: E402
+from sensitube.core.campaign import Perturbations, simulate_batches  # noqa: E402
 from sensitube.cli import main  # noqa: E402
-from sensitube.references import rest_to_rest  # noqa: E402
+from sensitube.robots.tilthex.reference import rest_to_rest  # noqa: E402
 from sensitube.robots import tilthex  # noqa: E402
 
 DT, N_STEPS = 0.02, 50

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sensitube.input_limits import input_limit_report
+from sensitube.studies.input_limits import input_limit_report
 
 
 def test_inside_limits_reports_extremes_and_no_warning():

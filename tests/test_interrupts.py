@@ -12,9 +12,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from sensitube import interrupts
-from sensitube.campaign import Perturbations, reduce_batches
-from sensitube.output import staged_output
+from sensitube.core import interrupts
+from sensitube.core.campaign import Perturbations, reduce_batches
+from sensitube.report.output import staged_output
 
 pytestmark = pytest.mark.skipif(not hasattr(signal, "SIGINT") or not hasattr(os, "kill")
                                 or os.name != "posix", reason="needs POSIX signals")

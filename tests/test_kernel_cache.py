@@ -10,7 +10,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from sensitube import _codegen
+from sensitube._engine import codegen as _codegen
 from conftest import DT, msd_control, msd_dynamics, msd_integrator, sine_reference
 
 import sensitube as st

@@ -150,8 +150,8 @@ def test_results_are_bitwise_the_same_for_every_simd_width(monkeypatch, width):
     """``SENSITUBE_LANES`` changes how the tracked columns are blocked (whole vectors,
     states-only blocks, the tail), never a bit of the results: the Tilthex's 25
     uncertain columns against the 8-lane kernels."""
-    from sensitube.robots import tilthex
-    from sensitube.references import rest_to_rest
+    from sensitube.robots.tilthex import model as tilthex
+    from sensitube.robots.tilthex.reference import rest_to_rest
 
     uncertainty = tilthex.physical_uncertainty()
     reference = rest_to_rest([0, 0, 1, 0, 0, 0], [1.0, 0.5, 1.5, 0, 0, 0.3], 1.0)

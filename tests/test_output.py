@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from sensitube.cli import main
-from sensitube.output import (MARKER, OutputFolderError, check_output_folder, staged_output,
+from sensitube.report.output import (MARKER, OutputFolderError, check_output_folder, staged_output,
                               sweep_stale_scratch)
 
 
@@ -158,7 +158,7 @@ def dead_pid() -> int:
 
 
 def test_scratch_folders_of_dead_processes_are_swept_at_the_next_start(tmp_path):
-    from sensitube.output import _host
+    from sensitube.report.output import _host
 
     dead = tmp_path / f".sensitube-scratch-{_host()}-{dead_pid()}-0a1b2c3d"
     old = tmp_path / f".sensitube-old-{_host()}-{dead_pid()}-0a1b2c3e"

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from sensitube import planning as pl
+from sensitube.studies import plan as pl
 from sensitube.cli import main
-from sensitube.robots import tilthex as th
+from sensitube.robots.tilthex import model as th
 
 RESIDUAL = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1]
 
@@ -49,7 +49,7 @@ def solved(system):
 def test_the_progress_bar_ends_at_the_iterations_used(solved, capsys):
     """``advance`` is called once per IPOPT iteration (not for the starting point), over
     all repair rounds, and an ``at_most`` bar ends at that count, not at max_iter."""
-    from sensitube.progress import progress
+    from sensitube.studies.progress import progress
 
     _, _, (robust_to, robust) = solved
     assert robust_to.advance_calls == robust.iterations > 0
@@ -324,7 +324,7 @@ def test_plan_command_writes_the_summary_and_figures(tmp_path, monkeypatch, trut
     """A reduced setting that binds: the straight line hits the obstacle, so the nominal
     plan grazes it and a share of its perturbed runs violate, while the robust plan
     keeps its tube (about 3 cm here) of clearance and none of them violate."""
-    if not truth:  # as when sensitube.robots.truth is not installed
+    if not truth:  # as when sensitube.robots.tilthex.truth is not installed
         monkeypatch.setattr(pl, "_truth_model", lambda: None)
     scenario = tmp_path / "plan.toml"
     scenario.write_text(SCENARIO)
@@ -370,9 +370,9 @@ def test_the_study_flies_the_scenario_controller(monkeypatch, truth):
     the softer pole is further from the reference after 1 s."""
     from scipy.linalg import expm
 
-    from sensitube.commands.plan import SCHEMA
-    from sensitube.references import rest_to_rest
-    from sensitube.scenario import resolve
+    from sensitube.cli.plan import SCHEMA
+    from sensitube.robots.tilthex.reference import rest_to_rest
+    from sensitube.cli.scenario import resolve
 
     if not truth:
         monkeypatch.setattr(pl, "_truth_model", lambda: None)
@@ -392,7 +392,7 @@ def test_the_study_flies_the_scenario_controller(monkeypatch, truth):
             assert run.q[step, 0] == pytest.approx(expected, rel=1e-3, abs=1e-6)
         nominal[pole] = run.q[50, 0]
         if truth_system is not None:
-            from sensitube.robots.truth import truth_initial_state
+            from sensitube.robots.tilthex.truth import truth_initial_state
 
             flown[pole] = truth_system.simulate(truth_initial_state(q0), th.nominal_parameters(),
                                                 reference, 0.01, 100).q[50, 0]
@@ -410,8 +410,8 @@ def test_plan_command_rejects_unknown_keys(tmp_path, capsys):
 
 
 def test_uncertainty_sets_of_the_scenario():
-    from sensitube.commands.plan import SCHEMA
-    from sensitube.scenario import resolve
+    from sensitube.cli.plan import SCHEMA
+    from sensitube.cli.scenario import resolve
 
     experiment, info = pl.uncertainty_from(resolve(
         {"uncertainty": {"residual_wrench": RESIDUAL, "initial_position": 0.004}}, SCHEMA, "t"))

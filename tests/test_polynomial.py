@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import sensitube as st
-from sensitube.references import rest_to_rest_basis
+from sensitube.robots.tilthex.reference import rest_to_rest_basis
 
 CASES = [  # (order, n_free)
     (7, 2), (7, 0), (9, 4), (5, 0), (8, 1),

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
-from sensitube.references import (
+from sensitube.robots.tilthex.reference import (
     REFERENCE_NAMES,
     REFERENCE_SIZE,
     REFERENCE_SLICES,
@@ -197,7 +197,7 @@ def test_invalid_arguments_are_named():
 
 def test_vectorised_samples_equal_the_traced_reference():
     """reference_stages through PoseReference.sample equals tracing r(t) with CasADi."""
-    from sensitube.robots import tilthex
+    from sensitube.robots.tilthex import model as tilthex
 
     reference = rest_to_rest([0.0, 0.0, 1.0, 0.1, -0.05, 0.2], [1.0, -2.0, 2.0, -0.1, 0.05, -0.7],
                              2.0, free=np.arange(12.0).reshape(6, 2) / 40)

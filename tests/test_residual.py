@@ -12,11 +12,11 @@ import pytest
 
 from sensitube import BoundedSignal
 from sensitube.cli import main
-from sensitube.references import rest_to_rest
-from sensitube.residual import estimate_residual, first_order_filter, momentum_terms
-from sensitube.residual_study import FlightSettings, identify_residual_bounds
-from sensitube.robots import tilthex as th
-from sensitube.robots import truth as tr
+from sensitube.robots.tilthex.reference import rest_to_rest
+from sensitube.observers.momentum import estimate_residual, first_order_filter, momentum_terms
+from sensitube.studies.residual import FlightSettings, identify_residual_bounds
+from sensitube.robots.tilthex import model as th
+from sensitube.robots.tilthex import truth as tr
 
 W_TEST = np.array([0.8, -0.5, 1.0, 0.02, -0.03, 0.01])
 

@@ -1,4 +1,4 @@
-"""Bounded-signal tubes (sensitube.signals): closed forms, the engine, simulation."""
+"""Bounded-signal tubes (sensitube.core.signals): closed forms, the engine, simulation."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from scipy.linalg import expm
 
 from sensitube import ClosedLoopSystem
-from sensitube.signals import BoundedSignal, step_linearisation
+from sensitube.core.signals import BoundedSignal, step_linearisation
 
 
 # --------------------------------------------------------------------------- LTI loop

@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from sensitube import ClosedLoopSystem
-from sensitube.references import REFERENCE_SIZE, rest_to_rest, rotation_to_rpy
-from sensitube.robots import tilthex as th
+from sensitube.robots.tilthex.reference import REFERENCE_SIZE, rest_to_rest, rotation_to_rpy
+from sensitube.robots.tilthex import model as th
 
 E3 = np.array([0.0, 0.0, 1.0])
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sensitube.cli import main
-from sensitube.robots import tilthex
+from sensitube.robots.tilthex import model as tilthex
 
 # Case 0 is the first default case (flyable); case 1 was a default case of the first
 # release, whose nominal squared speeds go negative with the default gains. T = 3 s as
@@ -103,7 +103,7 @@ def test_inputs_are_reported_against_the_limits_with_one_warning(reduced_run):
 
 
 def test_position_tube_median_is_that_of_the_proposed_tube(reduced_run):
-    from sensitube.references import rest_to_rest
+    from sensitube.robots.tilthex.reference import rest_to_rest
 
     _, summary, _ = reduced_run
     case = summary["cases"][0]
@@ -126,8 +126,8 @@ def test_a_stiffer_controller_from_the_scenario_shrinks_the_tubes(reduced_run, t
 
 
 def test_default_cases_are_flyable():
-    from sensitube.commands.validate import DEFAULT_CASES
-    from sensitube.references import rest_to_rest
+    from sensitube.cli.validate import DEFAULT_CASES
+    from sensitube.robots.tilthex.reference import rest_to_rest
 
     system = tilthex.make_system()
     lower, upper = tilthex.input_bounds()

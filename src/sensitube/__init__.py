@@ -6,15 +6,16 @@ A Closed-Loop State Sensitivity Approach", RA-L 2024.
 
 from importlib.metadata import PackageNotFoundError, version
 
-from .adversarial import NonlinearWorstCase, nonlinear_worst_case
-from .polynomial import PolynomialReference
-from .robust_problem import Plan, RobustTrajectoryProblem
-from .sampling import WorstCase, linear_worst_case, sample_ellipsoid
-from .sets import Box, Ellipsoid, ProductSet, Superquadric, UncertaintySet
-from .signals import BoundedSignal
-from .system import ClosedLoopSystem, DivergenceError, stage_times
-from .trajectory import OutputSensitivity, Trajectory, output_sensitivity
-from .tubes import Uncertainty, legacy_tube_radius, tube_radius
+from .core.adversarial import NonlinearWorstCase, nonlinear_worst_case
+from .planning.polynomial import PolynomialReference
+from .planning.problem import Plan, RobustTrajectoryProblem
+from .core.sampling import WorstCase, linear_worst_case, sample_ellipsoid
+from .core.sets import Box, Ellipsoid, ProductSet, Superquadric, UncertaintySet
+from .core.signals import BoundedSignal
+from .core.system import ClosedLoopSystem, DivergenceError, stage_times
+from .core.trajectory import OutputSensitivity, Trajectory, output_sensitivity
+from .core.tubes import legacy_tube_radius, tube_radius
+from .core.uncertainty import Uncertainty
 
 try:
     __version__ = version("sensitube")

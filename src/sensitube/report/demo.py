@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +9,7 @@ import numpy as np
 from .html import Section, write_report
 from .plan3d import plan_figure
 
-__all__ = ["write_demo_report", "plan_views"]
+__all__ = ["write_demo_report"]
 
 
 def _fmt(value, digits: int = 3) -> str:
@@ -18,12 +17,10 @@ def _fmt(value, digits: int = 3) -> str:
 
 
 def _validation_section(folder: Path, summary: dict) -> Section:
-    from ..validation import FIGURE_KINDS, TUBE_KINDS
-
     rows = [["case", "kind", "inside", "worst_ratio (linear worst case)", "sampled_worst_ratio"]]
     for i, case in enumerate(summary["cases"]):
-        for kind in TUBE_KINDS:
-            rows.append([i, kind if kind in FIGURE_KINDS else f"{kind} (diagnostic)",
+        for kind in summary["tube_kinds"]:
+            rows.append([i, kind if kind in summary["figure_kinds"] else f"{kind} (diagnostic)",
                          f"{case['inside'][kind]}/{case['samples']}",
                          *("n/a" if case[key][kind] is None else _fmt(case[key][kind])
                            for key in ("worst_ratio", "sampled_worst_ratio"))])
@@ -79,35 +76,7 @@ def _residual_section(folder: Path, summary: dict) -> Section:
     return Section("Residual dynamics (Sect. V-B, Fig. 3)", text, rows, images)
 
 
-def plan_views(scenario: dict, summary: dict) -> dict:
-    """Per plan: body path, per-axis position tube and propeller centres on the
-    verification grid, recomputed from the plans' free coefficients in ``summary`` with
-    the scenario's ``[controller]`` gains."""
-    from .. import planning
-    from ..commands.common import gains_from
-    from ..robots import tilthex
-
-    resolved = copy.deepcopy(scenario)
-    if summary["uncertainty"].get("residual_wrench") is not None:
-        resolved["uncertainty"]["residual_wrench"] = summary["uncertainty"]["residual_wrench"]
-    uncertainty, _ = planning.uncertainty_from(resolved)
-    problem = planning.problem_from(resolved)
-    system = tilthex.make_system(residual_wrench=True, gains=gains_from(resolved))
-    views = {}
-    for name in ("robust", "nominal"):
-        reference = problem.reference(np.asarray(summary[name]["free"], dtype=float))
-        evaluation = planning.evaluate_plan(problem, reference, uncertainty,
-                                            scenario["verification_dt"], system=system)
-        q = evaluation.trajectory.q
-        views[f"{name} plan"] = {
-            "position": q[:, :3],
-            "tube": uncertainty.state_tubes(evaluation.trajectory)[:, :3] if name == "robust" else None,
-            "propellers": np.stack([tilthex.propeller_positions(state) for state in q]),
-        }
-    return views
-
-
-def _plan_section(folder: Path, scenario: dict, summary: dict) -> Section:
+def _plan_section(folder: Path, summary: dict, views: dict) -> Section:
     rows = [["plan", "converged", "setup [s]", "solve [s]", "iterations", "cost",
              "clearance [m]", "tube at the closest approach [m]", "min margin [m]",
              "violations (nominal simulator)", "violations (truth model)"]]
@@ -131,7 +100,6 @@ def _plan_section(folder: Path, scenario: dict, summary: dict) -> Section:
         "Clearance is the smallest d_pi - r_obs - r_props of the plan's nominal closed loop; "
         "the robust plan keeps at least its distance tube there, the nominal plan grazes.",
     ]
-    views = plan_views(scenario, summary)
     figure = plan_figure(views, problem["obstacle"]["centre"], problem["obstacle"]["radius_m"],
                          problem["propeller_radius_m"])
     images = [p for p in (folder / "distances.png", folder / "paths.png", folder / "inputs.png")
@@ -139,9 +107,10 @@ def _plan_section(folder: Path, scenario: dict, summary: dict) -> Section:
     return Section("Robust planning (Sect. VI, Fig. 5)", text, rows, images, figure)
 
 
-def write_demo_report(folder: Path, scenarios: dict, validation: dict, residual: dict,
-                      plan: dict) -> None:
-    """``folder/index.html`` over ``folder/{validate,residual,plan}``."""
+def write_demo_report(folder: Path, validation: dict, residual: dict, plan: dict,
+                      plan_views: dict) -> None:
+    """``folder/index.html`` over ``folder/{validate,residual,plan}``, from the studies'
+    summaries and the plans' 3-D views (:func:`sensitube.studies.plan.plan_views`)."""
     from .. import __version__
 
     timings = [["study", "wall time [s]"]] + [
@@ -157,6 +126,6 @@ def write_demo_report(folder: Path, scenarios: dict, validation: dict, residual:
     sections = [overview,
                 _validation_section(folder / "validate", validation),
                 _residual_section(folder / "residual", residual),
-                _plan_section(folder / "plan", scenarios["plan"], plan)]
+                _plan_section(folder / "plan", plan, plan_views)]
     write_report(folder / "index.html", "sensitube demo report", sections,
                  meta=f"sensitube {__version__}")

@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..output import to_jsonable
+from .output import to_jsonable
 
 __all__ = ["Section", "write_report"]
 

@@ -138,7 +138,7 @@ def _sphere(axis, centre, radius):
 def _paths(evaluation):
     """Body-centre path (N+1, 3), closest propeller's path (N+1, 3), its index, the
     propellers (3, 6) at the closest approach."""
-    from ..robots import tilthex
+    from ..robots.tilthex import model as tilthex
 
     q = evaluation.trajectory.q
     k, i = np.unravel_index(np.argmin(evaluation.margins), evaluation.margins.shape)
@@ -215,7 +215,7 @@ def plot_paths(problem, evaluations: dict, path: Path, straight_line=None) -> No
 
 def plot_inputs(evaluations: dict, path: Path) -> None:
     """Squared propeller speeds of both plans with their input tubes and the bounds."""
-    from ..robots import tilthex
+    from ..robots.tilthex import model as tilthex
 
     u_min, u_max = tilthex.input_bounds()
     figure, axes = plt.subplots(1, len(evaluations), figsize=(6.2 * len(evaluations), 4.3),

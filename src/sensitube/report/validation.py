@@ -2,7 +2,7 @@
 
 :func:`plot_case` draws what Fig. 2 draws: x(t), y(t), z(t) in metres on linear axes,
 with the nominal, the tube as a band between dashed bounds, and the runs, one column per
-tube kind of :data:`sensitube.validation.FIGURE_KINDS`. :func:`plot_deviation` draws the
+tube kind of ``result.figure_kinds``. :func:`plot_deviation` draws the
 deviations from the nominal on a symmetric-log axis, which shows how far inside (or
 outside) a run stays where the tube is thin. The counts in the titles are over all runs;
 only a subset is drawn.
@@ -40,12 +40,6 @@ def _shown(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(inside)[:_SHOWN_RUNS], np.flatnonzero(~inside)[:_SHOWN_RUNS]
 
 
-def _kinds(result) -> list[str]:
-    from ..validation import FIGURE_KINDS
-
-    return [kind for kind in FIGURE_KINDS if kind in result.tubes]
-
-
 def plot_case(result, path: Path, title: str = "") -> None:
     """3 x 3 panels, Fig. 2's layout: rows x, y, z (m); columns the tubes (a), (b), (c).
 
@@ -69,7 +63,7 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
     centre = result.nominal.q[:, : len(_AXES)]
     runs_q = result.samples_q - centre if relative else result.samples_q
     middle = np.zeros_like(centre) if relative else centre
-    kinds = _kinds(result)
+    kinds = result.figure_kinds
     figure, axes = plt.subplots(3, len(kinds), figsize=(4.6 * len(kinds), 8.5),
                                 sharex=True, sharey="row", squeeze=False)
     for column, kind in enumerate(kinds):

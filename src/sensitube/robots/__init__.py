@@ -1,4 +1,4 @@
-"""Robot models for sensitube; :mod:`sensitube.robots.tilthex` is the paper's case study."""
+"""Robot models for sensitube; :mod:`sensitube.robots.tilthex.model` is the paper's case study."""
 
 from . import tilthex
 from .tilthex import (

@@ -1,0 +1,141 @@
+"""The ``sensitube`` command line: ``validate | residual | plan | bench | demo | cache``.
+
+Each verb lives in its own module, which provides ``configure(parser)`` and
+``run(args) -> int``; modules are imported only when their verb runs, so the command
+starts quickly.
+
+Before any work, :func:`main` checks what can be checked without running: that ``--out``
+may be written (:func:`sensitube.report.output.check_output_folder`) and that ``--scheduler``
+reads as an address. User mistakes and what the environment refuses (``ValueError``,
+``TypeError``, a closed loop that diverges, an unwritable or missing file, a name too
+long, memory that runs out) become one line on stderr, prefixed with what the run was
+doing (:func:`sensitube.report.output.working_on`), and exit code 2, never a traceback.
+Ctrl-C exits with 130 and SIGTERM with 143, always, with nothing written
+(:mod:`sensitube.core.interrupts`); ``--json | head`` ends quietly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import os
+import sys
+
+__all__ = ["main", "VERBS"]
+
+#: verb -> (module, one-line help)
+VERBS = {
+    "validate": ("sensitube.cli.validate", "Monte Carlo validation of the tubes (Sect. V-A, Fig. 2)"),
+    "residual": ("sensitube.cli.residual", "residual-wrench bounds and the flights of Sect. V-B (Fig. 3)"),
+    "plan": ("sensitube.cli.plan", "robust trajectory optimisation (Sect. VI, Fig. 5)"),
+    "bench": ("sensitube.cli.bench", "timings of propagation, Monte Carlo and planning"),
+    "demo": ("sensitube.cli.demo", "everything above, with an HTML report"),
+    "cache": ("sensitube.cli.cache", "the compiled-kernel cache: info | clear"),
+}
+
+
+def _available_verbs() -> dict:
+    available = {}
+    for verb, (module, help_text) in VERBS.items():
+        if importlib.util.find_spec(module) is not None:
+            available[verb] = (module, help_text)
+    return available
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="sensitube",
+        description="Closed-loop state sensitivity tubes for uncertain robots (Afifi et al., RA-L 2024).",
+    )
+    parser.add_argument("--version", action="version", version=f"sensitube {__version__}")
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    for verb, (module, help_text) in _available_verbs().items():
+        sub = verbs.add_parser(verb, help=help_text, description=help_text)
+        sub.set_defaults(_module=module)
+        importlib.import_module(module).configure(sub)
+    return parser
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """What a verb needs from its environment, checked before it starts working."""
+    from ..report.output import check_output_folder
+
+    if getattr(args, "out", None) is not None:
+        check_output_folder(args.out)
+    if getattr(args, "scheduler", None):
+        from ..core._distributed import check_address
+
+        check_address(args.scheduler)
+
+
+def _quiet_stdout() -> None:
+    """After a broken pipe (``--json | head``): send what is left to /dev/null, so that
+    the interpreter's final flush does not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``sensitube VERB ...``; returns the exit code (2 for a user mistake, 130 after
+    Ctrl-C, 143 after SIGTERM)."""
+    from ..core import interrupts
+
+    with interrupts.handled():
+        try:
+            try:
+                return _run(argv)
+            except Exception:
+                # A signal can surface as another error (CasADi turns a KeyboardInterrupt
+                # raised inside its argument conversion into a NotImplementedError).
+                interrupts.checkpoint()
+                raise
+        except KeyboardInterrupt:
+            print("sensitube: interrupted; nothing was written", file=sys.stderr)
+            return 130
+        except interrupts.Terminated:
+            print("sensitube: terminated; nothing was written", file=sys.stderr)
+            return 143
+
+
+def _run(argv: list[str] | None) -> int:
+    from ..core import interrupts
+    from ..report.output import current_work, working_on
+    from ..core.system import DivergenceError
+
+    args = build_parser().parse_args(argv)
+    working_on(None)
+
+    def fail(message) -> int:
+        interrupts.checkpoint()  # an error caused by Ctrl-C is an interrupt
+        work = current_work()
+        prefix = f"{work}: " if work else ""
+        print(f"sensitube {args.verb}: error: {prefix}{message}", file=sys.stderr)
+        return 2
+
+    try:
+        _check_paths(args)
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 0
+    except (ValueError, TypeError, DivergenceError) as error:
+        return fail(error)
+    except OverflowError as error:
+        return fail(f"a number in the scenario is too large ({error})")
+    except MemoryError:
+        return fail("out of memory; reduce the samples, the duration or the batch size")
+    except OSError as error:  # unwritable, missing, a file where a folder should be
+        where = f": {error.filename}" if getattr(error, "filename", None) else ""
+        return fail(f"{error.strerror or error}{where}")
+    finally:
+        working_on(None)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""Options shared by the CLI verbs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Callable
+
+from ..robots.tilthex import model as tilthex
+from ..robots.tilthex.model import DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE
+from .scenario import Field, ScenarioError, source_of
+
+__all__ = ["CONTROLLER", "add_output_options", "add_campaign_options", "default_out",
+           "report_summary", "memory_estimate", "available_memory",
+           "check_memory"]
+
+#: The ``[controller]`` table of every Tilthex verb: the triple real poles of
+#: :meth:`sensitube.robots.tilthex.model.TilthexGains.critically_damped` (rad/s, > 0).
+CONTROLLER = {
+    "position_pole": Field("float", DEFAULT_POSITION_POLE, minimum=0.0, exclusive=True,
+                           help="triple pole of the position channels (rad/s)"),
+    "attitude_pole": Field("float", DEFAULT_ATTITUDE_POLE, minimum=0.0, exclusive=True,
+                           help="triple pole of the attitude channels (rad/s)"),
+}
+
+
+def default_out(verb: str) -> str:
+    """``sensitube-out/<verb>`` in the working directory."""
+    return os.path.join("sensitube-out", verb)
+
+
+def add_output_options(parser: argparse.ArgumentParser, verb: str) -> None:
+    """``--scenario``, ``--out`` (default ``sensitube-out/<verb>``), ``--quiet``, ``--json``."""
+    parser.add_argument("--scenario", metavar="FILE.toml", default=None,
+                        help="scenario file (TOML); without it, the paper's setting")
+    parser.add_argument("--out", metavar="DIR", default=default_out(verb),
+                        help=f"output folder, written whole at the end (default: {default_out(verb)})")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or summary table")
+    parser.add_argument("--json", action="store_true", help="print summary.json to stdout")
+
+
+def add_campaign_options(parser: argparse.ArgumentParser,
+                         samples_help: str = "Monte Carlo samples (overrides the scenario)") -> None:
+    """``--samples``, ``--seed`` and ``--scheduler`` (dask address, or $SENSITUBE_SCHEDULER)."""
+    parser.add_argument("--samples", type=int, default=None, metavar="N", help=samples_help)
+    parser.add_argument("--seed", type=int, default=None, metavar="S",
+                        help="random seed (overrides the scenario)")
+    parser.add_argument("--scheduler", default=os.environ.get("SENSITUBE_SCHEDULER"),
+                        metavar="ADDRESS",
+                        help="dask.distributed scheduler for the simulations "
+                             "(default: $SENSITUBE_SCHEDULER, else in-process)")
+
+
+def report_summary(args: argparse.Namespace, summary: dict,
+                   print_table: Callable[[dict], None]) -> int:
+    """The end of every verb: ``--json`` prints the summary to stdout; otherwise, unless
+    ``--quiet``, a table and the output folder go to stderr. Returns exit code 0."""
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    elif not args.quiet:
+        print_table(summary)
+        print(f"wrote {args.out}/summary.json and figures", file=sys.stderr)
+    return 0
+
+
+def memory_estimate(n_steps: int, runs_held: int, trajectories_held: int = 1) -> int:
+    """Bytes a Tilthex study holds, to within a small factor: ``runs_held`` perturbed runs
+    kept whole (the kernel's state ``x``, the input ``u`` and the state ``q`` copied out
+    of ``x``, and as much again for what the study derives from them: deviations, the
+    lines of a figure) and ``trajectories_held`` nominal trajectories with their
+    sensitivities (state and input rows against parameters, initial state and
+    controller state, and as much again for the tubes computed from them), all float64
+    on ``N + 1`` grid times. A campaign reduced batch by batch
+    (:func:`sensitube.core.campaign.reduce_batches`) holds ``batch_size`` runs, not all.
+
+    Measured: ``sensitube validate`` with one case of 200 samples (218 runs) at
+    N = 20 000 peaks at 3.33 GB (``/usr/bin/time -v``); this gives 3.86 GB."""
+    n_x = tilthex.N_STATES + tilthex.N_CONTROLLER_STATES
+    n_columns = tilthex.N_PARAMETERS + tilthex.N_RESIDUAL_WRENCH + n_x
+    per_run = 2 * (n_x + tilthex.N_INPUTS + tilthex.N_STATES)
+    per_trajectory = 2 * (n_x + tilthex.N_INPUTS) * (n_columns + 1)
+    return 8 * (n_steps + 1) * (runs_held * per_run + trajectories_held * per_trajectory)
+
+
+def available_memory() -> int | None:
+    """Bytes the system can give without swapping (``MemAvailable``, or the physical
+    memory), or ``None`` where neither can be read."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as info:
+            for line in info:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(path, keys: str, n_steps: int, runs_held: int, trajectories_held: int = 1,
+                 available: int | None = None) -> int:
+    """Refuse a scenario whose :func:`memory_estimate` exceeds the ``available`` memory
+    (default :func:`available_memory`) with a :class:`~sensitube.cli.scenario.ScenarioError`
+    naming the file, the ``keys`` that set the size and the estimate; returns the
+    estimate. Called by each verb, before any work."""
+    estimate = memory_estimate(n_steps, runs_held, trajectories_held)
+    available = available_memory() if available is None else available
+    if available is not None and estimate > available:
+        raise ScenarioError(f"{source_of(path)}: keys {keys}: the run would hold about "
+                            f"{estimate / 1e9:.3g} GB, more than the {available / 1e9:.3g} GB "
+                            "of memory available; reduce them")
+    return estimate

@@ -1,0 +1,148 @@
+"""``sensitube plan``: robust trajectory optimisation with sensitivity tubes (Sect. VI, Fig. 5).
+
+Without ``--scenario`` it plans the default rest-to-rest flight past a spherical
+obstacle twice, without tubes (the nominal TO of Fig. 5b) and with them (the robust TO
+of Fig. 5a, eqs. 25-27), with the constraints on the 0.01 s grid and the sensitivities
+behind the tubes on a 0.03 s grid (see :mod:`sensitube.studies.plan`); then re-evaluates
+both plans with full tubes at 0.01 s and flies each 500 times on the nonlinear
+simulator (and on the truth model of :mod:`sensitube.robots.tilthex.truth` when it is
+installed) with perturbations drawn from the same uncertainty set.
+
+The default controller is the scenario's ``[controller]`` table (triple poles 2 and
+6 rad/s unless set): the planner, the re-evaluation, the Monte Carlo runs and the
+truth model all fly it, and ``summary.json`` records it under ``controller``.
+
+The default uncertainty is that of the experiments (Sect. V-B, VI-1): +-0.15 kg on the
+mass (the paper's +-150 g, 7 % of 2.1 kg), the W_residual bounds of
+:func:`sensitube.studies.residual.identify_residual_bounds` (or the scenario's
+``residual_wrench``) and +-2 cm on each initial-position component. With these gains the
+tubes are centimetres; at the closest approach of the default plans (t = 1.37 s) the
+distance tube is 2.9 cm, of which the mass alone gives 2.3 cm, W_residual 1.4 cm and the
+initial position 0.5 cm (the 2 cm decayed by the triple position pole,
+(1 + lt + l^2 t^2 / 2) e^(-lt) = 0.24 at lt = 2.75). Why 2 cm:
+
+- At t = 0 the input tube comes from the initial-state bound alone (``Phi(0) = dh/dq0``,
+  the controller's immediate reaction to a position error), and no plan can change it.
+  With K_P = 12 1/s^2 it is about 880 rad^2/s^2 per mm of bound (it was 1.4e4 with the
+  first release's K_P = 192, which forced 5 mm); the margin from hover (1.28e5) to
+  u_min = 1e4 rad^2/s^2 is 1.18e5, so the robust problem becomes infeasible above about
+  13 cm (the 0.15 m of Sect. V-A is just beyond it). 2 cm uses 15 % of that margin.
+- 2 cm is the position error a motion-capture-controlled hexarotor with a 2 rad/s
+  position loop holds at the start of a manoeuvre, and it shows in Fig. 5 as a 2 cm
+  band at t = 0 that narrows as the controller removes it.
+
+The nominal inputs of both default plans stay within 1.05e5-1.75e5 rad^2/s^2, and with
+their input tubes within 8.3e4-2.0e5, inside [u_min, u_max] = [1e4, 3.6e5]; each plan's
+summary reports them (``nominal_input_min`` / ``max``, ``input_plus_tube_max``,
+``input_minus_tube_min``) and the top level ``input_limits``. ``set = "physical"`` uses
+the parameter bounds of Sect. V-A instead (10 % on m, k_f, k_tau, alpha_tilt, 0.01 m on
+r_c) with the same initial-position bound.
+
+The default geometry puts the obstacle beside the straight line, close enough that the
+minimum-jerk straight-line reference would put propeller 2 about 22 cm into it, so the
+nominal plan grazes it (clearance 0 without tubes, and about half of its perturbed runs
+cross the line, since they scatter on both sides of a plan that touches it) and the
+robust plan must keep clear by the tube width, about 3 cm, visible in Fig. 5 and in
+the paths. The sphere's radius (0.5 m) exceeds what the six-point robot model could
+straddle: with r_obs >= 0.42 m no pose keeps all six propellers clear while the body
+centre is inside the sphere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .scenario import Field, check_multiple, check_steps, load_scenario
+from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
+                     report_summary)
+
+POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
+SCHEMA = {
+    "controller": CONTROLLER,
+    "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
+    "dt": Field("float", 0.01, minimum=0.0, exclusive=True,
+                help="RK4 step of the nominal closed loop and grid of the constraints (s)"),
+    "sensitivity_dt": Field("float", 0.03, minimum=0.0, exclusive=True,
+                            help="RK4 step of the sensitivities behind the tubes (s), "
+                                 "a multiple of dt"),
+    "verification_dt": Field("float", 0.01, minimum=0.0, exclusive=True,
+                             help="RK4 step of the re-evaluation and the Monte Carlo runs (s)"),
+    "samples": Field("int", 500, minimum=1, help="perturbed runs per plan and simulator"),
+    "seed": Field("int", 2024, minimum=0),
+    "batch_size": Field("int", 250, minimum=1, help="simulations per compiled call"),
+    "start": Field("vector", [0.0, 0.0, 1.5, 0.0, 0.0, 0.0], length=6, help=POSE.help),
+    "goal": Field("vector", [2.5, 0.0, 1.5, 0.0, 0.0, 0.4], length=6, help=POSE.help),
+    "propeller_radius": Field("float", 0.1524, minimum=0.0, exclusive=True,
+                              help="r_props in m (12-inch propellers)"),
+    "obstacle": {
+        "centre": Field("vector", [1.25, 0.8, 1.5], length=3, help="sphere centre, world (m)"),
+        "radius": Field("float", 0.5, minimum=0.0, exclusive=True, help="r_obs in m"),
+    },
+    "uncertainty": {
+        "set": Field("str", "experiment", choices=("experiment", "physical"),
+                     help="experiment: mass, W_residual, initial position; physical: Sect. V-A"),
+        "mass_bound_kg": Field("float", 0.15, minimum=0.0, help="experiment set: +-kg on m"),
+        "initial_position": Field("float", 0.02, minimum=0.0, help="m, each component"),
+        "residual_wrench": Field("vector", None, length=6, minimum=0.0,
+                                 help="experiment set: W_residual bounds (N, N m); "
+                                      "default: identify_residual_bounds(seed)"),
+    },
+    "solver": {
+        "tol": Field("float", 1e-5, minimum=0.0, exclusive=True, help="IPOPT tol"),
+        "max_iter": Field("int", 200, minimum=1, help="IPOPT max_iter"),
+        "warm_start": Field("str", "nominal", choices=("nominal", "straight_line"),
+                            help="initial guess of the robust solve"),
+    },
+}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    """The options of ``sensitube plan``."""
+    add_output_options(parser, "plan")
+    add_campaign_options(parser, "perturbed runs per plan and simulator (overrides the scenario)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Resolve the scenario, run :func:`sensitube.studies.plan.run_plan`, print a table."""
+    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    check_steps(scenario, args.scenario)
+    check_steps(scenario, args.scenario, dt="sensitivity_dt")
+    check_multiple(scenario, args.scenario, "sensitivity_dt", "dt")
+    n_steps = check_steps(scenario, args.scenario, dt="verification_dt")
+    check_memory(args.scenario, "'samples', 'duration', 'verification_dt'", n_steps,
+                 2 * scenario["samples"], trajectories_held=4)
+    from ..studies.plan import run_plan
+
+    summary = run_plan(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
+    return report_summary(args, summary, print_table)
+
+
+def print_table(summary: dict) -> None:
+    """The two plans side by side (stderr)."""
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title="Robust vs nominal trajectory optimisation (Sect. VI, Fig. 5)")
+    rows = [
+        ("converged", lambda e: str(e["converged"])),
+        ("iterations", lambda e: str(e["iterations"])),
+        ("setup / solve [s]", lambda e: f"{e['setup_s']:.1f} / {e['solve_time_s']:.1f}"),
+        ("cost [J]", lambda e: f"{e['cost']:.2f}"),
+        ("clearance, no tubes [cm]", lambda e: f"{100 * e['clearance_m']:.2f}"),
+        ("tube at the closest approach [cm]",
+         lambda e: f"{100 * e['tube_radius_at_closest_m']:.2f}"),
+        ("min margin with tubes [µm]", lambda e: f"{1e6 * e['min_margin_m']:.2f}"),
+        ("nominal inputs [1e3 rad²/s²]", lambda e: f"{1e-3 * e['nominal_input_min']:.0f}"
+         f"-{1e-3 * e['nominal_input_max']:.0f}"),
+        ("violations, simulator", lambda e: f"{e['mc']['violations']} / {e['mc']['samples']}"),
+        ("violations, truth model", lambda e: "-" if e["mc_truth"] is None else
+         f"{e['mc_truth']['violations']} / {e['mc_truth']['samples']}"),
+    ]
+    table.add_column("")
+    for name in ("robust", "nominal"):
+        table.add_column(name, justify="right")
+    for label, cell in rows:
+        table.add_row(escape(label), cell(summary["robust"]), cell(summary["nominal"]))
+    Console(file=sys.stderr).print(table)

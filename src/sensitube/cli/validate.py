@@ -1,0 +1,116 @@
+"""``sensitube validate``: the Monte Carlo validation of Sect. V-A (Fig. 2) on the Tilthex.
+
+Without ``--scenario`` it runs the paper's campaign: 3 boundary-condition cases x 500
+perturbed simulations, T = 3 s, dt = 0.01 s, bounds of 10 % on m, k_f, k_tau and
+alpha_tilt, 0.01 m on each r_c component and 0.15 m on each initial-position component,
+with the default controller of ``[controller]`` (triple poles at 2 and 6 rad/s).
+The paper does not list its three boundary conditions; ours are in ``DEFAULT_CASES``.
+They are chosen flyable: with the default gains the nominal squared propeller speeds
+stay inside ``tilthex.input_bounds()`` = [1e4, 3.6e5] rad^2/s^2 over the whole flight
+(the test suite checks it). Roll and pitch stay small (at most 0.05 rad): with 20 deg
+tilt the hovering Tilthex can hold about 0.16 rad before a propeller's squared speed
+would leave its limits, and the reference's own accelerations need part of that margin.
+The perturbed flights are another matter: correcting up to 0.15 m of initial-position
+error while the reference accelerates, about a fifth of them (1192 of 1500 stay inside
+with seed 2024) command squared speeds outside the limits between t = 0.2 and 0.9 s.
+The simulator does not saturate; ``sampled_runs_within_input_limits`` reports it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .scenario import Field, TableList, check_at_most, check_steps, load_scenario
+from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
+                     report_summary)
+
+#: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing. With
+#: the default gains the nominal inputs span about [3.0e4, 2.4e5], [1.8e4, 2.4e5] and
+#: [2.1e4, 2.4e5] rad^2/s^2, inside the limits [1e4, 3.6e5].
+DEFAULT_CASES = (
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [2.0, 1.0, 2.0, 0.0, 0.0, 0.5]},
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-1.5, 1.5, 1.5, 0.05, -0.05, -0.6]},
+    {"start": [1.0, -1.0, 2.0, 0.0, 0.0, 0.3], "goal": [0.0, 1.0, 1.0, -0.05, 0.05, -0.5]},
+)
+
+POSE = Field("vector", length=6, required=True, help="[x, y, z, roll, pitch, yaw] in m and rad")
+SCHEMA = {
+    "controller": CONTROLLER,
+    "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
+    "dt": Field("float", 0.01, minimum=0.0, exclusive=True, help="RK4 step in s"),
+    "samples": Field("int", 500, minimum=1, help="perturbed simulations per case"),
+    "seed": Field("int", 2024, minimum=0),
+    "worst_case_times": Field("vector", [0.5, 1.0, 1.5, 2.0, 2.5, 3.0], minimum=0.0,
+                              min_length=1, help="times (s) of the linear worst cases"),
+    "batch_size": Field("int", 250, minimum=1, help="simulations per compiled call"),
+    "case": TableList({"start": POSE, "goal": POSE}, default=DEFAULT_CASES),
+    "uncertainty": {
+        "mass": Field("float", 0.10, minimum=0.0, help="fraction of nominal"),
+        "thrust_coeff": Field("float", 0.10, minimum=0.0, help="fraction of nominal"),
+        "drag_coeff": Field("float", 0.10, minimum=0.0, help="fraction of nominal"),
+        "tilt": Field("float", 0.10, minimum=0.0, help="fraction of nominal"),
+        "com": Field("float", 0.01, minimum=0.0, help="m, each component"),
+        "initial_position": Field("float", 0.15, minimum=0.0, help="m, each component"),
+    },
+}
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    add_output_options(parser, "validate")
+    add_campaign_options(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    n_steps = check_steps(scenario, args.scenario)
+    check_at_most(scenario, args.scenario, "worst_case_times", "duration")
+    check_memory(args.scenario, "'samples', 'duration', 'dt'", n_steps,
+                 scenario["samples"] + 6 * len(scenario["worst_case_times"]))
+    from ..studies.validation import run_validation
+
+    summary = run_validation(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
+    return report_summary(args, summary, print_table)
+
+
+def _ratio(value) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
+def _thousands(low: float, high: float) -> str:
+    return f"{low / 1e3:.0f} … {high / 1e3:.0f}"
+
+
+def print_table(summary: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from ..studies.validation import FIGURE_KINDS, TUBE_KINDS
+
+    console = Console(file=sys.stderr)
+    table = Table(title="Position tubes vs perturbed nonlinear runs (Sect. V-A)",
+                  caption="* diagnostic, not in the paper")
+    for column in ("case", "runs", "tube", "inside", "worst ratio", "sampled ratio"):
+        table.add_column(column, justify="left" if column == "tube" else "right")
+    for i, case in enumerate(summary["cases"]):
+        for kind in TUBE_KINDS:
+            table.add_row(str(i), str(case["samples"]), kind if kind in FIGURE_KINDS else f"{kind}*",
+                          str(case["inside"][kind]), _ratio(case["worst_ratio"][kind]),
+                          _ratio(case["sampled_worst_ratio"][kind]))
+    console.print(table)
+    lower, upper = summary["input_limits"]
+    table = Table(title="Tube size and squared propeller speeds u (10³ rad²/s²)",
+                  caption=f"limits {_thousands(lower, upper)}; tube median over t ≥ 0.5 s; "
+                          "flyable: the nominal inputs stay within the limits")
+    for column in ("case", "tube median", "u nominal", "u ∓ tube", "u sampled", "runs in limits",
+                   "flyable"):
+        table.add_column(column, justify="right")
+    for i, case in enumerate(summary["cases"]):
+        median = case["position_tube_median_m"]
+        table.add_row(str(i), "n/a" if median is None else f"{100 * median:.2f} cm",
+                      _thousands(case["nominal_input_min"], case["nominal_input_max"]),
+                      _thousands(case["input_minus_tube_min"], case["input_plus_tube_max"]),
+                      _thousands(case["sampled_input_min"], case["sampled_input_max"]),
+                      f"{case['sampled_runs_within_input_limits']}/{case['samples']}",
+                      "yes" if case["nominal_inputs_within_limits"] else "NO")
+    console.print(table)

@@ -1,1 +1,0 @@
-"""One module per CLI verb: ``configure(parser)`` adds its options, ``run(args)`` runs it."""

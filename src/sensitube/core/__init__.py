@@ -1,0 +1,1 @@
+"""Core layer: closed-loop systems, trajectories, sensitivities, tubes, uncertainty sets, sampling and Monte Carlo campaigns."""

@@ -1,0 +1,201 @@
+"""Perturbed nonlinear simulations in batches: in-process, or on a dask cluster.
+
+A campaign is a list of perturbations ``(q0, p, p_controller)`` simulated along one
+reference. :func:`reduce_batches` evaluates the reference once at the RK4 stage
+times, cuts the runs into batches, simulates each batch in one call
+(:meth:`ClosedLoopSystem.simulate_stages`) and hands each batch, in the original order,
+to a *reducer* that keeps only what the caller needs (counts, maxima, envelopes, a few
+runs for a figure): memory is O(batch_size), not O(runs). :func:`simulate_batches` is
+the reducer that keeps everything, ``q (B, N+1, n_q)`` and ``u (B, N+1, n_u)``, at
+``8 (N+1)(n_q + n_u)`` bytes a run (58 kB for the Tilthex at N = 300, 3.8 MB at
+N = 20000).
+
+Each run is computed on its own (batches only group calls), so the outcome does not
+depend on the batch size or on where the batches ran: with ``scheduler`` set, the
+batches go to the workers of a dask.distributed cluster (see
+:mod:`sensitube.core._distributed` and ``docs/performance.md``) and come back identical.
+
+:func:`sample_deviations` draws sample ``i`` from its own random stream (the ``i``-th
+child of a :class:`numpy.random.SeedSequence`), so a campaign of 100 runs is the first
+100 runs of one of 500 with the same generator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import interrupts
+from .sampling import sample_ellipsoid
+from .system import ClosedLoopSystem, DivergenceError
+
+__all__ = ["Perturbations", "Reducer", "reduce_batches", "sample_deviations", "simulate_batches"]
+
+#: The most memory one batch's arrays may take (bytes): long horizons get smaller batches.
+MAX_BATCH_BYTES = 256 * 2**20
+
+#: ``reducer(start, q, u)``: runs ``start .. start + len(q) - 1`` of the campaign, with
+#: ``q (b, N+1, n_q)`` and ``u (b, N+1, n_u)``; called once per batch, in run order.
+Reducer = Callable[[int, np.ndarray, np.ndarray], None]
+
+
+@dataclass(frozen=True)
+class Perturbations:
+    """``B`` runs: plant initial states ``q0 (B, n_q)``, plant parameters ``p (B, n_p)``
+    and controller parameters ``p_controller (B, n_p)``."""
+
+    q0: np.ndarray
+    p: np.ndarray
+    p_controller: np.ndarray
+
+    def __post_init__(self):
+        sizes = {self.q0.shape[0], self.p.shape[0], self.p_controller.shape[0]}
+        if len(sizes) != 1:
+            raise ValueError(f"q0, p and p_controller must have one row per run, got {sizes}")
+
+    def __len__(self) -> int:
+        return self.q0.shape[0]
+
+    def rows(self, start: int, stop: int) -> "Perturbations":
+        return Perturbations(self.q0[start:stop], self.p[start:stop], self.p_controller[start:stop])
+
+    @classmethod
+    def around(cls, q0, p, d_q0, d_p, p_controller=None) -> "Perturbations":
+        """Nominal ``q0, p`` plus sampled deviations; the controller keeps ``p`` by default."""
+        d_q0, d_p = np.atleast_2d(d_q0), np.atleast_2d(d_p)
+        controller = np.broadcast_to(p if p_controller is None else p_controller, d_p.shape)
+        return cls(q0 + d_q0, p + d_p, np.array(controller))
+
+
+def sample_deviations(uncertainty, rng: np.random.Generator, count: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` deviations uniform in the γ-ellipsoid of ``uncertainty`` (an
+    :class:`~sensitube.Uncertainty`): ``(Δp (count, n_p), Δq0 (count, n_q))``.
+
+    ``rng`` gives one 63-bit entropy value to a :class:`numpy.random.SeedSequence`;
+    sample ``i`` is drawn (by :func:`sensitube.sample_ellipsoid`) from the generator of
+    its ``i``-th spawned child, which does not depend on ``count``. So the first ``k``
+    samples are the same for every ``count >= k``, and ``rng`` advances by the same
+    amount whatever ``count`` is (a second case drawn from it is unchanged too).
+    """
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
+        raise ValueError(f"count must be an integer >= 0, got {count!r}")
+    root = np.random.SeedSequence(int(rng.integers(2**63)))
+    semi_axes = uncertainty.semi_axes
+    samples = np.zeros((int(count), semi_axes.size))
+    for i, child in enumerate(root.spawn(int(count))):
+        samples[i] = sample_ellipsoid(np.random.default_rng(child), semi_axes, 1)[0]
+    return samples[:, : uncertainty.n_p], samples[:, uncertainty.n_p :]
+
+
+def reduce_batches(
+    system: ClosedLoopSystem,
+    perturbations: Perturbations,
+    reference,
+    dt: float,
+    n_steps: int,
+    reducer: Reducer,
+    batch_size: int = 250,
+    scheduler=None,
+    advance: Callable[[int], None] = lambda n: None,
+    max_batch_bytes: int = MAX_BATCH_BYTES,
+) -> None:
+    """Simulate every run, batch by batch, and hand each batch to ``reducer``.
+
+    ``reducer(start, q, u)`` receives the runs ``start .. start + len(q) - 1`` (see
+    :data:`Reducer`) in the order of ``perturbations`` and keeps what it needs; the
+    batch's arrays are dropped when it returns. A batch has ``batch_size`` runs, or
+    fewer where its arrays (``8 (N+1)(2 n_q + n_xi + n_u)`` bytes a run: the kernel's
+    state and input, and the plant state copied out) would exceed ``max_batch_bytes``
+    (256 MiB: 33 Tilthex runs of 20 000 steps). Peak memory is that of one batch plus
+    what the reducer keeps; with ``scheduler``, of at most twice the workers' threads
+    in batches. Each run is computed on its own, so what the reducer sees does not
+    depend on ``batch_size`` or on where the batches ran.
+
+    ``reference`` is anything :meth:`ClosedLoopSystem.reference_stages` takes; it is
+    evaluated here, once, and only the stage array travels. ``scheduler`` is the
+    address of a dask.distributed scheduler (``"tcp://host:8786"``) or a
+    ``distributed.Client``; ``None`` runs in this process. ``advance(n)`` is called as
+    batches finish (for progress bars). A Ctrl-C swallowed by a C extension is raised
+    again between batches (:func:`sensitube.core.interrupts.checkpoint`).
+
+    Example: count the runs whose first state stays below 1 without keeping them::
+
+        inside = [0]
+        def count(start, q, u):
+            inside[0] += int(np.all(q[:, :, 0] < 1.0, axis=1).sum())
+        reduce_batches(system, runs, reference, dt, n_steps, count)
+
+    Raises
+    ------
+    DivergenceError
+        For the first diverging batch; ``sample`` is the run's index in
+        ``perturbations``.
+    """
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)):
+        raise TypeError(f"batch_size must be an integer, got {type(batch_size).__name__}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    run_bytes = 8 * (n_steps + 1) * (2 * system.n_q + system.n_xi + system.n_u)
+    batch_size = int(max(1, min(batch_size, max_batch_bytes // run_bytes)))
+    stages = system.reference_stages(reference, dt, n_steps)
+    bounds = [(i, min(i + batch_size, len(perturbations)))
+              for i in range(0, len(perturbations), batch_size)]
+    interrupts.checkpoint()
+    if scheduler:
+        from ._distributed import iterate_batches
+
+        for index, (q, u) in iterate_batches(simulate_rows, system, perturbations, bounds,
+                                             stages, dt, n_steps, advance, scheduler):
+            reducer(bounds[index][0], q, u)
+        return
+    for start, stop in bounds:
+        runs = perturbations.rows(start, stop)
+        q, u = simulate_rows(system, runs.q0, runs.p, runs.p_controller, stages, dt, n_steps,
+                             start)
+        advance(stop - start)
+        interrupts.checkpoint()
+        reducer(start, q, u)
+
+
+def simulate_batches(
+    system: ClosedLoopSystem,
+    perturbations: Perturbations,
+    reference,
+    dt: float,
+    n_steps: int,
+    batch_size: int = 250,
+    scheduler=None,
+    advance: Callable[[int], None] = lambda n: None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Simulate every run; returns ``q (B, N+1, n_q)`` and ``u (B, N+1, n_u)``.
+
+    :func:`reduce_batches` with the reducer that keeps every run (memory O(B)); see it
+    for the arguments and errors. Prefer it with a reducer of your own for large B.
+    """
+    q = np.empty((len(perturbations), n_steps + 1, system.n_q))
+    u = np.empty((len(perturbations), n_steps + 1, system.n_u))
+
+    def keep(start, q_batch, u_batch):
+        q[start:start + len(q_batch)] = q_batch
+        u[start:start + len(u_batch)] = u_batch
+
+    reduce_batches(system, perturbations, reference, dt, n_steps, keep, batch_size=batch_size,
+                   scheduler=scheduler, advance=advance)
+    return q, u
+
+
+def simulate_rows(system: ClosedLoopSystem, q0, p, p_controller, stages, dt, n_steps,
+                  offset: int = 0):
+    """One batch: ``q (b, N+1, n_q)``, ``u (b, N+1, n_u)`` from arrays only (this is what
+    a dask worker runs). A divergence names the run as ``offset`` + its row."""
+    q0 = np.atleast_2d(q0)
+    x0 = np.hstack([q0, np.zeros((q0.shape[0], system.n_xi))])
+    try:
+        x, u = system.simulate_stages(x0, p, p_controller, stages, dt, n_steps)
+    except DivergenceError as error:
+        raise DivergenceError(error.step, error.time, offset + (error.sample or 0),
+                              error.quantity) from None
+    return np.ascontiguousarray(x[..., : system.n_q]), u

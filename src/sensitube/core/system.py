@@ -1,0 +1,790 @@
+r"""The closed loop of a robot and its controller, and its sensitivities (paper Sect. II).
+
+A robot :math:`\dot q = f(q, u, p)` (eq. 1) runs a controller with internal state
+:math:`\xi` (eq. 3),
+
+.. math::
+
+    \dot\xi = g(q, \xi, r, p_n), \qquad u = h(q, \xi, r, p_n),
+
+which tracks a reference :math:`r(t)` using the *nominal* parameters :math:`p_n`.
+The closed loop is :math:`\dot x = F(x, r, p, p_n)` with :math:`x = (q, \xi)`.
+
+Sensitivities
+-------------
+With :math:`\gamma = (p, q_0)` the uncertain quantities, the sensitivity
+:math:`S = \partial x / \partial \gamma = [\Pi\ \Psi; \Pi_\xi\ \Psi_\xi]` obeys the
+variational equations (eqs. 5, 8, 12)
+
+.. math::
+
+    \dot S = \frac{\partial F}{\partial x} S + \frac{\partial F}{\partial p} [I\ 0],
+    \qquad S(0) = \begin{bmatrix} 0 & I \\ 0 & 0 \end{bmatrix},
+
+and the input sensitivities are :math:`[\Theta\ \Phi] = \partial h/\partial x\, S`
+(eqs. 5 and 10). Only the plant's parameters are differentiated: the controller keeps
+:math:`p_n`.
+
+Discretisation
+--------------
+Both the closed loop and the variational equations are integrated with the classical
+fixed-step RK4, stage by stage, with the Jacobians evaluated at the nominal stage
+points. For an explicit Runge-Kutta scheme this *is* the derivative of the discrete
+map :math:`x_{k+1} = \Phi_{RK4}(x_k)`, so :meth:`ClosedLoopSystem.propagate` returns
+the exact sensitivities of :meth:`ClosedLoopSystem.simulate` at the same ``dt`` (up to
+round-off), not an approximation of them.
+
+The reference enters at the RK4 stage times :math:`t_k, t_k + dt/2, t_k + dt`. A
+callable reference is evaluated exactly there (through its vectorised
+``sample(times) -> (len(times), n_r)`` method when it has one, as
+:class:`~sensitube.robots.tilthex.reference.PoseReference` does, else by tracing ``r(t)`` with
+CasADi); a sampled reference ``(N+1, n_r)`` is interpolated linearly between samples
+for the midpoint stages.
+
+Evaluation
+----------
+:meth:`ClosedLoopSystem.propagate` and :meth:`ClosedLoopSystem.simulate` run, by
+default, through C kernels generated from the traced closed loop and compiled once
+(cached by content hash, see :mod:`sensitube._engine.codegen`): one call per trajectory or
+batch, parameter-only work hoisted out of the time loop, forward-mode sensitivities
+vectorised over the tracked columns, simulations vectorised over samples. They compute
+the same RK4 maps as the CasADi functions below (:attr:`step_function`,
+:meth:`propagation_function`, ...), which stay symbolic so that they can be embedded
+in CasADi graphs and differentiated. Without a C compiler, or for closed loops that
+only trace with ``MX``, the evaluation falls back to those CasADi functions, with one
+warning line. Both paths raise :class:`DivergenceError` at the first non-finite state,
+input or sensitivity.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from .._engine import codegen as _codegen
+from ._checks import (
+    as_batch,
+    as_count,
+    as_finite_array,
+    as_positive_float,
+    as_vector,
+    check_names,
+)
+from .trajectory import Trajectory
+
+__all__ = ["ClosedLoopSystem", "DivergenceError", "stage_times"]
+
+#: Serialises building and loading kernels (dask workers call from several threads).
+_KERNEL_LOCK = threading.RLock()
+
+
+class DivergenceError(RuntimeError):
+    """The closed loop produced a non-finite state, input or sensitivity.
+
+    Attributes
+    ----------
+    step : int
+        Index of the first grid time with a non-finite value.
+    time : float
+        The corresponding time in seconds.
+    sample : int or None
+        Batch index of the first diverging sample, for batched simulations.
+    quantity : str
+        What was not finite first at that step: ``"state"``, ``"input"``, ``"state
+        sensitivity"`` or ``"input sensitivity"``.
+    """
+
+    def __init__(self, step: int, time: float, sample: int | None = None,
+                 quantity: str = "state"):
+        self.step, self.time, self.sample, self.quantity = step, time, sample, quantity
+        where = "" if sample is None else f" for sample {sample}"
+        super().__init__(
+            f"closed loop diverged{where}: non-finite {quantity} at step {step} "
+            f"(t = {time:.4g} s)"
+        )
+
+    def __reduce__(self):  # picklable, e.g. raised on a dask worker
+        return type(self), (self.step, self.time, self.sample, self.quantity)
+
+
+def _first_non_finite(fields: dict, dt: float, batched: bool) -> DivergenceError | None:
+    """The :class:`DivergenceError` of the earliest non-finite value in ``fields``
+    (name -> array ``(B, N+1, ...)``, in the order of precedence at a step), or ``None``."""
+    first = None
+    for quantity, array in fields.items():
+        bad = ~np.all(np.isfinite(array.reshape(array.shape[0], array.shape[1], -1)), axis=2)
+        if not bad.any():
+            continue
+        steps = np.where(bad.any(axis=0))[0]
+        step = int(steps[0])
+        sample = int(np.flatnonzero(bad[:, step])[0])
+        if first is None or (step, sample) < first[:2]:
+            first = (step, sample, quantity)
+    if first is None:
+        return None
+    step, sample, quantity = first
+    return DivergenceError(step, step * dt, sample if batched else None, quantity)
+
+
+def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Grid times ``t_k = k dt`` (``N+1``) and RK4 midpoint times ``t_k + dt/2`` (``N``)."""
+    grid = dt * np.arange(n_steps + 1)
+    return grid, grid[:-1] + 0.5 * dt
+
+
+def _column(name: str, value, size: int, kind) -> ca.SX | ca.MX:
+    """Check a user callable's return value and make it a column of ``size`` entries."""
+    if isinstance(value, (list, tuple)):
+        value = ca.vertcat(*value)
+    if isinstance(value, np.ndarray) or isinstance(value, (int, float)):
+        value = kind(ca.DM(value))
+    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        raise TypeError(f"{name} must return a CasADi column vector, got {type(value).__name__}")
+    if value.numel() != size or (value.shape[1] != 1 and value.shape[0] != 1):
+        raise ValueError(f"{name} must return a vector of length {size}, got shape {value.shape}")
+    return ca.reshape(value, size, 1)
+
+
+def _call(function, *args):
+    """Call a Python callable or a casadi.Function with CasADi arguments."""
+    if isinstance(function, ca.Function):
+        result = function(*args)
+        return result[0] if isinstance(result, (list, tuple)) else result
+    return function(*args)
+
+
+class ClosedLoopSystem:
+    r"""A robot (eq. 1) in closed loop with its controller (eq. 3).
+
+    Parameters
+    ----------
+    dynamics : callable ``(q, u, p) -> dq/dt``
+        The robot, eq. (1). Takes and returns CasADi column vectors.
+    control : callable ``(q, xi, r, p_n) -> u``
+        The control law ``h``; ``p_n`` is the controller's nominal parameter vector.
+    n_q, n_u, n_p, n_r : int
+        Sizes of the state, input, parameter vector and reference.
+    controller_dynamics : callable ``(q, xi, r, p_n) -> dxi/dt``, optional
+        The controller's internal dynamics ``g`` (e.g. integral action); required
+        when ``n_xi > 0``.
+    n_xi : int
+        Size of the controller state.
+    state_names, input_names, parameter_names : sequence of str, optional
+        Names used in figures and error messages.
+    compile : bool, optional
+        How :meth:`propagate` and :meth:`simulate` evaluate: ``True`` through generated
+        C kernels, compiled once and cached by content hash (see
+        :mod:`sensitube._engine.codegen`; if that is impossible, a one-line
+        :class:`~sensitube._engine.codegen.KernelsRequired`, a ``ValueError``), ``False``
+        through CasADi's virtual machine. ``None`` (default) takes
+        ``SENSITUBE_COMPILE`` (``1`` or ``0``) from the environment, else uses the
+        kernels when a C compiler is found and the closed loop traces with ``SX``, and
+        CasADi otherwise, saying why in one warning line on stderr (once per process).
+        The CasADi functions (:attr:`step_function`, ...) are never replaced.
+
+    Notes
+    -----
+    The callables may be Python functions of CasADi symbols or ``casadi.Function``
+    objects. They are traced once with ``casadi.SX`` symbols (falling back to ``MX``).
+    The kernels are built (or loaded from the cache) on the first ``propagate`` or
+    ``simulate``; ``compile`` is read then. Systems pickle (e.g. to dask workers) as
+    their sizes, names and the traced ``closed_loop`` and ``control_law``.
+    """
+
+    def __init__(
+        self,
+        dynamics: Callable,
+        control: Callable,
+        n_q: int,
+        n_u: int,
+        n_p: int,
+        n_r: int,
+        controller_dynamics: Callable | None = None,
+        n_xi: int = 0,
+        state_names=None,
+        input_names=None,
+        parameter_names=None,
+        compile: bool | None = None,
+    ):
+        self.n_q = as_count("n_q", n_q)
+        self.n_u = as_count("n_u", n_u)
+        self.n_p = as_count("n_p", n_p, minimum=0)
+        self.n_r = as_count("n_r", n_r, minimum=0)
+        self.n_xi = as_count("n_xi", n_xi, minimum=0)
+        for name, value in (("dynamics", dynamics), ("control", control)):
+            if not callable(value):
+                raise TypeError(f"{name} must be callable or a casadi.Function")
+        if self.n_xi > 0 and controller_dynamics is None:
+            raise ValueError(f"controller_dynamics is required when n_xi = {self.n_xi} > 0")
+        if controller_dynamics is not None and not callable(controller_dynamics):
+            raise TypeError("controller_dynamics must be callable or a casadi.Function")
+        self.state_names = check_names("state_names", state_names, self.n_q, "q")
+        self.input_names = check_names("input_names", input_names, self.n_u, "u")
+        self.parameter_names = check_names("parameter_names", parameter_names, self.n_p, "p")
+        if compile is None:
+            compile = _codegen.compile_setting()
+        #: ``True``, ``False`` or ``None`` (automatic), as requested (see above).
+        self.compile = None if compile is None else bool(compile)
+        try:
+            self._build(dynamics, control, controller_dynamics, ca.SX)
+        except (TypeError, ValueError):
+            raise
+        except Exception:  # an MX-only construct in a user callable
+            try:
+                self._build(dynamics, control, controller_dynamics, ca.MX)
+            except (TypeError, ValueError):
+                raise
+            except Exception as error:
+                raise self._size_error(dynamics, control, controller_dynamics, error) from error
+
+    # ------------------------------------------------------------------ symbolic model
+    @property
+    def n_x(self) -> int:
+        """Size of the closed-loop state ``x = (q, xi)``."""
+        return self.n_q + self.n_xi
+
+    @property
+    def n_gamma(self) -> int:
+        """Number of uncertain quantities ``gamma = (p, q0)``."""
+        return self.n_p + self.n_q
+
+    def _build(self, dynamics, control, controller_dynamics, kind):
+        q, xi = kind.sym("q", self.n_q), kind.sym("xi", self.n_xi)
+        r, p, p_n = kind.sym("r", self.n_r), kind.sym("p", self.n_p), kind.sym("p_n", self.n_p)
+        u = _column("control", _call(control, q, xi, r, p_n), self.n_u, kind)
+        qdot = _column("dynamics", _call(dynamics, q, u, p), self.n_q, kind)
+        if self.n_xi:
+            xidot = _column(
+                "controller_dynamics", _call(controller_dynamics, q, xi, r, p_n), self.n_xi, kind
+            )
+        else:
+            xidot = kind(0, 1)
+        x = ca.vertcat(q, xi)
+        rhs = ca.vertcat(qdot, xidot)
+        #: ``F(x, r, p, p_n) -> dx/dt``: the closed loop.
+        self.closed_loop = ca.Function("closed_loop", [x, r, p, p_n], [rhs],
+                                       ["x", "r", "p", "p_n"], ["xdot"])
+        #: ``h(x, r, p_n) -> u``: the control law.
+        self.control_law = ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"], ["u"])
+        self._kind = kind
+
+    def _size_error(self, dynamics, control, controller_dynamics, error: Exception):
+        """A ``ValueError`` naming the size that is too small for a callable that reads
+        beyond one of its arguments (found by tracing it again with that argument
+        enlarged); ``error`` itself when no single size explains the failure."""
+        sizes = {"q": ("n_q", self.n_q), "xi": ("n_xi", self.n_xi), "r": ("n_r", self.n_r),
+                 "p": ("n_p", self.n_p), "u": ("n_u", self.n_u)}
+        callables = (("control", control, ("q", "xi", "r", "p")),
+                     ("dynamics", dynamics, ("q", "u", "p")),
+                     ("controller_dynamics", controller_dynamics, ("q", "xi", "r", "p")))
+        for kind in (ca.SX, ca.MX):
+            for name, function, arguments in callables:
+                if function is None:
+                    continue
+
+                def traces(enlarged=None):
+                    symbols = [kind.sym(a, sizes[a][1] + (64 if a == enlarged else 0))
+                               for a in arguments]
+                    try:
+                        _call(function, *symbols)
+                    except Exception:
+                        return False
+                    return True
+
+                if traces():
+                    continue
+                for argument in arguments:
+                    if traces(argument):
+                        size, value = sizes[argument]
+                        detail = str(error).strip().splitlines()[-1][:200]
+                        return ValueError(
+                            f"{size} = {value} is too small for {name}: it reads beyond its "
+                            f"argument {argument} of length {value} ({detail})")
+        return error
+
+    def _symbols(self):
+        kind = self._kind
+        return (kind.sym("x", self.n_x), kind.sym("r", self.n_r), kind.sym("p", self.n_p),
+                kind.sym("p_n", self.n_p))
+
+    @cached_property
+    def _control_jacobian(self) -> ca.Function:
+        """``(x, r, p_n) -> (u, du/dx)``."""
+        x, r, _, p_n = self._symbols()
+        u = self.control_law(x, r, p_n)
+        return ca.Function("control_jacobian", [x, r, p_n], [u, ca.jacobian(u, x)])
+
+    @cached_property
+    def _variational(self) -> ca.Function:
+        """``(x, S, r, p, p_n) -> (dx/dt, dS/dt)``: dS/dt = F_x S + F_p [I 0] (eqs. 5, 8, 12)."""
+        x, r, p, p_n = self._symbols()
+        rhs = self.closed_loop(x, r, p, p_n)
+        S = self._kind.sym("S", self.n_x, self.n_gamma)
+        dS = ca.mtimes(ca.jacobian(rhs, x), S)
+        if self.n_p:
+            dS[:, : self.n_p] += ca.jacobian(rhs, p)
+        return ca.Function("variational", [x, S, r, p, p_n], [rhs, dS])
+
+    def _rk4(self, rhs, state, stage_refs, dt):
+        """One classical RK4 step of ``rhs(state, r)`` with the given stage references."""
+        r0, rm, r1 = stage_refs
+        k1 = rhs(state, r0)
+        k2 = rhs([s + 0.5 * dt * k for s, k in zip(state, k1)], rm)
+        k3 = rhs([s + 0.5 * dt * k for s, k in zip(state, k2)], rm)
+        k4 = rhs([s + dt * k for s, k in zip(state, k3)], r1)
+        return [
+            s + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d)
+            for s, a, b, c, d in zip(state, k1, k2, k3, k4)
+        ]
+
+    def _stage_symbols(self):
+        kind = self._kind
+        rr = kind.sym("rr", 3 * self.n_r)
+        refs = (rr[: self.n_r], rr[self.n_r : 2 * self.n_r], rr[2 * self.n_r :])
+        return rr, refs, kind.sym("p", self.n_p), kind.sym("p_n", self.n_p), kind.sym("dt")
+
+    @cached_property
+    def step_function(self) -> ca.Function:
+        """``(x, rr, p, p_n, dt) -> x_next``: one RK4 step of the closed loop.
+
+        ``rr = [r(t_k); r(t_k + dt/2); r(t_k + dt)]`` stacks the stage references.
+        """
+        x = self._kind.sym("x", self.n_x)
+        rr, refs, p, p_n, dt = self._stage_symbols()
+        (x_next,) = self._rk4(lambda s, r: [self.closed_loop(s[0], r, p, p_n)], [x], refs, dt)
+        return self._finish(ca.Function("rk4_step", [x, rr, p, p_n, dt], [x_next],
+                                        ["x", "rr", "p", "p_n", "dt"], ["x_next"]))
+
+    @cached_property
+    def sensitivity_step_function(self) -> ca.Function:
+        """``(x, S, rr, p, dt) -> (x_next, S_next)``: RK4 of the closed loop and eqs. (5, 8, 12).
+
+        The controller is at the nominal parameters, ``p_n = p`` (Sect. II).
+        """
+        x, S = self._kind.sym("x", self.n_x), self._kind.sym("S", self.n_x, self.n_gamma)
+        rr, refs, p, _, dt = self._stage_symbols()
+
+        def rhs(state, r):
+            return list(self._variational(state[0], state[1], r, p, p))
+
+        x_next, S_next = self._rk4(rhs, [x, S], refs, dt)
+        return self._finish(ca.Function("rk4_sensitivity_step", [x, S, rr, p, dt],
+                                        [x_next, S_next], ["x", "S", "rr", "p", "dt"],
+                                        ["x_next", "S_next"]))
+
+    @cached_property
+    def input_function(self) -> ca.Function:
+        """``(x, S, r, p_n) -> (u, [Theta Phi])`` on the grid (eqs. 5 and 10)."""
+        x, S = self._kind.sym("x", self.n_x), self._kind.sym("S", self.n_x, self.n_gamma)
+        r, p_n = self._kind.sym("r", self.n_r), self._kind.sym("p_n", self.n_p)
+        u, du_dx = self._control_jacobian(x, r, p_n)
+        return self._finish(ca.Function("input_sensitivity", [x, S, r, p_n],
+                                        [u, ca.mtimes(du_dx, S)]))
+
+    def _finish(self, function: ca.Function) -> ca.Function:
+        if self._kind is ca.SX and not function.is_a("SXFunction"):
+            function = function.expand()
+        return function
+
+    # ------------------------------------------------------------------ kernels
+    _TRANSIENT = ("step_function", "sensitivity_step_function", "input_function",
+                  "_control_jacobian", "_variational", "_program", "_simulation_kernel",
+                  "_sensitivity_kernels", "_seeds", "_kernel_error")
+
+    def __getstate__(self):
+        """Picklable (for dask): sizes, names and the traced ``closed_loop`` and
+        ``control_law``; derived and compiled evaluators are rebuilt (kernels loaded
+        from the cache, or compiled) where the object is unpickled."""
+        return {key: value for key, value in self.__dict__.items()
+                if key not in self._TRANSIENT}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    @property
+    def uses_kernels(self) -> bool:
+        """Whether :meth:`propagate` and :meth:`simulate` run through the C kernels
+        (builds them on first use; see ``compile``)."""
+        return self._kernel_program() is not None
+
+    def _kernel_program(self):
+        """The instruction list of the closed loop for the kernels, or ``None``."""
+        if "_program" in self.__dict__:
+            return self._program
+        with _KERNEL_LOCK:
+            if "_program" not in self.__dict__:
+                self._program = self._build_kernels()
+        return self._program
+
+    def _build_kernels(self):
+        program = None
+        if self.compile is not False:
+            try:
+                if self._kind is not ca.SX:
+                    raise _codegen.KernelUnavailable("the closed loop only traces with MX")
+                _codegen.find_compiler()  # raises when there is none
+                program = _codegen.StageProgram.from_closed_loop(
+                    self.closed_loop, self.control_law, self.n_x, self.n_r, self.n_p, self.n_u)
+                # Compile the simulation kernel now, so a failure falls back here.
+                self._simulation_kernel = _codegen.SimulationKernel(program)
+            except _codegen.KernelUnavailable as error:
+                self._kernel_error = str(error)
+                self._without_kernels(error)
+                program = None
+        return program
+
+    def _without_kernels(self, error: Exception) -> None:
+        """Evaluate through CasADi instead of the kernels: an error when they were
+        required (``compile=True``), else one warning line."""
+        if self.compile:
+            raise _codegen.KernelsRequired(
+                f"compile=True (or SENSITUBE_COMPILE=1) needs the C kernels, but {error}"
+            ) from None
+        _codegen.warn_once(f"evaluating through CasADi's virtual machine, much slower than "
+                           f"the C kernels: {error}")
+
+    def _sensitivity_kernel(self, columns: int, parameter_columns: int):
+        """The kernel for this column layout, or ``None`` (then CasADi evaluates)."""
+        kernels = self.__dict__.setdefault("_sensitivity_kernels", {})
+        key = (columns, parameter_columns)
+        if key not in kernels:
+            with _KERNEL_LOCK:
+                if key not in kernels:
+                    try:
+                        kernels[key] = _codegen.SensitivityKernel(self._program, self.n_q, *key)
+                    except _codegen.KernelUnavailable as error:
+                        self._without_kernels(error)
+                        kernels[key] = None
+        return kernels[key]
+
+    def simulation_function(self, n_steps: int) -> ca.Function:
+        """``(x0, RR, p, p_n, dt) -> X``: ``n_steps`` RK4 steps, ``X`` is ``n_x x N``.
+
+        ``RR`` is ``3 n_r x N`` (see :meth:`reference_stages`); ``p``, ``p_n`` and ``dt``
+        are held over the horizon, so the function maps cleanly over a batch.
+        """
+        steps = self.step_function.mapaccum("simulate_steps", n_steps)
+        x0, RR = ca.MX.sym("x0", self.n_x), ca.MX.sym("RR", 3 * self.n_r, n_steps)
+        p, p_n, dt = ca.MX.sym("p", self.n_p), ca.MX.sym("p_n", self.n_p), ca.MX.sym("dt")
+        return ca.Function("simulate", [x0, RR, p, p_n, dt], [steps(x0, RR, p, p_n, dt)],
+                           ["x0", "RR", "p", "p_n", "dt"], ["X"])
+
+    def propagation_function(self, n_steps: int) -> ca.Function:
+        """``(x0, S0, RR, p, dt) -> (X, S)``: the nominal and its sensitivities over
+        ``n_steps``; ``S`` stacks the ``n_x x n_gamma`` blocks horizontally.
+
+        Works with ``casadi.MX`` arguments, so a planner can differentiate through it.
+        """
+        steps = self.sensitivity_step_function.mapaccum("propagate_steps", n_steps, 2)
+        x0, S0 = ca.MX.sym("x0", self.n_x), ca.MX.sym("S0", self.n_x, self.n_gamma)
+        RR, p, dt = ca.MX.sym("RR", 3 * self.n_r, n_steps), ca.MX.sym("p", self.n_p), ca.MX.sym("dt")
+        return ca.Function("propagate", [x0, S0, RR, p, dt], steps(x0, S0, RR, p, dt),
+                           ["x0", "S0", "RR", "p", "dt"], ["X", "S"])
+
+    # ------------------------------------------------------------------ references
+    def reference_stages(self, reference, dt: float, n_steps: int) -> np.ndarray:
+        """Stage references ``(N, 3 n_r)``: rows ``[r(t_k), r(t_k + dt/2), r(t_k + dt)]``.
+
+        ``reference`` is a callable ``r(t)`` (CasADi or float in, length-``n_r`` out),
+        an ``(N+1, n_r)`` array of samples, linearly interpolated at midpoints, or an
+        ``(N, 3 n_r)`` array of stage references (the result of this method), returned
+        as it is. :meth:`propagate` and :meth:`simulate` take all three; evaluating a
+        callable once and passing its stages saves that time in repeated calls.
+        """
+        grid, mid = stage_times(dt, n_steps)
+        if not callable(reference):
+            array = np.asarray(reference)
+            if array.shape == (n_steps, 3 * self.n_r) and array.shape != (n_steps + 1, self.n_r):
+                return np.ascontiguousarray(as_finite_array("reference", array))
+        if callable(reference):
+            values = self._evaluate_reference(reference, np.concatenate([grid, mid]))
+            on_grid, at_mid = values[: n_steps + 1], values[n_steps + 1 :]
+        else:
+            on_grid = as_finite_array("reference", reference)
+            if on_grid.ndim == 1 and self.n_r == 1:
+                on_grid = on_grid[:, None]
+            if on_grid.shape != (n_steps + 1, self.n_r):
+                raise ValueError(
+                    f"reference samples must have shape (n_steps+1, n_r) = "
+                    f"({n_steps + 1}, {self.n_r}), or stage references (n_steps, 3 n_r) = "
+                    f"({n_steps}, {3 * self.n_r}), got {on_grid.shape}"
+                )
+            at_mid = 0.5 * (on_grid[:-1] + on_grid[1:])
+        return np.ascontiguousarray(np.hstack([on_grid[:-1], at_mid, on_grid[1:]]))
+
+    def _evaluate_reference(self, reference, times: np.ndarray) -> np.ndarray:
+        sample = getattr(reference, "sample", None)
+        if callable(sample):  # a vectorised numeric evaluation, e.g. PoseReference.sample
+            values = np.asarray(sample(times), dtype=float)
+            if values.shape != (times.size, self.n_r):
+                raise ValueError(f"reference.sample(times) must return shape "
+                                 f"({times.size}, {self.n_r}), got {values.shape}")
+            return self._finite_reference(values, times)
+        t = ca.SX.sym("t")
+        try:
+            symbolic = reference(t)
+        except Exception:  # not CasADi-traceable: evaluate it at each stage time
+            values = [np.asarray(reference(float(ti)), dtype=float).reshape(-1) for ti in times]
+            if any(v.size != self.n_r for v in values):
+                raise ValueError(f"reference(t) must return {self.n_r} values") from None
+            values = np.array(values)
+        else:
+            expr = _column("reference", symbolic, self.n_r, ca.SX)
+            function = ca.Function("reference", [t], [expr]).map(times.size)
+            values = np.array(function(times[None, :])).T
+        return self._finite_reference(values, times)
+
+    @staticmethod
+    def _finite_reference(values: np.ndarray, times: np.ndarray) -> np.ndarray:
+        if not np.all(np.isfinite(values)):
+            bad = int(np.argmax(~np.all(np.isfinite(values), axis=1)))
+            raise ValueError(f"reference(t) is not finite at t = {times[bad]:.4g} s")
+        return values
+
+    # ------------------------------------------------------------------ evaluation
+    def _check_horizon(self, dt, n_steps):
+        return as_positive_float("dt", dt), as_count("n_steps", n_steps)
+
+    @staticmethod
+    def _check_divergence(fields: dict, dt: float, batched: bool = False):
+        """Raise :class:`DivergenceError` at the first non-finite value of ``fields``
+        (quantity -> array ``(B, N+1, ...)``)."""
+        error = _first_non_finite(fields, dt, batched)
+        if error is not None:
+            raise error
+
+    def _selection(self, name: str, value, size: int) -> np.ndarray:
+        """Indices ``0 <= i < size`` from ``None`` (all), a boolean mask or indices."""
+        if value is None:
+            return np.arange(size)
+        array = np.asarray(value)
+        if array.dtype == bool:
+            if array.shape != (size,):
+                raise ValueError(f"{name} as a mask must have shape ({size},), got {array.shape}")
+            return np.flatnonzero(array)
+        if array.size and not np.issubdtype(array.dtype, np.integer):
+            raise TypeError(f"{name} must be None, a boolean mask of length {size} or "
+                            f"indices, got {array.dtype} values")
+        indices = np.unique(array.astype(int).reshape(-1))
+        if indices.size and (indices[0] < 0 or indices[-1] >= size):
+            raise ValueError(f"{name} indices must lie in [0, {size}), got {indices.tolist()}")
+        return indices
+
+    def propagate(self, q0, p, reference, dt: float, n_steps: int, *, parameters=None,
+                  initial_states=None) -> Trajectory:
+        """Integrate the nominal closed loop and all its sensitivities (eqs. 5, 8-12).
+
+        Parameters
+        ----------
+        q0 : array (n_q,)
+            Nominal initial state; the controller state starts at zero.
+        p : array (n_p,)
+            Nominal parameters, used by both the plant and the controller.
+        reference : callable, array (N+1, n_r) or stage array (N, 3 n_r)
+            The reference ``r(t)`` (see :meth:`reference_stages`).
+        dt : float
+            RK4 step in seconds.
+        n_steps : int
+            Number of steps ``N``.
+        parameters, initial_states : boolean mask, indices or None, keyword-only
+            Which columns of ``Pi`` (parameters) and ``Psi`` (initial-state
+            components) to compute; ``None`` (default) means all. The other columns of
+            ``Pi, Pi_xi, Theta`` and ``Psi, Psi_xi, Phi`` are returned as zeros
+            (including ``Psi(0)``). Tubes over bounds that are zero outside the tracked
+            columns are unchanged, so ``parameters=bounds_p > 0`` and
+            ``initial_states=bounds_q0 > 0`` make a tube computation cheaper.
+
+        Returns
+        -------
+        Trajectory
+            With ``Pi (N+1, n_q, n_p)``, ``Psi (N+1, n_q, n_q)``, ``Theta (N+1, n_u, n_p)``,
+            ``Phi (N+1, n_u, n_q)``, ``Pi_xi``, ``Psi_xi``; ``Pi(0) = 0``, ``Psi(0) = I``.
+
+        Raises
+        ------
+        DivergenceError
+            When the state, the input or a tracked sensitivity becomes non-finite; it
+            names the step and which of them.
+        """
+        dt, n_steps = self._check_horizon(dt, n_steps)
+        q0 = as_vector("q0", q0, self.n_q)
+        p = as_vector("p", p, self.n_p)
+        columns_p = self._selection("parameters", parameters, self.n_p)
+        columns_q = self._selection("initial_states", initial_states, self.n_q)
+        stages = self.reference_stages(reference, dt, n_steps)
+        x0 = np.concatenate([q0, np.zeros(self.n_xi)])
+        kernel = None
+        if self._kernel_program() is not None:
+            kernel = self._sensitivity_kernel(columns_p.size + columns_q.size, columns_p.size)
+        if kernel is not None:
+            fields = self._propagate_kernel(kernel, x0, p, stages, dt, n_steps, columns_p,
+                                            columns_q)
+        else:
+            fields = self._propagate_casadi(x0, p, stages, dt, n_steps, columns_p, columns_q)
+        return Trajectory(
+            t=dt * np.arange(n_steps + 1), p=p, p_controller=p,
+            state_names=self.state_names, input_names=self.input_names,
+            parameter_names=self.parameter_names, reference_stages=stages, **fields,
+        )
+
+    def _propagate_kernel(self, kernel, x0, p, stages, dt, n_steps, columns_p,
+                          columns_q) -> dict:
+        n_q, n_p, n_xi, n_u, n_x = self.n_q, self.n_p, self.n_xi, self.n_u, self.n_x
+        key = (columns_p.tobytes(), columns_q.tobytes())
+        seeds = self.__dict__.setdefault("_seeds", {}).get(key)
+        if seeds is None:
+            seeds = self._seeds[key] = _codegen.Seeds(columns_p, columns_q, n_x, n_p)
+        steps = n_steps + 1
+        shapes = dict(q=(steps, n_x), u=(steps, n_u), Pi=(steps, n_q, n_p),
+                      Psi=(steps, n_q, n_q), Pi_xi=(steps, n_xi, n_p), Psi_xi=(steps, n_xi, n_q),
+                      Theta=(steps, n_u, n_p), Phi=(steps, n_u, n_q))
+        # One allocation for all outputs: repeated calls reuse the same block of memory
+        # instead of faulting in fresh pages for eight arrays each time.
+        offsets = [0]
+        for shape in shapes.values():
+            offsets.append(offsets[-1] + math.prod(shape))
+        block = np.empty(offsets[-1])
+        bad = kernel.run(x0, stages, p, dt, n_steps, seeds, block, offsets[:-1])
+        if bad == -2:
+            raise MemoryError("propagate: the kernel could not allocate its work space")
+        outputs = {name: block[a:b].reshape(shape) for (name, shape), a, b
+                   in zip(shapes.items(), offsets[:-1], offsets[1:])}
+        x = outputs.pop("q")
+        outputs.update(q=x[:, :n_q], xi=x[:, n_q:])
+        if bad >= 0:  # rows up to the bad step are written: name what went wrong there
+            self._check_divergence(self._divergence_fields(
+                {name: value[: bad + 1] for name, value in outputs.items()}), dt)
+            raise DivergenceError(bad, bad * dt)
+        return outputs
+
+    def _propagate_casadi(self, x0, p, stages, dt, n_steps, columns_p, columns_q) -> dict:
+        n_q, n_p = self.n_q, self.n_p
+        S0 = np.zeros((self.n_x, self.n_gamma))
+        S0[columns_q, n_p + columns_q] = 1.0
+        X, S = self.propagation_function(n_steps)(x0, S0, stages.T, p, dt)
+        x = np.vstack([x0, np.array(X).T])
+        S = np.concatenate(
+            [S0[None], np.array(S).reshape(self.n_x, n_steps, self.n_gamma).transpose(1, 0, 2)]
+        )
+        kept = np.zeros(self.n_gamma, dtype=bool)
+        kept[columns_p] = kept[n_p + columns_q] = True
+        S[:, :, ~kept] = 0.0
+        grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
+        inputs = self.input_function.map(n_steps + 1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            U, dU = inputs(x.T, ca.DM(S.transpose(1, 0, 2).reshape(self.n_x, -1)),
+                           grid_refs.T, p)
+        dU = np.array(dU).reshape(self.n_u, n_steps + 1, self.n_gamma).transpose(1, 0, 2)
+        fields = dict(
+            q=x[:, :n_q], xi=x[:, n_q:], u=np.array(U).T,
+            Pi=S[:, :n_q, :n_p], Psi=S[:, :n_q, n_p:],
+            Pi_xi=S[:, n_q:, :n_p], Psi_xi=S[:, n_q:, n_p:],
+            Theta=dU[:, :, :n_p], Phi=dU[:, :, n_p:],
+        )
+        self._check_divergence(self._divergence_fields(fields), dt)
+        return fields
+
+    @staticmethod
+    def _divergence_fields(fields: dict) -> dict:
+        """The arrays of a propagated trajectory by quantity, for
+        :meth:`_check_divergence` (a leading batch axis of 1)."""
+        x = np.concatenate([fields["q"], fields["xi"]], axis=1)
+        S = np.concatenate([fields[name].reshape(x.shape[0], -1)
+                            for name in ("Pi", "Psi", "Pi_xi", "Psi_xi")], axis=1)
+        dU = np.concatenate([fields["Theta"].reshape(x.shape[0], -1),
+                             fields["Phi"].reshape(x.shape[0], -1)], axis=1)
+        return {"state": x[None], "state sensitivity": S[None], "input": fields["u"][None],
+                "input sensitivity": dU[None]}
+
+    def simulate(self, q0, p, reference, dt: float, n_steps: int, p_controller=None,
+                 xi0=None) -> Trajectory:
+        """Simulate the nonlinear closed loop, plant at ``p`` and controller at ``p_controller``.
+
+        ``q0 (n_q,)`` or ``(B, n_q)`` and ``p (n_p,)`` or ``(B, n_p)`` (likewise
+        ``p_controller``, default ``p``) give a batch of ``B`` simulations, evaluated in
+        one call (vectorised over samples, over threads for large batches; see
+        ``SENSITUBE_THREADS``). Batched results carry a leading batch axis:
+        ``q (B, N+1, n_q)``, ``u (B, N+1, n_u)``. ``reference`` is as in
+        :meth:`propagate`.
+
+        Raises
+        ------
+        DivergenceError
+            When a state or an input becomes non-finite; it names the step, the sample
+            and which of the two.
+        """
+        dt, n_steps = self._check_horizon(dt, n_steps)
+        q0, batched_q = as_batch("q0", q0, self.n_q)
+        p, batched_p = as_batch("p", p, self.n_p)
+        if p_controller is None:
+            p_c, batched_c = p, batched_p
+        else:
+            p_c, batched_c = as_batch("p_controller", p_controller, self.n_p)
+        xi_0, batched_xi = as_batch("xi0", np.zeros(self.n_xi) if xi0 is None else xi0, self.n_xi)
+        sizes = {a.shape[0] for a in (q0, p, p_c, xi_0) if a.shape[0] > 1}
+        if len(sizes) > 1:
+            raise ValueError(f"batch sizes of q0, p, p_controller and xi0 disagree: {sorted(sizes)}")
+        batch = sizes.pop() if sizes else 1
+        batched = batched_q or batched_p or batched_c or batched_xi
+        stages = self.reference_stages(reference, dt, n_steps)
+        x0 = np.hstack([np.broadcast_to(q0, (batch, self.n_q)),
+                        np.broadcast_to(xi_0, (batch, self.n_xi))])
+        P = np.ascontiguousarray(np.broadcast_to(p, (batch, self.n_p)))
+        P_c = np.ascontiguousarray(np.broadcast_to(p_c, (batch, self.n_p)))
+        x, u = self.simulate_stages(x0, P, P_c, stages, dt, n_steps)
+        result = dict(q=x[..., : self.n_q], xi=x[..., self.n_q :], u=u, p=P, p_controller=P_c)
+        if not batched:
+            result = {key: value[0] for key, value in result.items()}
+        return Trajectory(t=dt * np.arange(n_steps + 1), state_names=self.state_names,
+                          input_names=self.input_names, parameter_names=self.parameter_names,
+                          **result)
+
+    def simulate_stages(self, x0, p, p_controller, stages, dt: float, n_steps: int):
+        """The batch core of :meth:`simulate`: ``x (B, N+1, n_x)`` and ``u (B, N+1, n_u)``.
+
+        ``x0 (B, n_x)`` (controller states included), ``p`` and ``p_controller``
+        ``(B, n_p)`` and the stage references ``(N, 3 n_r)`` of :meth:`reference_stages`;
+        no broadcasting. Campaigns call it to ship arrays, not reference objects.
+        """
+        dt, n_steps = self._check_horizon(dt, n_steps)
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        P = np.ascontiguousarray(p, dtype=float)
+        P_c = np.ascontiguousarray(p_controller, dtype=float)
+        stages = np.ascontiguousarray(stages, dtype=float)
+        batch = x0.shape[0]
+        if x0.shape != (batch, self.n_x) or P.shape != (batch, self.n_p) \
+                or P_c.shape != (batch, self.n_p) or stages.shape != (n_steps, 3 * self.n_r):
+            raise ValueError(
+                f"simulate_stages needs x0 (B, {self.n_x}), p and p_controller (B, {self.n_p}) "
+                f"and stages ({n_steps}, {3 * self.n_r}); got {x0.shape}, {P.shape}, "
+                f"{P_c.shape}, {stages.shape}")
+        if batch == 0:
+            return np.zeros((0, n_steps + 1, self.n_x)), np.zeros((0, n_steps + 1, self.n_u))
+        if self._kernel_program() is not None:
+            x, u, bad = self._simulation_kernel.run(x0, stages, P, P_c, dt, n_steps)
+            diverged = bad >= 0
+            if diverged.any():
+                step = int(bad[diverged].min())
+                sample = int(np.flatnonzero(bad == step)[0])
+                # Each run is written up to its own bad step: name what went wrong.
+                quantity = "state" if not np.isfinite(x[sample, step]).all() else "input"
+                raise DivergenceError(step, step * dt, sample if batch > 1 else None, quantity)
+            return x, u
+        simulation = self.simulation_function(n_steps)
+        if batch > 1:
+            simulation = simulation.map(batch, "thread", _codegen._threads(None))
+        X = np.array(simulation(x0.T, stages.T, P.T, P_c.T, dt))
+        x = np.concatenate([x0[:, None, :],
+                            X.reshape(self.n_x, batch, n_steps).transpose(1, 2, 0)], axis=1)
+        grid_refs = np.vstack([stages[:, : self.n_r], stages[-1:, 2 * self.n_r :]])
+        controls = self.control_law.map((n_steps + 1) * batch)
+        U = np.array(controls(x.reshape(-1, self.n_x).T, np.tile(grid_refs.T, (1, batch)),
+                              np.repeat(P_c, n_steps + 1, axis=0).T)).T
+        U = U.reshape(batch, n_steps + 1, self.n_u)
+        self._check_divergence({"state": x, "input": U}, dt, batched=batch > 1)
+        return x, U

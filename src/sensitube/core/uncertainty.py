@@ -1,0 +1,216 @@
+r"""The uncertainty of a closed loop: bounds on :math:`\gamma = (p, q_0)`, the set they
+describe, and the tubes they give (paper Sect. III, eqs. 13-18).
+
+:class:`Uncertainty` holds the bounds :math:`\Delta\gamma_{\max}` and the set over
+them (the ellipsoid of eq. 13 by default; a box or a superquadric of
+:mod:`sensitube.core.sets`), and maps the sensitivities of a :class:`Trajectory`
+(:math:`\Gamma = [\Pi\ \Psi]`, :math:`[\Theta\ \Phi]`, :math:`[\Pi_y\ \Psi_y]`) to
+state, input and output tubes with the set's support function (eq. 17 for the
+ellipsoid, :func:`sensitube.core.tubes.tube_radius`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import KW_ONLY, dataclass, field, replace
+
+import numpy as np
+
+from ._checks import as_finite_array, as_index, as_nonnegative_vector
+from .sets import Box, Ellipsoid, ProductSet, Superquadric, _as_exponent
+from .trajectory import OutputSensitivity, Trajectory
+
+__all__ = ["SET_KINDS", "Uncertainty"]
+
+#: A radius formula with the signature of :func:`sensitube.core.tubes.tube_radius`.
+Radius = Callable[..., np.ndarray]
+
+
+SET_KINDS = ("ellipsoid", "box", "superquadric")
+
+
+def _set_kind(name: str, kind) -> str:
+    if not isinstance(kind, str) or kind not in SET_KINDS:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, SET_KINDS))}, got {kind!r}")
+    return kind
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    r"""Bounds on the uncertain quantities, the set they describe, and the tubes it gives.
+
+    Parameters
+    ----------
+    parameter_bounds : array (n_p,)
+        :math:`\Delta p_{\max}` (>= 0; 0 for an exactly known parameter).
+    initial_state_bounds : array (n_q,)
+        :math:`\Delta q_{0,\max}` (>= 0).
+    include_initial_state : bool
+        Whether tubes include :math:`\Psi`. ``False`` gives the tubes of Fig. 2b
+        (parameters only). Sampling and worst cases always cover the full set.
+    set : {"ellipsoid", "box", "superquadric"}, keyword-only
+        The set of :math:`\Delta\gamma = (\Delta p, \Delta q_0)` with semi-axes
+        :math:`(\Delta p_{\max}, \Delta q_{0,\max})` (:mod:`sensitube.core.sets`): the paper's
+        ellipsoid (eq. 13, the default: every result is as before), the hyperbox of the
+        intervals, or the :math:`\ell_p` superquadric with exponent ``p``.
+    p : float, keyword-only
+        The superquadric's exponent (finite, >= 2); checked whatever ``set`` is.
+    initial_state_set : {"ellipsoid", "box", "superquadric"} or None, keyword-only
+        ``None`` (default): one set of kind ``set`` over all of γ. Otherwise the
+        parameters lie in a set of kind ``set`` and, independently, the initial state
+        in one of this kind (a :class:`~sensitube.ProductSet`): the radii add.
+
+    Notes
+    -----
+    :math:`\Gamma = [\Pi\ \Psi]` and, for the ellipsoid, :math:`W = \mathrm{diag}(\Delta
+    p_{\max}^2, \Delta q_{0,\max}^2)` (Sect. III, end). Every tube is the support
+    function of :attr:`tube_set` mapped by the sensitivities (eq. 17 for the ellipsoid).
+    """
+
+    parameter_bounds: np.ndarray
+    initial_state_bounds: np.ndarray
+    include_initial_state: bool = True
+    _: KW_ONLY
+    set: str = "ellipsoid"
+    p: float = 4.0
+    initial_state_set: str | None = None
+    _sets: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+
+        p = as_finite_array("parameter_bounds", self.parameter_bounds).reshape(-1)
+        q = as_finite_array("initial_state_bounds", self.initial_state_bounds).reshape(-1)
+        object.__setattr__(self, "parameter_bounds", as_nonnegative_vector("parameter_bounds", p, p.size))
+        object.__setattr__(self, "initial_state_bounds",
+                           as_nonnegative_vector("initial_state_bounds", q, q.size))
+        _set_kind("set", self.set)
+        if self.initial_state_set is not None:
+            _set_kind("initial_state_set", self.initial_state_set)
+        object.__setattr__(self, "p", _as_exponent(self.p))
+        object.__setattr__(self, "_sets", (self._make_set(True), self._make_set(False)))
+
+    def _make_set(self, full: bool):
+
+        def make(kind: str, semi_axes: np.ndarray):
+            if kind == "ellipsoid":
+                return Ellipsoid(semi_axes)
+            if kind == "box":
+                return Box(semi_axes)
+            return Superquadric(semi_axes, self.p)
+
+        if not full and not self.include_initial_state:
+            return make(self.set, self.parameter_bounds)
+        if self.initial_state_set is None:
+            return make(self.set, self.semi_axes)
+        return ProductSet(make(self.set, self.parameter_bounds),
+                          make(self.initial_state_set, self.initial_state_bounds))
+
+    @property
+    def n_p(self) -> int:
+        return self.parameter_bounds.size
+
+    @property
+    def n_q(self) -> int:
+        return self.initial_state_bounds.size
+
+    @property
+    def semi_axes(self) -> np.ndarray:
+        """:math:`\\Delta\\gamma_{\\max} = (\\Delta p_{\\max}, \\Delta q_{0,\\max})`."""
+        return np.concatenate([self.parameter_bounds, self.initial_state_bounds])
+
+    @property
+    def W(self) -> np.ndarray:
+        """Diagonal of the ellipsoid's W for the tubes (initial-state entries dropped when
+        excluded). It describes the set only for ``set="ellipsoid"``."""
+        if self.include_initial_state:
+            return self.semi_axes**2
+        return self.parameter_bounds**2
+
+    @property
+    def uncertainty_set(self):
+        """The set of the full :math:`\\Delta\\gamma = (\\Delta p, \\Delta q_0)`, for
+        :meth:`sample`, :meth:`worst_case` and :func:`sensitube.nonlinear_worst_case`."""
+        return self._sets[0]
+
+    @property
+    def tube_set(self):
+        """The set whose support function the tubes are: :attr:`uncertainty_set`, or
+        its parameter part when ``include_initial_state`` is ``False``."""
+        return self._sets[1]
+
+    def without_initial_state(self) -> "Uncertainty":
+        """The same bounds, with tubes that leave Ψ out (Fig. 2b)."""
+        return replace(self, include_initial_state=False)
+
+    def _check(self, trajectory: Trajectory, purpose: str):
+        trajectory.require_sensitivities(purpose)
+        n_q, n_p = trajectory.Psi.shape[-1], trajectory.Pi.shape[-1]
+        if (n_p, n_q) != (self.n_p, self.n_q):
+            raise ValueError(
+                f"Uncertainty has {self.n_p} parameter and {self.n_q} initial-state bounds, "
+                f"but the trajectory has n_p = {n_p} and n_q = {n_q}"
+            )
+
+    def _join(self, d_p: np.ndarray, d_q0: np.ndarray) -> np.ndarray:
+        return np.concatenate([d_p, d_q0], axis=-1) if self.include_initial_state else d_p
+
+    def _tubes(self, G: np.ndarray, directions, radius: Radius | None) -> np.ndarray:
+        """Every tube of this class: the support function of :attr:`tube_set` mapped by
+        the sensitivities ``G`` of the constant quantities (or an explicit ellipsoid
+        ``radius`` formula of ``(G, W, n)``). Time-varying bounded signals will add
+        their own term here."""
+        if radius is None:
+            return self.tube_set.radius(G, directions)
+        if self.set != "ellipsoid" or self.initial_state_set is not None:
+            raise ValueError(f"radius= takes a formula of the ellipsoid's W, but set = "
+                             f"{self.set!r}: leave radius out to use the set's own radius")
+        return radius(G, self.W, directions)
+
+    def gamma(self, trajectory: Trajectory) -> np.ndarray:
+        """:math:`\\Gamma = [\\Pi\\ \\Psi]` ``(N+1, n_q, n_p + n_q)`` (or Π alone)."""
+        self._check(trajectory, "Uncertainty.gamma")
+        return self._join(trajectory.Pi, trajectory.Psi)
+
+    def input_gamma(self, trajectory: Trajectory) -> np.ndarray:
+        """:math:`[\\Theta\\ \\Phi]` ``(N+1, n_u, n_p + n_q)`` (or Θ alone)."""
+        self._check(trajectory, "Uncertainty.input_gamma")
+        return self._join(trajectory.Theta, trajectory.Phi)
+
+    def state_tubes(self, trajectory: Trajectory, directions=None,
+                    radius: Radius | None = None) -> np.ndarray:
+        """State tube radii ``(N+1, n_q)`` (eq. 18), or along ``directions``.
+
+        By default the radius of :attr:`tube_set` (eq. 17 for the ellipsoid). For the
+        ellipsoid, ``radius`` may pick another formula of ``(G, W, n)``:
+        :func:`tube_radius` or :func:`legacy_tube_radius`.
+        """
+        return self._tubes(self.gamma(trajectory), directions, radius)
+
+    def input_tubes(self, trajectory: Trajectory, radius: Radius | None = None) -> np.ndarray:
+        """Input tube radii ``(N+1, n_u)`` from :math:`[\\Theta\\ \\Phi]`."""
+        return self._tubes(self.input_gamma(trajectory), None, radius)
+
+    def output_tubes(self, output: OutputSensitivity, radius: Radius | None = None) -> np.ndarray:
+        """Output tube radii ``(N+1, n_y)`` from :math:`[\\Pi_y\\ \\Psi_y]` (eqs. 6, 27)."""
+        if output.Pi_y is None:
+            raise ValueError("output has no sensitivities: evaluate it on a propagated trajectory")
+        return self._tubes(self._join(output.Pi_y, output.Psi_y), None, radius)
+
+    def sample(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """``count`` perturbations uniform in :attr:`uncertainty_set` (the γ-ellipsoid by
+        default): ``(Δp (count, n_p), Δq0 (count, n_q))``."""
+        samples = self.uncertainty_set.sample(rng, count)
+        return samples[:, : self.n_p], samples[:, self.n_p :]
+
+    def worst_case(self, trajectory: Trajectory, step: int, direction) -> tuple[np.ndarray, np.ndarray]:
+        """The linear worst case along ``direction`` (state space) at grid ``step``.
+
+        Returns ``(Δp, Δq0)``, the extreme point of :attr:`uncertainty_set` for
+        :math:`\\Gamma(t_k)^T n` (Ψ included even when tubes leave it out); for the
+        ellipsoid :math:`\\sigma^* = W^{1/2}\\Gamma^T n / \\|W^{1/2}\\Gamma^T n\\|`.
+        """
+        trajectory.require_sensitivities("Uncertainty.worst_case")
+        step = as_index("step", step, trajectory.Pi.shape[0])
+        G = np.concatenate([trajectory.Pi[step], trajectory.Psi[step]], axis=-1)
+        delta = self.uncertainty_set.worst_case(G, direction)
+        return delta[: self.n_p], delta[self.n_p :]

@@ -1,0 +1,1 @@
+"""Observers: the momentum-based residual-wrench observer."""

@@ -1,0 +1,1 @@
+"""Robust trajectory optimisation for any robot (Sect. VI, eqs. 25-27)."""

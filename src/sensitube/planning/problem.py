@@ -1,0 +1,584 @@
+r"""Robust trajectory optimisation for any closed loop (paper Sect. VI, eqs. 17, 25-27).
+
+The problem
+-----------
+A :class:`~sensitube.ClosedLoopSystem` tracks a rest-to-rest
+:class:`~sensitube.PolynomialReference` whose free coefficients :math:`c` are the
+decision variables. Along the nominal closed loop :math:`(q, u)(t_k)`, ``t_k = k dt``,
+plant and controller at ``p_nominal``, from ``q0``,
+
+.. math::
+
+    \min_c\ \sum_{k=0}^{N} w_k\, \Delta t\, \ell(q_k, u_k, p_n)
+    \qquad (w_0 = w_N = \tfrac12,\ w_k = 1 \text{ otherwise: the trapezoidal rule})
+
+    \text{s.t.}\quad y_{\min} \le y(t_k) - \alpha_y(t_k), \quad
+    y(t_k) + \alpha_y(t_k) \le y_{\max}, \qquad y = f_y(q, p_n),
+
+    u_{\min} \le u(t_k) - \alpha_u(t_k), \quad u(t_k) + \alpha_u(t_k) \le u_{\max},
+    \qquad k = 1, \dots, N,
+
+for every output constraint (:meth:`RobustTrajectoryProblem.output_constraint`) and the
+input limits (:meth:`RobustTrajectoryProblem.input_constraint`). At ``t_0`` the state,
+the reference (``start``) and the sensitivities do not depend on ``c``: those rows are
+checked once (a ``ValueError`` when no plan can satisfy them) and left out of the NLP.
+The nominal TO (``solve(robust=False)``) is the same problem with :math:`\alpha = 0`.
+
+Tubes (eqs. 17, 27)
+-------------------
+The output sensitivity is :math:`\Gamma_y = [\Pi_y\ \Psi_y]` with
+:math:`\Pi_y = \partial f_y/\partial q\, \Pi + \partial f_y/\partial p` (eq. 6) and
+:math:`\Psi_y = \partial f_y/\partial q\, \Psi` (eq. 27); the input sensitivity is
+:math:`[\Theta\ \Phi]` (eqs. 5, 10). Each row's radius is eq. (17) on the ellipsoid of
+``uncertainty``, smoothed where the sensitivity vanishes (:func:`smooth_tube_radius`):
+
+.. math::
+
+    \alpha = \sqrt{G W G^T + \varepsilon^2}, \qquad 0 \le \alpha - \alpha_{(17)} \le \varepsilon,
+
+so the tightening is never smaller than eq. (17) (``epsilon`` per constraint, in the
+constraint's unit, default 1e-6). Only the columns of :math:`S = \partial x/\partial
+\gamma` with a non-zero bound reach a tube; the others are structural zeros that
+CasADi prunes, so the cost grows with the number of *uncertain* quantities only.
+
+Derivatives and solver
+----------------------
+The constraints and the objective are CasADi graphs of the engine's RK4 maps
+(:attr:`ClosedLoopSystem.step_function`, :attr:`~ClosedLoopSystem.sensitivity_step_function`,
+:attr:`~ClosedLoopSystem.input_function`) chained over the horizon (``mapaccum``), so
+their first derivatives are the exact derivatives of the discrete RK4 recursion (tubes
+included), by algorithmic differentiation. IPOPT (bundled with CasADi) solves; the
+Hessian of the Lagrangian is IPOPT's limited-memory BFGS approximation by default
+(:data:`DEFAULT_OPTIONS`: an exact Hessian needs third derivatives of the closed loop
+through the whole propagation; on the arm of ``examples/arm_planning.py`` it was
+several times slower per solve). The objective is divided by its value on the initial
+guess (when non-zero) and each constraint row by its ``scale`` (inputs: the largest
+limit), so IPOPT sees O(1) numbers; :attr:`Plan.cost` and the margins are unscaled.
+
+Verification
+------------
+A :class:`Plan` is evaluated afresh with :meth:`ClosedLoopSystem.propagate` (all
+sensitivities, the C kernels where available) and the exact tubes of
+:class:`~sensitube.Uncertainty` (eq. 17, no epsilon): :attr:`Plan.margins` are the
+tightened slacks on every grid time, ``t_0`` included.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from ..core._checks import as_count, as_finite_array, as_positive_float, as_vector
+from .polynomial import PolynomialReference
+from ..core.system import ClosedLoopSystem, stage_times
+from ..core.trajectory import Trajectory, output_function, output_sensitivity
+from ..core.uncertainty import Uncertainty
+
+__all__ = ["DEFAULT_OPTIONS", "Plan", "RobustTrajectoryProblem", "smooth_tube_radius"]
+
+#: IPOPT options used unless ``solve(options=...)`` overrides them.
+DEFAULT_OPTIONS = {
+    "hessian_approximation": "limited-memory",
+    "limited_memory_max_history": 30,
+    "tol": 1e-6,
+    "acceptable_tol": 1e-4,
+    "constr_viol_tol": 1e-8,
+    "bound_relax_factor": 0.0,  # IPOPT relaxes bounds by 1e-8 otherwise: margins of -1e-8
+    "max_iter": 300,
+    "print_level": 0,
+    "sb": "yes",
+}
+
+
+def smooth_tube_radius(G, weights, epsilon: float):
+    r"""Rows of :math:`\sqrt{G W G^T + \varepsilon^2}` (CasADi): eq. (17) along each row of
+    ``G (rows, m)`` for the ellipsoid with diagonal ``W = weights (m,)``, made smooth
+    where :math:`G W G^T = 0`; never below eq. (17), at most ``epsilon`` above it."""
+    if G.shape[1] == 0:
+        return ca.DM.zeros(G.shape[0], 1) + epsilon
+    return ca.sqrt(ca.mtimes(G**2, ca.DM(weights)) + epsilon**2)
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    """Finite lower and upper bounds of a vector signal, with their row names."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    epsilon: float
+    names: tuple[str, ...]
+    scale: float
+
+    def row_count(self) -> int:
+        return int(np.isfinite(self.lower).sum() + np.isfinite(self.upper).sum())
+
+    def slacks(self, value, radius) -> list:
+        """``[value_i - radius_i - lower_i]`` (finite lower), then ``[upper_i - value_i -
+        radius_i]`` (finite upper); ``value[i]``, ``radius[i]`` numpy rows or CasADi
+        scalars."""
+        return ([value[i] - radius[i] - lo for i, lo in enumerate(self.lower) if np.isfinite(lo)]
+                + [up - value[i] - radius[i] for i, up in enumerate(self.upper)
+                   if np.isfinite(up)])
+
+    def row_names(self) -> list[str]:
+        return ([f"{n} >= {lo:g}" for n, lo in zip(self.names, self.lower) if np.isfinite(lo)]
+                + [f"{n} <= {up:g}" for n, up in zip(self.names, self.upper) if np.isfinite(up)])
+
+
+def _bounds(name: str, lower, upper, size: int, epsilon, names, scale) -> _Bounds:
+    """Check ``lower``/``upper`` (scalars or ``size`` entries, +-inf allowed), ``epsilon``
+    and ``scale`` (``None``: the largest finite ``|bound|``, or 1 if that is 0)."""
+    if lower is None and upper is None:
+        raise ValueError(f"{name}: give lower=, upper= or both")
+    values = []
+    for key, value, default in (("lower", lower, -np.inf), ("upper", upper, np.inf)):
+        if value is None:
+            values.append(np.full(size, default))
+            continue
+        try:
+            array = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"{name}: {key} must be numeric, got {type(value).__name__}") from error
+        if array.ndim == 0:
+            array = np.full(size, float(array))
+        if array.shape != (size,):
+            raise ValueError(f"{name}: {key} must be a number or {size} numbers, got shape "
+                             f"{array.shape}")
+        if np.any(np.isnan(array)) or np.any(array == (np.inf if key == "lower" else -np.inf)):
+            raise ValueError(f"{name}: {key} must not be NaN or {'+' if key == 'lower' else '-'}inf")
+        values.append(array)
+    lower, upper = values
+    if np.any(lower >= upper):
+        i = int(np.argmax(lower >= upper))
+        raise ValueError(f"{name}: lower must be < upper, got lower[{i}] = {lower[i]:g} >= "
+                         f"upper[{i}] = {upper[i]:g}")
+    if not (np.isfinite(lower).any() or np.isfinite(upper).any()):
+        raise ValueError(f"{name}: at least one bound must be finite")
+    if scale is None:
+        finite = np.abs(np.concatenate([lower[np.isfinite(lower)], upper[np.isfinite(upper)]]))
+        scale = float(finite.max()) if finite.max() > 0 else 1.0
+    return _Bounds(lower, upper, as_positive_float(f"{name}: epsilon", epsilon), tuple(names),
+                   as_positive_float(f"{name}: scale", scale))
+
+
+@dataclass(frozen=True)
+class _OutputConstraint:
+    function: Callable          # the user's f_y(q, p), for output_sensitivity
+    derivatives: ca.Function    # (q, p) -> (y, dy/dq, dy/dp)
+    bounds: _Bounds
+
+
+@dataclass(frozen=True)
+class Plan:
+    r"""A solved :class:`RobustTrajectoryProblem`, evaluated on its grid.
+
+    Attributes
+    ----------
+    robust : bool
+        Whether the constraints were tightened by the tubes (``solve(robust=...)``).
+    reference : PolynomialReference
+        The optimal reference; ``coefficients`` is its ``(n, n_free)`` free part.
+    converged : bool
+        IPOPT reported success; ``status`` is its return status.
+    iterations : int
+    solve_time_s, setup_s : float
+        Wall time of the IPOPT solve, and of building the NLP and solver (s; 0 when
+        the solver was already built).
+    cost : float
+        The running cost integrated in time (trapezoidal rule), unscaled.
+    trajectory : Trajectory
+        The nominal closed loop with all sensitivities on the grid (``propagate``).
+    outputs, output_tubes : tuple of arrays ``(N+1, n_y)``
+        Per output constraint, in the order they were added: ``y`` and the tube radii
+        of eq. (17) on :math:`[\Pi_y\ \Psi_y]`.
+    input_tubes : array ``(N+1, n_u)``
+        Radii of eq. (17) on :math:`[\Theta\ \Phi]`.
+    margins, nominal_margins : arrays ``(N+1, rows)``
+        Slacks of every constraint row (``row_names``), tightened by the tubes and
+        without them, at every grid time (``t_0`` included); >= 0 means satisfied.
+    multipliers : array
+        IPOPT's constraint multipliers.
+    """
+
+    robust: bool
+    reference: PolynomialReference
+    converged: bool
+    status: str
+    iterations: int
+    solve_time_s: float
+    setup_s: float
+    cost: float
+    trajectory: Trajectory
+    outputs: tuple
+    output_tubes: tuple
+    input_tubes: np.ndarray
+    margins: np.ndarray
+    nominal_margins: np.ndarray
+    row_names: tuple
+    multipliers: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def coefficients(self) -> np.ndarray:
+        """The free coefficients ``(n, n_free)`` of :attr:`reference`."""
+        return self.reference.coefficients
+
+    @property
+    def margin(self) -> float:
+        """The smallest tube-tightened slack over all constraints and grid times
+        (>= 0: every constraint holds for the whole first-order uncertainty set)."""
+        return float(self.margins.min()) if self.margins.size else math.inf
+
+    @property
+    def nominal_margin(self) -> float:
+        """The smallest slack of the nominal closed loop, without tubes."""
+        return float(self.nominal_margins.min()) if self.nominal_margins.size else math.inf
+
+    @property
+    def binding(self) -> tuple[str, float]:
+        """The row name and time (s) of :attr:`margin`."""
+        k, i = np.unravel_index(np.argmin(self.margins), self.margins.shape)
+        return self.row_names[i], float(self.trajectory.t[k])
+
+    def summary(self) -> dict:
+        """The solve and the margins as plain numbers (for ``summary.json``)."""
+        row, time_s = self.binding
+        return {
+            "robust": self.robust, "converged": self.converged, "status": self.status,
+            "iterations": self.iterations, "setup_s": self.setup_s,
+            "solve_time_s": self.solve_time_s, "cost": self.cost, "margin": self.margin,
+            "nominal_margin": self.nominal_margin, "binding_row": row, "binding_time_s": time_s,
+            "max_output_tubes": [float(a.max()) for a in self.output_tubes],
+            "max_input_tubes": self.input_tubes.max(axis=0).tolist(),
+            "coefficients": self.coefficients.tolist(),
+        }
+
+
+class RobustTrajectoryProblem:
+    r"""Robust trajectory optimisation over the free coefficients of a reference (problem 25).
+
+    Parameters
+    ----------
+    system : ClosedLoopSystem
+        The robot and its controller; ``system.n_r`` must equal ``reference.size``.
+    reference : PolynomialReference
+        Boundary conditions, duration and basis; its coefficients are the default
+        initial guess.
+    p_nominal : array (n_p,)
+        Nominal parameters (plant and controller).
+    q0 : array (n_q,)
+        Nominal initial state (the controller state starts at zero).
+    uncertainty : Uncertainty
+        The bounds behind the tubes (``n_p`` parameter and ``n_q`` initial-state
+        bounds); an ellipsoid (eq. 13).
+    dt : float
+        RK4 step and constraint grid (s).
+    n_steps : int
+        Number of steps ``N``; the horizon ``N dt`` may exceed the reference's duration
+        (the reference then holds at ``goal``).
+
+    Notes
+    -----
+    Build the problem with :meth:`minimise`, :meth:`output_constraint` and
+    :meth:`input_constraint`, then :meth:`solve`.
+    """
+
+    def __init__(self, system: ClosedLoopSystem, reference: PolynomialReference, p_nominal, q0,
+                 uncertainty: Uncertainty, dt: float = 0.01, n_steps: int = 200):
+        if not isinstance(system, ClosedLoopSystem):
+            raise TypeError(f"system must be a ClosedLoopSystem, got {type(system).__name__}")
+        if not isinstance(reference, PolynomialReference):
+            raise TypeError(f"reference must be a PolynomialReference, got "
+                            f"{type(reference).__name__}")
+        if reference.is_symbolic:
+            raise ValueError("reference must have numeric coefficients (the initial guess)")
+        if reference.n_free < 1:
+            raise ValueError("reference must have n_free >= 1: the free coefficients are the "
+                             "decision variables")
+        if reference.size != system.n_r:
+            raise ValueError(f"reference gives {reference.size} entries, the controller takes "
+                             f"n_r = {system.n_r}")
+        if not isinstance(uncertainty, Uncertainty):
+            raise TypeError(f"uncertainty must be an Uncertainty, got {type(uncertainty).__name__}")
+        if (uncertainty.n_p, uncertainty.n_q) != (system.n_p, system.n_q):
+            raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and {uncertainty.n_q} "
+                             f"initial-state bounds, the system needs n_p = {system.n_p} and "
+                             f"n_q = {system.n_q}")
+        kind = getattr(uncertainty, "set", "ellipsoid")
+        if kind != "ellipsoid":
+            raise ValueError(f"uncertainty: RobustTrajectoryProblem supports the ellipsoid "
+                             f"(eq. 13), got set = {kind!r}")
+        self.system, self.reference, self.uncertainty = system, reference, uncertainty
+        self.p_nominal = as_vector("p_nominal", p_nominal, system.n_p)
+        self.q0 = as_vector("q0", q0, system.n_q)
+        self.dt = as_positive_float("dt", dt)
+        self.n_steps = as_count("n_steps", n_steps)
+        weights = uncertainty.semi_axes**2
+        if not uncertainty.include_initial_state:
+            weights[system.n_p:] = 0.0
+        #: Columns of ``S`` with a non-zero bound, and their weights ``W_jj``.
+        self.columns = np.flatnonzero(weights > 0)
+        self._weights = weights[self.columns]
+        self._running_cost: ca.Function | None = None
+        self._outputs: list[_OutputConstraint] = []
+        self._inputs: _Bounds | None = None
+        self._solvers: dict = {}
+
+    # ------------------------------------------------------------------ building
+    def minimise(self, running_cost: Callable) -> "RobustTrajectoryProblem":
+        """Minimise :math:`\\int \\ell(q, u, p)\\, dt` (trapezoidal on the grid); replaces
+        a previous cost. ``running_cost(q, u, p)`` takes CasADi columns and returns a
+        scalar. Without a cost the problem is a feasibility problem."""
+        if not callable(running_cost):
+            raise TypeError(f"running_cost must be callable (q, u, p) -> scalar, "
+                            f"got {type(running_cost).__name__}")
+        n_q, n_u, n_p = self.system.n_q, self.system.n_u, self.system.n_p
+        q, u, p = ca.SX.sym("q", n_q), ca.SX.sym("u", n_u), ca.SX.sym("p", n_p)
+        value = running_cost(q, u, p)
+        if not isinstance(value, (ca.SX, ca.DM, int, float)) or ca.SX(value).numel() != 1:
+            raise TypeError("running_cost must return a CasADi scalar")
+        self._running_cost = ca.Function("running_cost", [q, u, p], [ca.SX(value)])
+        self._solvers.clear()
+        return self
+
+    def output_constraint(self, f_y: Callable, lower=None, upper=None, *, epsilon: float = 1e-6,
+                          scale: float = 1.0, name: str | None = None) -> "RobustTrajectoryProblem":
+        """Require ``lower <= y - alpha_y`` and ``y + alpha_y <= upper`` at every grid time,
+        ``y = f_y(q, p)`` (CasADi columns in, a vector out; ``p`` the plant parameters).
+        ``lower``/``upper``: a number or one per entry of ``y`` (``+-inf`` to leave an
+        entry free). ``epsilon`` smooths the tube (see the module docstring); IPOPT sees
+        the slacks divided by ``scale`` (a typical size of the margin, in ``y``'s unit);
+        ``name`` labels the rows (default ``y<i>``)."""
+        if not callable(f_y):
+            raise TypeError(f"f_y must be callable (q, p) -> vector, got {type(f_y).__name__}")
+        label = f"y{len(self._outputs)}" if name is None else str(name)
+        try:
+            derivatives = output_function(f_y, self.system.n_q, self.system.n_p)
+        except TypeError as error:
+            raise TypeError(f"f_y: {error}") from error
+        n_y = derivatives.numel_out(0)
+        bounds = _bounds("output_constraint", lower, upper, n_y, epsilon,
+                         [f"{label}[{i}]" for i in range(n_y)], scale)
+        self._outputs.append(_OutputConstraint(f_y, derivatives, bounds))
+        self._solvers.clear()
+        return self
+
+    def input_constraint(self, lower=None, upper=None, *,
+                         epsilon: float = 1e-6,
+                         scale: float | None = None) -> "RobustTrajectoryProblem":
+        """Require ``lower <= u - alpha_u`` and ``u + alpha_u <= upper`` at every grid time
+        (a number or ``n_u`` numbers each); replaces previous input limits. IPOPT sees the
+        slacks divided by ``scale`` (default: the largest finite ``|bound|``)."""
+        self._inputs = _bounds("input_constraint", lower, upper, self.system.n_u, epsilon,
+                               self.system.input_names, scale)
+        self._solvers.clear()
+        return self
+
+    @property
+    def row_names(self) -> tuple[str, ...]:
+        """Names of the constraint rows at one grid time, in the order of the NLP."""
+        names = [n for c in self._outputs for n in c.bounds.row_names()]
+        return tuple(names + (self._inputs.row_names() if self._inputs else []))
+
+    def _row_scales(self) -> np.ndarray:
+        """The ``scale`` of each row of :attr:`row_names`."""
+        groups = [c.bounds for c in self._outputs] + ([self._inputs] if self._inputs else [])
+        return np.concatenate([np.full(b.row_count(), b.scale) for b in groups])
+
+    def _coefficient_vector(self, start) -> np.ndarray:
+        shape = (self.reference.n, self.reference.n_free)
+        if start is None:
+            values = self.reference.coefficients
+        elif isinstance(start, Plan):
+            values = start.coefficients
+        else:
+            values = as_finite_array("start", start)
+        if values.shape != shape and values.shape != (math.prod(shape),):
+            raise ValueError(f"start must be a Plan or coefficients of shape {shape}, got "
+                             f"{values.shape}")
+        return np.asarray(values, dtype=float).reshape(-1)
+
+    # ------------------------------------------------------------------ the NLP
+    @cached_property
+    def _kept_functions(self):
+        """``step(x, S, rr) -> (x+, S+)`` and ``inputs(x, S, r) -> (u, dU)`` on the kept
+        columns of ``S`` (the others structural zeros), at ``p_nominal`` and ``dt``."""
+        system, m = self.system, self.columns.size
+        embed = ca.DM.eye(system.n_gamma)[self.columns.tolist(), :]  # sparse (m, n_gamma)
+        for kind in (ca.SX, ca.MX):
+            x, S = kind.sym("x", system.n_x), kind.sym("S", system.n_x, m)
+            rr, r = kind.sym("rr", 3 * system.n_r), kind.sym("r", system.n_r)
+            full = ca.mtimes(S, embed)
+            try:
+                x_next, S_next = system.sensitivity_step_function(x, full, rr, self.p_nominal,
+                                                                  self.dt)
+                u, dU = system.input_function(x, full, r, self.p_nominal)
+            except (NotImplementedError, RuntimeError, TypeError):
+                if kind is ca.MX:
+                    raise
+                continue
+            kept = self.columns.tolist()
+            return (ca.Function("kept_step", [x, S, rr], [x_next, S_next[:, kept]]),
+                    ca.Function("kept_inputs", [x, S, r], [u, dU[:, kept]]))
+        raise AssertionError("unreachable")
+
+    def _rows_function(self, robust: bool) -> ca.Function:
+        """``(x, S, r) -> slacks`` at one grid time: every constraint row, tightened by
+        the smoothed tubes when ``robust`` (``S`` the kept columns, or empty)."""
+        system, m = self.system, self.columns.size if robust else 0
+        kind = ca.SX if system._kind is ca.SX else ca.MX  # the closed loop's own symbols
+        x, S, r = kind.sym("x", system.n_x), kind.sym("S", system.n_x, m), kind.sym("r", system.n_r)
+        q, p = x[: system.n_q], ca.DM(self.p_nominal)
+        n_kept_p = int(np.sum(self.columns < system.n_p)) if robust else 0
+        rows = []
+        for constraint in self._outputs:
+            y, dy_dq, dy_dp = constraint.derivatives(q, p)
+            if robust:
+                direct = ca.horzcat(dy_dp[:, self.columns[:n_kept_p].tolist()],
+                                    kind.zeros(y.numel(), m - n_kept_p))
+                G = ca.mtimes(dy_dq, S[: system.n_q, :]) + direct  # eqs. (6, 27)
+                alpha = smooth_tube_radius(G, self._weights, constraint.bounds.epsilon)
+            else:
+                alpha = ca.DM.zeros(y.numel(), 1)
+            rows += constraint.bounds.slacks(y, alpha)
+        if self._inputs is not None:
+            if robust:
+                _, inputs = self._kept_functions
+                u, dU = inputs(x, S, r)                          # [Theta Phi], eqs. (5, 10)
+                alpha = smooth_tube_radius(dU, self._weights, self._inputs.epsilon)
+            else:
+                u, alpha = system.control_law(x, r, p), ca.DM.zeros(system.n_u, 1)
+            rows += self._inputs.slacks(u, alpha)
+        return ca.Function("constraint_rows", [x, S, r], [ca.vertcat(*rows)])
+
+    def _graph(self, robust: bool):
+        """``(z, cost, g, rows at t_0)``: the NLP as CasADi graphs of ``z = vec c``."""
+        system, N, dt, ref = self.system, self.n_steps, self.dt, self.reference
+        t, c = ca.SX.sym("t"), ca.SX.sym("c", ref.n * ref.n_free)
+        reference = ca.Function("reference", [t, c], [ref.with_coefficients(c)(t)])
+        z = ca.MX.sym("c", ref.n * ref.n_free)
+        grid, mid = stage_times(dt, N)
+        r_grid = reference.map(N + 1)(ca.DM(grid).T, z)
+        RR = ca.vertcat(r_grid[:, :N], reference.map(N)(ca.DM(mid).T, z), r_grid[:, 1:])
+        x0 = np.concatenate([self.q0, np.zeros(system.n_xi)])
+        if robust:
+            step, _ = self._kept_functions
+            S0 = np.zeros((system.n_x, system.n_gamma))
+            S0[: system.n_q, system.n_p:] = np.eye(system.n_q)
+            S0 = ca.DM(S0[:, self.columns])
+            X, S = step.mapaccum("propagate_kept", N, 2)(x0, S0, RR)
+            S = ca.horzcat(S0, S)
+        else:
+            X = system.step_function.mapaccum("simulate", N)(x0, RR, self.p_nominal,
+                                                             self.p_nominal, dt)
+            S = ca.DM.zeros(system.n_x, 0)
+        X = ca.horzcat(x0, X)
+        rows = self._rows_function(robust).map(N + 1)(X, S, r_grid)
+        if self._running_cost is None:
+            cost = ca.MX(0.0)
+        else:
+            u = system.control_law.map(N + 1)(X, r_grid, self.p_nominal)
+            ell = self._running_cost.map(N + 1)(X[: system.n_q, :], u, self.p_nominal)
+            cost = dt * (ca.sum2(ell) - 0.5 * (ell[0] + ell[N]))
+        return z, cost, ca.vec(rows[:, 1:]), rows[:, 0]
+
+    def constraint_function(self, robust: bool = True) -> ca.Function:
+        """``c -> g``: the NLP's constraint slacks ``g >= 0``, grid-major over
+        ``t_1 .. t_N`` (at each time the rows of :attr:`row_names`), ``c`` the free
+        coefficients flattened coordinate-major. Differentiable (exact RK4 derivatives)."""
+        z, _, g, _ = self._graph(bool(robust))
+        return ca.Function("constraints", [z], [g], ["c"], ["g"])
+
+    def objective_function(self) -> ca.Function:
+        """``c -> cost``: the integrated running cost (unscaled)."""
+        z, cost, _, _ = self._graph(False)
+        return ca.Function("objective", [z], [cost], ["c"], ["cost"])
+
+    def _solver(self, robust: bool, options: dict):
+        key = (robust, repr(sorted(options.items())))
+        if key not in self._solvers:
+            began = time.perf_counter()
+            z, cost, g, initial = self._graph(robust)
+            if not self.row_names:
+                raise ValueError("the problem has no constraints: add output_constraint(...) "
+                                 "or input_constraint(...)")
+            guess = self._coefficient_vector(None)
+            at_start = np.array(ca.Function("initial_rows", [z], [initial])(guess)).reshape(-1)
+            if np.any(at_start < 0):
+                i = int(np.argmin(at_start))
+                raise ValueError(f"constraint {self.row_names[i]!r} is violated at t = 0 (slack "
+                                 f"{at_start[i]:.4g}{' with the tube' if robust else ''}), where "
+                                 "no plan can change it: move q0 or the bound, or reduce the "
+                                 "initial-state uncertainty")
+            scale = abs(float(ca.Function("cost", [z], [cost])(guess)))
+            objective = cost / scale if scale > 0 else cost
+            row_scales = np.tile(1.0 / self._row_scales(), self.n_steps)
+            solver = ca.nlpsol(f"robust_plan_{'robust' if robust else 'nominal'}", "ipopt",
+                               {"x": z, "f": objective, "g": g * ca.DM(row_scales)},
+                               {"ipopt": options, "print_time": False})
+            self._solvers[key] = (solver, time.perf_counter() - began)
+        return self._solvers[key]
+
+    # ------------------------------------------------------------------ solving
+    def solve(self, robust: bool = True, start=None, options: dict | None = None) -> Plan:
+        """Solve the robust (``robust=True``) or the nominal TO with IPOPT.
+
+        ``start``: a :class:`Plan` or free coefficients (``(n, n_free)`` or flat) as the
+        initial guess (default: the reference's coefficients). ``options``: IPOPT
+        options merged over :data:`DEFAULT_OPTIONS`. The solver is built on the first
+        call for each ``robust`` and options and reused (``Plan.setup_s`` is 0 then).
+        """
+        if not isinstance(robust, (bool, np.bool_)):
+            raise TypeError(f"robust must be True or False, got {robust!r}")
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"options must be a dict of IPOPT options, got {type(options).__name__}")
+        guess = self._coefficient_vector(start)
+        merged = dict(DEFAULT_OPTIONS, **(options or {}))
+        fresh = (bool(robust), repr(sorted(merged.items()))) not in self._solvers
+        solver, setup_s = self._solver(bool(robust), merged)
+        began = time.perf_counter()
+        result = solver(x0=guess, lbg=0.0, ubg=np.inf)
+        elapsed = time.perf_counter() - began
+        stats = solver.stats()
+        reference = self.reference.with_coefficients(np.array(result["x"]).reshape(-1))
+        evaluation = self.evaluate(reference)
+        return Plan(robust=bool(robust), reference=reference, converged=bool(stats["success"]),
+                    status=str(stats["return_status"]), iterations=int(stats["iter_count"]),
+                    solve_time_s=elapsed, setup_s=setup_s if fresh else 0.0,
+                    multipliers=np.array(result["lam_g"]).reshape(-1), **evaluation)
+
+    def evaluate(self, reference) -> dict:
+        """Propagate ``reference`` (a PolynomialReference or free coefficients) and evaluate
+        every constraint with the exact tubes of eq. (17): the fields ``cost``,
+        ``trajectory``, ``outputs``, ``output_tubes``, ``input_tubes``, ``margins``,
+        ``nominal_margins`` and ``row_names`` of a :class:`Plan`."""
+        if not isinstance(reference, PolynomialReference):
+            reference = self.reference.with_coefficients(self._coefficient_vector(reference))
+        system, N = self.system, self.n_steps
+        trajectory = system.propagate(self.q0, self.p_nominal, reference, self.dt, N)
+        outputs, tubes, tight, loose = [], [], [], []
+        for constraint in self._outputs:
+            output = output_sensitivity(trajectory, constraint.function)
+            alpha = self.uncertainty.output_tubes(output)
+            outputs.append(output.y)
+            tubes.append(alpha)
+            tight += constraint.bounds.slacks(output.y.T, alpha.T)
+            loose += constraint.bounds.slacks(output.y.T, np.zeros_like(alpha.T))
+        input_tubes = self.uncertainty.input_tubes(trajectory)
+        if self._inputs is not None:
+            tight += self._inputs.slacks(trajectory.u.T, input_tubes.T)
+            loose += self._inputs.slacks(trajectory.u.T, np.zeros_like(input_tubes.T))
+        cost = 0.0
+        if self._running_cost is not None:
+            ell = np.array(self._running_cost.map(N + 1)(trajectory.q.T, trajectory.u.T,
+                                                         self.p_nominal)).reshape(-1)
+            cost = float(self.dt * (ell.sum() - 0.5 * (ell[0] + ell[-1])))
+        stack = (lambda rows: np.stack(rows, axis=1) if rows else np.zeros((N + 1, 0)))
+        return dict(cost=cost, trajectory=trajectory, outputs=tuple(outputs),
+                    output_tubes=tuple(tubes), input_tubes=input_tubes, margins=stack(tight),
+                    nominal_margins=stack(loose), row_names=self.row_names)

@@ -1,0 +1,1 @@
+"""Studies: the case study's validation, residual and planning campaigns (Config -> Result)."""

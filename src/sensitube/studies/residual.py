@@ -1,0 +1,618 @@
+r"""Residual dynamics: bounds from the momentum observer and the flights of Sect. V-B.
+
+The paper identifies bounds on :math:`W_{residual}` (eq. 24) by running the residual
+generator of [17] on recorded flights and taking the maximum of each component. It then
+flies one rest-to-rest full-pose trajectory five times, with the controller's mass off
+by 0, -80, +80, -150 and +150 g, and compares the flights with two position tubes: mass
+(+-150 g) + :math:`W_{residual}` + initial state (Fig. 3a), and the same without
+:math:`W_{residual}` (Fig. 3b).
+
+There is no robot here: :mod:`sensitube.robots.tilthex.truth` plays it. The pipeline is
+
+1. :func:`calibrate`: calibration flights on the truth model, trajectories different
+   from the test flight, each repeated with seeded initial-position offsets; the
+   observer (:func:`sensitube.observers.momentum.estimate_residual`) runs on the measured states
+   (optionally with noise on the velocities) and the commanded inputs; the bound on
+   component :math:`i` is :math:`\max_t |\hat W_i(t)|` over all of them.
+2. The nominal flight (nominal model, nominal initial state, the scenario's
+   ``[controller]`` gains, as in the truth's loop) is propagated with its
+   sensitivities for the 28 parameters of ``tilthex.make_system(residual_wrench=True)``.
+   Three position tubes (:func:`flight_tubes`): the paper's two
+   :class:`~sensitube.Uncertainty` radii (eq. 17) of ``tilthex.uncertainty(mass=mass_bound
+   / m, residual_wrench=bounds or 0, initial_position=...)``, with W_residual a constant parameter (Fig. 3a) and
+   without it (Fig. 3b); and ``time_varying_residual``, with W_residual a bounded
+   *signal* :math:`|W_j(t)| \le b_j` (:func:`residual_signal`, a
+   :class:`~sensitube.BoundedSignal`), reported per flight as
+   ``inside_with_time_varying_residual``.
+3. The test flights run on the truth model from initial positions drawn uniformly in
+   the ball of the initial-position bound (seeded), with the controller's mass offset.
+   A flight is *inside* a tube when all three position components stay within it at
+   every grid time (as in :mod:`sensitube.studies.validation`); ``worst_ratio`` is the largest
+   :math:`|q_i(t) - q_{n,i}(t)| / \alpha_i(t)`.
+
+Every default trajectory (calibration and test) keeps the nominal inputs inside the
+motor range (``nominal_input_min/max``, ``nominal_inputs_within_limits``, from
+:func:`sensitube.studies.input_limits.input_limit_report`).
+
+A controller-mass offset versus a plant-mass bound
+--------------------------------------------------
+The tube's :math:`\Pi` is w.r.t. the *plant's* mass, but the flights perturb the
+*controller's* (as in the paper). With :math:`r_c = 0` the mass enters the closed loop
+only through the translational channel,
+:math:`\ddot p = (m_c / m_p)(\ddot p^{vi} + g e_3) - g e_3 + W_f/m_p`, i.e. through the
+ratio :math:`m_c/m_p` (and :math:`W_f/m_p`, a second-order difference). A controller
+offset :math:`\delta` with the plant nominal gives the ratio :math:`1 + \delta/m_n`,
+exactly the ratio of a plant offset :math:`\delta_p = -\delta\, m_n/(m_n + \delta)`
+with the controller nominal: +150 g in the controller is -140 g in the plant, but
+-150 g is **+161.5 g**. The tubes' plant-mass bound therefore defaults to
+:data:`DEFAULT_MASS_BOUND` = 161.5 g, the smallest symmetric bound that holds every
+flown offset (the paper uses 150 g for both; with it the -150 g flight leaves even the
+bounded-signal tube by about 2.5 mm in z, at its mass-dominated peak). Every flight reports
+its equivalent plant offset.
+
+What the tubes can and cannot promise here
+------------------------------------------
+* **W_residual as a constant parameter (the paper's tube) misses the truth's residual.**
+  :math:`\Pi_W(t)` is the response to a wrench switched on at :math:`t = 0` that stays.
+  The controller's integral action rejects a constant wrench, so the W part of the
+  tube peaks about 1 s into the flight and fades during the hold. The truth's
+  residual is not constant: drag follows the velocity, so it drops by a few tenths of
+  a newton when the robot stops, and the integrator, charged during the motion, pushes
+  the robot off by 5-10 mm during the hold, where the constant-W tube has shrunk to
+  1-2 mm. With the defaults every flight leaves it (by about 7 mm, in x during the hold;
+  11 mm for -150 g, in z).
+* **W_residual as a bounded signal** covers any residual with :math:`|W_j(t)| \le b_j`
+  at all times, to first order (:class:`~sensitube.BoundedSignal`: the L1 norm of the
+  closed loop's impulse response from W to the position, through the transition
+  matrix of the whole closed-loop state; no time invariance is assumed). The tube
+  ``time_varying_residual`` is the tube of the set the flights are drawn from: the
+  mass in its interval, the initial position in its ball, W_residual a bounded signal,
+  independent of each other, so its radius is the sum of the three radii (the support
+  function of a product of sets). The paper's ellipsoid over all the constants is left
+  by a flight with the mass at its bound *and* an initial offset
+  (``known_gamma_norm > 1``).
+* **The bounds come from the observer,** a low-pass copy of the residual with bandwidth
+  :math:`K_O`: fast peaks of the true residual (the motor lag,
+  :math:`F(u - u_c) \approx -\tau_m F \dot u_c`) can exceed them
+  (``true_residual_within_bounds``, ``residual_estimate_within_bounds``); the signal
+  tube holds anyway when such peaks are short.
+
+``worst_ratio`` is large wherever the tube has a waist (a sensitivity crossing zero);
+``max_excess_*_m`` gives the absolute exceedance beside it.
+
+Randomness: ``seed`` feeds one :class:`numpy.random.SeedSequence`; its first child draws
+the calibration flights' initial offsets and noise, its second the test flights'
+initial offsets. :func:`identify_residual_bounds` with the same settings therefore gives
+the same bounds as :func:`run_residual`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.campaign import Perturbations, simulate_batches
+from .input_limits import input_limit_report
+from ..robots.tilthex.reference import rest_to_rest
+from ..observers.momentum import estimate_residual
+from ..robots.tilthex import model as tilthex
+from ..robots.tilthex.model import DEFAULT_GAINS, TilthexGains
+from ..robots.tilthex.truth import DEFAULT_TRUTH, TruthModel, make_truth_system, truth_initial_state
+from ..robots.tilthex.truth import true_residual
+from ..core.sampling import sample_ellipsoid
+from ..core.signals import BoundedSignal
+
+__all__ = [
+    "DEFAULT_CALIBRATION",
+    "DEFAULT_FLIGHT",
+    "DEFAULT_MASS_OFFSETS",
+    "DEFAULT_SETTINGS",
+    "Calibration",
+    "FlightSettings",
+    "FlightResult",
+    "calibrate",
+    "compare_flights",
+    "flight_tubes",
+    "identify_residual_bounds",
+    "residual_signal",
+    "run_residual",
+]
+
+#: Calibration trajectories [x, y, z, roll, pitch, yaw] (m, rad): other directions,
+#: heights and yaw turns than the test flight, at similar speeds.
+DEFAULT_CALIBRATION = (
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-1.5, 1.0, 1.5, 0.0, 0.0, -0.5]},
+    {"start": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0], "goal": [1.0, 1.5, 1.0, 0.04, 0.04, 0.8]},
+    {"start": [1.0, -1.0, 1.0, 0.0, 0.0, 0.3], "goal": [-0.5, -1.5, 2.0, -0.05, 0.03, -0.4]},
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [0.3, -0.2, 1.2, 0.0, 0.0, 1.0]},
+)
+#: The test flight of Fig. 3 (the paper does not give its trajectory).
+#: On the nominal model its propellers stay within 185-436 rad/s (limits 100-600).
+DEFAULT_FLIGHT = {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                  "goal": [1.5, -1.0, 1.8, 0.03, -0.03, 0.4]}
+#: Controller mass offsets of the five flights (kg), Sect. V-B.
+DEFAULT_MASS_OFFSETS = (0.0, -0.08, 0.08, -0.15, 0.15)
+#: The tubes' plant-mass bound (kg): the plant equivalent of -150 g in the controller,
+#: m_n 0.15 / (m_n - 0.15) = 161.5 g, the largest of the flown offsets (see below).
+DEFAULT_MASS_BOUND = tilthex.NOMINAL_MODEL.mass * 0.15 / (tilthex.NOMINAL_MODEL.mass - 0.15)
+
+DEFAULT_DURATION = 3.0
+DEFAULT_HOLD = 1.0
+DEFAULT_DT = 0.01
+DEFAULT_GAIN = 20.0
+DEFAULT_INITIAL_POSITION = 0.005
+DEFAULT_REPEATS = 2
+DEFAULT_SEED = 2024
+
+_TOLERANCE = 1e-9
+_AXES = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class FlightSettings:
+    """What every flight of the study shares (SI units).
+
+    ``duration`` is the reference's ``T`` (s), flown for ``hold`` s more at the goal;
+    ``dt`` the RK4 step and observer sample time (s); ``observer_gain`` :math:`K_O`
+    (1/s); ``initial_position`` the bound (m) on each initial-position component, used
+    for the tubes and for drawing the flights' initial offsets; ``truth`` the simulated
+    robot; ``gains`` the controller's, the same in the truth's loop and the tubes'.
+    """
+
+    duration: float = DEFAULT_DURATION
+    hold: float = DEFAULT_HOLD
+    dt: float = DEFAULT_DT
+    observer_gain: float = DEFAULT_GAIN
+    initial_position: float = DEFAULT_INITIAL_POSITION
+    truth: TruthModel = DEFAULT_TRUTH
+    gains: TilthexGains = DEFAULT_GAINS
+
+    def __post_init__(self):
+        for name in ("duration", "dt", "observer_gain"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        for name in ("hold", "initial_position"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not isinstance(self.truth, TruthModel):
+            raise TypeError(f"truth must be a TruthModel, got {type(self.truth).__name__}")
+        if not isinstance(self.gains, TilthexGains):
+            raise TypeError(f"gains must be TilthexGains, got {type(self.gains).__name__}")
+        total = self.duration + self.hold
+        if self.n_steps < 2 or abs(self.n_steps * self.dt - total) > 1e-9 * total:
+            raise ValueError(f"duration + hold = {total} s must be a whole number (>= 2) of "
+                             f"steps dt = {self.dt} s")
+
+    @property
+    def n_steps(self) -> int:
+        return int(round((self.duration + self.hold) / self.dt))
+
+    def reference(self, trajectory: dict):
+        """The rest-to-rest reference of ``{"start": pose, "goal": pose}``."""
+        return rest_to_rest(trajectory["start"], trajectory["goal"], self.duration)
+
+    def truth_system(self):
+        """The truth in closed loop with the nominal controller at these gains."""
+        return make_truth_system(self.truth, gains=self.gains)
+
+    def nominal_system(self, residual_wrench: bool = False):
+        """The nominal Tilthex in closed loop at these gains."""
+        return tilthex.make_system(residual_wrench=residual_wrench, gains=self.gains)
+
+
+DEFAULT_SETTINGS = FlightSettings()
+
+
+def _start_state(pose) -> np.ndarray:
+    pose = np.asarray(pose, dtype=float)
+    return tilthex.hover_state(pose[:3], pose[3:])
+
+
+def _offsets(rng: np.random.Generator, bound: float, count: int) -> np.ndarray:
+    """``count`` initial-position offsets ``(count, 3)`` uniform in the ball of ``bound``."""
+    return sample_ellipsoid(rng, np.full(3, bound), count)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The calibration flights and the bounds they give.
+
+    ``estimates[j]`` and ``true[j]`` are ``(repeats, N+1, 6)`` for trajectory ``j``
+    (observer output and the truth's actual residual); ``bounds (6,)``;
+    ``saturated_fraction[j]`` per flight, the share of grid times with a commanded
+    input outside the motor range; ``nominal_inputs[j]`` the
+    :func:`~sensitube.studies.input_limits.input_limit_report` of trajectory ``j`` flown by the
+    nominal model from its start.
+    """
+
+    t: np.ndarray
+    trajectories: tuple[dict, ...]
+    initial_offsets: tuple[np.ndarray, ...]
+    estimates: tuple[np.ndarray, ...]
+    true: tuple[np.ndarray, ...]
+    bounds: np.ndarray
+    saturated_fraction: tuple[list, ...] = ()
+    nominal_inputs: tuple[dict, ...] = ()
+
+
+def _fly(system, settings: FlightSettings, trajectory: dict, d_q0: np.ndarray,
+         p_controller: np.ndarray, scheduler, advance):
+    """Truth flights of ``trajectory`` from its start offset by ``d_q0 (B, 3)`` with
+    controllers ``p_controller (B, 22)``; returns ``q (B, N+1, 24)``, ``u (B, N+1, 6)``."""
+    count = d_q0.shape[0]
+    starts = np.tile(_start_state(trajectory["start"]), (count, 1))
+    starts[:, :3] += d_q0
+    p = tilthex.nominal_parameters()
+    runs = Perturbations(truth_initial_state(starts), np.tile(p, (count, 1)), p_controller)
+    return simulate_batches(system, runs, settings.reference(trajectory), settings.dt,
+                            settings.n_steps, scheduler=scheduler, advance=advance)
+
+
+def calibrate(
+    seed: int = DEFAULT_SEED,
+    *,
+    settings: FlightSettings = DEFAULT_SETTINGS,
+    calibration=DEFAULT_CALIBRATION,
+    repeats: int = DEFAULT_REPEATS,
+    velocity_noise: float = 0.0,
+    angular_velocity_noise: float = 0.0,
+    scheduler: str | None = None,
+    advance: Callable[[int], None] = lambda n: None,
+) -> Calibration:
+    """Fly the calibration trajectories on the truth and run the observer on them.
+
+    Each entry of ``calibration`` (``{"start": pose, "goal": pose}``, poses
+    ``[x, y, z, roll, pitch, yaw]``) is flown ``repeats`` times with the nominal
+    controller, from initial positions offset uniformly in the ball of radius
+    ``settings.initial_position``. The observer sees the velocities with white Gaussian
+    noise of standard deviation ``velocity_noise`` (m/s) and ``angular_velocity_noise``
+    (rad/s) added, and the commanded inputs.
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    if not calibration:
+        raise ValueError("calibration must list at least one trajectory")
+    for name, value in (("velocity_noise", velocity_noise),
+                        ("angular_velocity_noise", angular_velocity_noise)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
+    system = settings.truth_system()
+    p = tilthex.nominal_parameters()
+    estimates, actual, offsets, saturated, inputs = [], [], [], [], []
+    nominal_system = settings.nominal_system()
+    lower, upper = tilthex.input_bounds()
+    for j, trajectory in enumerate(calibration):
+        nominal = nominal_system.simulate(_start_state(trajectory["start"]), p,
+                                          settings.reference(trajectory), settings.dt,
+                                          settings.n_steps)
+        inputs.append(input_limit_report(f"residual calibration trajectory {j + 1}",
+                                         nominal.t, nominal.u, lower, upper))
+        d_q0 = _offsets(rng, settings.initial_position, repeats)
+        q, u = _fly(system, settings, trajectory, d_q0, np.tile(p, (repeats, 1)), scheduler,
+                    advance)
+        measured = q[..., : tilthex.N_STATES].copy()
+        measured[..., 12:15] += velocity_noise * rng.standard_normal(measured[..., 12:15].shape)
+        measured[..., 15:18] += (angular_velocity_noise
+                                 * rng.standard_normal(measured[..., 15:18].shape))
+        saturated.append([_saturated_fraction(run) for run in u])
+        estimates.append(estimate_residual(measured, u, settings.dt, settings.observer_gain, p))
+        actual.append(true_residual(q, u, p, truth=settings.truth))
+        offsets.append(d_q0)
+    bounds = np.max([np.abs(e).max(axis=(0, 1)) for e in estimates], axis=0)
+    return Calibration(t=settings.dt * np.arange(settings.n_steps + 1),
+                       trajectories=tuple(dict(f) for f in calibration),
+                       initial_offsets=tuple(offsets), estimates=tuple(estimates),
+                       true=tuple(actual), bounds=bounds, saturated_fraction=tuple(saturated),
+                       nominal_inputs=tuple(inputs))
+
+
+def identify_residual_bounds(seed: int = DEFAULT_SEED, *,
+                             settings: FlightSettings = DEFAULT_SETTINGS,
+                             **options) -> np.ndarray:
+    """Bounds ``(6,)`` on ``W_residual`` (N, N, N, N m, N m, N m): force in the world
+    frame, torque in the body frame, the layout of ``tilthex.uncertainty(residual_wrench=)``.
+
+    Deterministic for a seed. ``options`` are those of :func:`calibrate`; the defaults
+    fly the four :data:`DEFAULT_CALIBRATION` trajectories twice each (3 s + 1 s hold at
+    dt = 0.01 s, K_O = 20 1/s, initial offsets within 5 mm, no measurement noise),
+    about half a second of computation.
+    """
+    return calibrate(seed, settings=settings, **options).bounds
+
+
+# --------------------------------------------------------------------------- flights
+def _ratio(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    positive = radius > 1e-12
+    return np.where(positive, deviation / np.where(positive, radius, 1.0), np.nan)
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """The test flights against the tubes.
+
+    ``nominal (N+1, 3)``: the nominal position (m); ``deviation (F, N+1, 3)``: flight
+    position minus the nominal (m); ``tubes`` maps ``"with_residual"``,
+    ``"without_residual"`` and ``"time_varying_residual"`` to ``(N+1, 3)`` radii (m);
+    ``residual_only_tube`` and ``signal_only_tube``: the radius of W_residual alone as a
+    constant parameter and as a bounded signal; ``estimates (F, N+1, 6)``: the observer
+    on each test flight; ``true_residual (F, N+1, 6)``: the truth's actual residual;
+    ``nominal_inputs``: :func:`~sensitube.studies.input_limits.input_limit_report` of the
+    nominal flight.
+    """
+
+    t: np.ndarray
+    nominal: np.ndarray
+    deviation: np.ndarray
+    tubes: dict
+    residual_only_tube: np.ndarray
+    signal_only_tube: np.ndarray
+    estimates: np.ndarray
+    true_residual: np.ndarray
+    nominal_inputs: dict
+    flights: list
+
+
+def residual_signal(bounds) -> BoundedSignal:
+    r"""W_residual as a bounded signal, :math:`|W_j(t)| \le b_j`, on the parameters of
+    ``tilthex.make_system(residual_wrench=True)`` (:class:`~sensitube.BoundedSignal`)."""
+    indices = range(tilthex.N_PARAMETERS, tilthex.N_PARAMETERS + 6)
+    return BoundedSignal(list(indices), bounds)
+
+
+def _gamma_norm(mass_offset, mass_bound, initial_offset, initial_bound) -> float | None:
+    """:math:`\\|\\sigma\\|` of the known part of a flight's perturbation (plant-equivalent
+    mass and initial position; W_residual is unknown): above 1, the flight lies outside
+    the gamma-ellipsoid the tubes are built for. ``None`` where a zero bound is exceeded."""
+    parts = [(mass_offset, mass_bound)] + [(d, initial_bound) for d in initial_offset]
+    total = 0.0
+    for value, bound in parts:
+        if bound > 0:
+            total += (value / bound) ** 2
+        elif abs(value) > 0:
+            return None
+    return float(np.sqrt(total))
+
+
+def _inside(deviation, radius) -> np.ndarray:
+    return np.abs(deviation) <= radius * (1 + _TOLERANCE) + 1e-12
+
+
+def flight_tubes(bounds, *, settings: FlightSettings = DEFAULT_SETTINGS,
+                 flight=DEFAULT_FLIGHT, mass_bound: float = DEFAULT_MASS_BOUND):
+    """The nominal flight and its position tubes.
+
+    Returns ``(nominal, tubes, residual_only, signal_only, input_tube)``: the propagated
+    nominal :class:`~sensitube.Trajectory` (28 parameters); a dict of ``(N+1, 3)`` radii
+    (m): ``with_residual`` (Fig. 3a, W_residual a constant parameter in the ellipsoid),
+    ``without_residual`` (Fig. 3b) and ``time_varying_residual``, the tube of the set
+    the flights are drawn from: the mass in its interval, the initial position in its
+    ball, W_residual a bounded signal (:func:`residual_signal`), each independent of
+    the others. The support function of that product of sets is the sum of theirs, so
+    the radius is the sum of the three; the paper's tubes take one ellipsoid over all
+    the constants instead, which a flight with the mass at its bound *and* an initial
+    offset leaves (``known_gamma_norm > 1``). Also returned: the radius of W_residual
+    alone as a constant and as a signal, and the input tube ``(N+1, 6)`` of the last
+    kind.
+    """
+    m_n = tilthex.NOMINAL_MODEL.mass
+    if not (np.isfinite(mass_bound) and mass_bound >= 0):
+        raise ValueError(f"mass_bound must be a finite number >= 0 (kg), got {mass_bound!r}")
+    system = settings.nominal_system(residual_wrench=True)
+    nominal = system.propagate(_start_state(flight["start"]), tilthex.nominal_parameters(True),
+                               settings.reference(flight), settings.dt, settings.n_steps)
+
+    def uncertainty(mass, wrench, initial):
+        return tilthex.uncertainty(mass=mass / m_n, residual_wrench=wrench,
+                                   initial_position=initial)
+
+    bound_q0 = settings.initial_position
+    constant = uncertainty(mass_bound, np.zeros(6), bound_q0)
+    mass_only, initial_only = uncertainty(mass_bound, np.zeros(6), 0.0), \
+        uncertainty(0.0, np.zeros(6), bound_q0)
+    signal = residual_signal(bounds)
+    signal_only = signal.state_radius(system, nominal)[:, :3]
+    tubes = {"with_residual": uncertainty(mass_bound, bounds, bound_q0).state_tubes(nominal)[:, :3],
+             "without_residual": constant.state_tubes(nominal)[:, :3],
+             "time_varying_residual": (mass_only.state_tubes(nominal)[:, :3]
+                                       + initial_only.state_tubes(nominal)[:, :3] + signal_only)}
+    input_tube = (mass_only.input_tubes(nominal) + initial_only.input_tubes(nominal)
+                  + signal.input_radius(system, nominal))
+    residual_only = uncertainty(0.0, bounds, 0.0).state_tubes(nominal)[:, :3]
+    return nominal, tubes, residual_only, signal_only, input_tube
+
+
+def _saturated_fraction(u: np.ndarray) -> float:
+    """Fraction of grid times at which a commanded squared speed leaves the motor range
+    (the truth clips it; the tubes know nothing of it)."""
+    lower, upper = tilthex.input_bounds()
+    return float(np.any((u < lower) | (u > upper), axis=-1).mean())
+
+
+def _flight_row(t, deviation, tubes, estimate, true, bounds) -> dict:
+    row = {}
+    for kind, radius in tubes.items():
+        ratio = _ratio(np.abs(deviation), radius)
+        k, axis = np.unravel_index(np.nanargmax(ratio), ratio.shape)
+        within = _inside(deviation, radius)
+        row[f"inside_{kind}"] = bool(within.all())
+        row[f"worst_ratio_{kind}"] = float(ratio[k, axis])
+        row[f"worst_{kind}_at"] = {"t_s": float(t[k]), "axis": _AXES[axis]}
+        row[f"fraction_of_points_inside_{kind}"] = float(within.all(axis=1).mean())
+        row[f"max_excess_{kind}_m"] = float(max(0.0, (np.abs(deviation) - radius).max()))
+    row["max_abs_deviation_m"] = np.abs(deviation).max(axis=0).tolist()
+    row["max_abs_residual_estimate"] = np.abs(estimate).max(axis=0).tolist()
+    row["residual_estimate_within_bounds"] = bool(
+        np.all(np.abs(estimate) <= bounds * (1 + _TOLERANCE) + 1e-12))
+    row["max_abs_true_residual"] = np.abs(true).max(axis=0).tolist()
+    row["true_residual_within_bounds"] = bool(
+        np.all(np.abs(true) <= bounds * (1 + _TOLERANCE) + 1e-12))
+    # the bounded-signal tube, under the name of the reported result (issue 10)
+    row["inside_with_time_varying_residual"] = row["inside_time_varying_residual"]
+    return row
+
+
+def _mass_offsets(mass_offsets) -> np.ndarray:
+    offsets = np.asarray(mass_offsets, dtype=float).reshape(-1)
+    m_n = tilthex.NOMINAL_MODEL.mass
+    if offsets.size == 0:
+        raise ValueError("mass_offsets must list at least one flight")
+    if not np.all(np.isfinite(offsets)) or np.any(np.abs(offsets) >= m_n):
+        raise ValueError(f"mass offsets must be smaller than the mass {m_n} kg in magnitude, "
+                         f"got {offsets.tolist()}")
+    return offsets
+
+
+def compare_flights(
+    bounds,
+    *,
+    seed: int = DEFAULT_SEED,
+    settings: FlightSettings = DEFAULT_SETTINGS,
+    flight=DEFAULT_FLIGHT,
+    mass_offsets=DEFAULT_MASS_OFFSETS,
+    mass_bound: float = DEFAULT_MASS_BOUND,
+    scheduler: str | None = None,
+    advance: Callable[[int], None] = lambda n: None,
+) -> FlightResult:
+    """Fly ``flight`` once per controller mass offset (kg) on the truth and compare each
+    flight with the tubes of :func:`flight_tubes` for the residual ``bounds (6,)``."""
+    bounds = np.asarray(bounds, dtype=float).reshape(-1)
+    if bounds.shape != (6,) or not np.all(np.isfinite(bounds)) or np.any(bounds < 0):
+        raise ValueError(f"bounds must be 6 finite numbers >= 0, got {bounds}")
+    offsets = _mass_offsets(mass_offsets)
+    m_n = tilthex.NOMINAL_MODEL.mass
+    nominal, tubes, residual_tube, signal_tube, input_tube = flight_tubes(
+        bounds, settings=settings, flight=flight, mass_bound=mass_bound)
+    lower, upper = tilthex.input_bounds()
+    inputs = input_limit_report("residual test flight", nominal.t, nominal.u, lower, upper,
+                                tube=input_tube)
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])
+    d_q0 = _offsets(rng, settings.initial_position, offsets.size)
+    p = tilthex.nominal_parameters()
+    p_controller = np.tile(p, (offsets.size, 1))
+    p_controller[:, 0] += offsets
+    q, u = _fly(settings.truth_system(), settings, flight, d_q0, p_controller, scheduler,
+                advance)
+    centre = nominal.q[:, :3]
+    deviation = q[..., :3] - centre
+    estimates = estimate_residual(q, u, settings.dt, settings.observer_gain, p)
+    true = true_residual(q, u, p, truth=settings.truth)
+    flights = []
+    for i, offset in enumerate(offsets):
+        equivalent = -offset * m_n / (m_n + offset)
+        flights.append({
+            "mass_offset_kg": float(offset),
+            "equivalent_plant_mass_offset_kg": float(equivalent),
+            "initial_position_offset_m": d_q0[i].tolist(),
+            "known_gamma_norm": _gamma_norm(equivalent, mass_bound, d_q0[i],
+                                            settings.initial_position),
+            "saturated_fraction": _saturated_fraction(u[i]),
+            **{key: value for key, value in inputs.items() if key.startswith("nominal_")},
+            **_flight_row(nominal.t, deviation[i], tubes, estimates[i], true[i], bounds)})
+    return FlightResult(t=nominal.t, nominal=centre, deviation=deviation, tubes=tubes,
+                        residual_only_tube=residual_tube, signal_only_tube=signal_tube,
+                        estimates=estimates, true_residual=true, nominal_inputs=inputs,
+                        flights=flights)
+
+
+# --------------------------------------------------------------------------- the study
+def _truth_from(scenario: dict) -> TruthModel:
+    values = scenario.get("truth") or {}
+    return dataclasses.replace(DEFAULT_TRUTH, **{k: (tuple(v) if isinstance(v, list) else v)
+                                                 for k, v in values.items()})
+
+
+def run_residual(scenario: dict, out: str, *, quiet: bool = False,
+                 scheduler: str | None = None) -> dict:
+    """The study of Sect. V-B for a resolved ``residual`` scenario
+    (:data:`sensitube.cli.residual.SCHEMA`).
+
+    Writes ``out/summary.json``, ``out/residual_calibration.png`` (the estimated
+    :math:`W_{residual}(t)` with its bounds), ``out/fig3_tubes.png`` (all flights against
+    each tube in metres: Fig. 3a, 3b and the bounded-signal tube),
+    ``out/fig3_flights.png`` (the same as deviations in mm) and ``out/fig3_data.npz``
+    (what the two figures draw: ``t``, ``nominal (N+1, 3)``, ``deviation (F, N+1, 3)``,
+    ``tube_<kind> (N+1, 3)``, metres) through a staged folder, and returns the summary.
+    """
+    from .config import gains_from
+    from ..report.output import Stopwatch, run_metadata, staged_output, working_on, write_json
+    from .progress import progress
+    from ..report.residual import plot_calibration, plot_flight_grid, plot_tubes
+
+    watch = Stopwatch()
+    truth = _truth_from(scenario)
+    noise = scenario["measurement_noise"]
+    settings = FlightSettings(duration=scenario["duration"], hold=scenario["hold"],
+                              dt=scenario["dt"], observer_gain=scenario["observer_gain"],
+                              initial_position=scenario["initial_position"], truth=truth,
+                              gains=gains_from(scenario))
+    common = dict(settings=settings, scheduler=scheduler)
+    _mass_offsets(scenario["mass_offsets_kg"])
+    n_calibration = len(scenario["calibration"]) * scenario["calibration_repeats"]
+    n_flights = len(scenario["mass_offsets_kg"])
+    with staged_output(out) as folder:
+        working_on("calibration flights")
+        with progress("residual: calibration flights", n_calibration, quiet) as advance, \
+                watch("calibration"):
+            calibration = calibrate(
+                scenario["seed"], calibration=scenario["calibration"],
+                repeats=scenario["calibration_repeats"], velocity_noise=noise["velocity"],
+                angular_velocity_noise=noise["angular_velocity"], advance=advance, **common)
+        working_on("test flights")
+        with progress("residual: test flights", n_flights, quiet) as advance, watch("flights"):
+            result = compare_flights(
+                calibration.bounds, seed=scenario["seed"], flight=scenario["flight"],
+                mass_offsets=scenario["mass_offsets_kg"], mass_bound=scenario["mass_bound_kg"],
+                advance=advance, **common)
+        with watch("figures"):
+            plot_calibration(calibration, folder / "residual_calibration.png")
+            plot_tubes(result, folder / "fig3_tubes.png")
+            plot_flight_grid(result, folder / "fig3_flights.png")
+            np.savez(folder / "fig3_data.npz", t=result.t, nominal=result.nominal,
+                     deviation=result.deviation,
+                     **{f"tube_{kind}": radius for kind, radius in result.tubes.items()})
+        bounds = calibration.bounds
+        kinds = tuple(result.tubes)
+        lower, upper = tilthex.input_bounds()
+        summary = {
+            "residual_bounds": bounds.tolist(),
+            "residual_bound_names": list(tilthex.RESIDUAL_WRENCH_NAMES),
+            "residual_bound_units": ["N", "N", "N", "N m", "N m", "N m"],
+            "flights": result.flights,
+            "totals": {"flights": n_flights,
+                       **{f"inside_{kind}": sum(f[f"inside_{kind}"] for f in result.flights)
+                          for kind in kinds},
+                       "inside_with_time_varying_residual": sum(
+                           f["inside_with_time_varying_residual"] for f in result.flights)},
+            "tubes": {f"max_radius_{kind}_m": result.tubes[kind].max(axis=0).tolist()
+                      for kind in kinds}
+            | {"max_radius_residual_only_m": result.residual_only_tube.max(axis=0).tolist(),
+               "max_radius_signal_only_m": result.signal_only_tube.max(axis=0).tolist(),
+               "mass_bound_kg": scenario["mass_bound_kg"],
+               "initial_position_bound_m": scenario["initial_position"]},
+            "calibration": {
+                "flights": [
+                    {"start": c["start"], "goal": c["goal"],
+                     "initial_position_offsets_m": offsets.tolist(),
+                     "max_abs_residual_estimate": np.abs(e).max(axis=(0, 1)).tolist(),
+                     "max_abs_true_residual": np.abs(w).max(axis=(0, 1)).tolist(),
+                     "saturated_fraction": saturated, **inputs}
+                    for c, offsets, e, w, saturated, inputs in zip(
+                        calibration.trajectories, calibration.initial_offsets,
+                        calibration.estimates, calibration.true,
+                        calibration.saturated_fraction, calibration.nominal_inputs)],
+                "observer_gain_per_s": scenario["observer_gain"],
+            },
+            "truth": truth.as_dict(),
+            "gains": dataclasses.asdict(settings.gains),
+            "input_limits": [float(lower.min()), float(upper.max())],
+            "test_flight_inputs": result.nominal_inputs,
+            **run_metadata(scenario, scenario["seed"], watch.times),
+        }
+        write_json(folder / "summary.json", summary)
+    return summary
