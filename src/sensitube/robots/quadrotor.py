@@ -1,0 +1,592 @@
+r"""A standard quadrotor (four rotors, thrust along body z only) with geometric SE(3) control.
+
+The paper contrasts its fully actuated Tilthex with such an under-actuated platform:
+here the thrust has one direction, so every lateral correction goes through the
+attitude, and uncertainties on thrust and drag coefficients couple into the position.
+
+Platform
+--------
+The numbers (:class:`QuadrotorModel`) are the AscTec Hummingbird as modelled in the
+RotorS simulator (Furrer, Burri, Achtelik, Siegwart, "RotorS - A modular Gazebo MAV
+simulator framework", Robot Operating System (ROS), Springer 2016;
+``rotors_description/urdf/hummingbird.xacro``): body mass 0.68 kg plus four 9 g
+rotors, body inertia ``diag(0.007, 0.007, 0.012)`` kg m^2, arm length 0.17 m (``+``
+configuration: front, left, back, right), motor constant
+:math:`k_f = 8.54858\cdot10^{-6}` N/(rad/s)^2, moment constant 0.016 m
+(:math:`k_\tau = 0.016\, k_f`), rotor speeds up to 838 rad/s (thrust-to-weight 3.4;
+hover at 453 rad/s).
+
+State, frames and equations of motion
+-------------------------------------
+The state has the layout of :mod:`sensitube.robots.tilthex` (``n_q = 18``):
+:math:`q = (p, \mathrm{vec}(R), \dot p, \omega)`, :math:`p` the position of the
+geometric centre :math:`O` (rotor plane centre, world frame, z up), :math:`R` body to
+world stored column-major, :math:`\dot p` in the world frame and :math:`\omega` in the
+body frame. The CoM lies at :math:`r_c` (body frame). With :math:`(f_b, \tau_O)` the
+body wrench of the rotors about :math:`O`, :math:`J` the inertia about the CoM and
+:math:`J_O = J - m[r_c]_\times^2`, Newton for the CoM and Euler about :math:`O` give
+
+.. math::
+
+    \bar f = f_b - m g R^T e_3 - m\,\omega\times(\omega\times r_c), \qquad
+    \bar\tau = \tau_O - \omega\times J_O\omega - m g\, r_c\times R^T e_3,
+
+    \dot\omega = J^{-1}(\bar\tau - r_c\times\bar f), \qquad
+    \ddot p = R\,(\bar f/m + r_c\times\dot\omega),
+
+    \dot R = R[\omega]_\times - \tfrac{k_R}{2} R (R^T R - I_3)
+
+(the same derivation as the Tilthex's eqs. 19-20, with the orthonormality damping of
+:mod:`sensitube.robots.tilthex`). The tests check them against a Newton-Euler written
+independently about the CoM.
+
+Actuation
+---------
+Rotor :math:`i` sits at :math:`L\,(\cos\theta_i, \sin\theta_i, 0)`,
+:math:`\theta_i = (i-1)\,90^\circ`, spins with :math:`\sigma_i = (-1, +1, -1, +1)`
+(+1 counter-clockwise about body z; front and back clockwise as in RotorS) and, with
+the input :math:`u_i = \omega_i^2` (rad^2/s^2), gives the thrust
+:math:`k_{f,i} u_i e_3` and the drag moment :math:`-\sigma_i k_{\tau,i} u_i e_3`:
+
+.. math::
+
+    (T, \tau_O) = A(p)\,u, \qquad A = \begin{bmatrix} k_{f,i} \\
+        k_{f,i} L \sin\theta_i \\ -k_{f,i} L \cos\theta_i \\ -\sigma_i k_{\tau,i}
+        \end{bmatrix}_{i = 1..4}, \qquad f_b = T e_3 .
+
+Uncertain parameters
+--------------------
+``p = (m, J_xx, J_yy, J_zz, r_c (3), k_f (4), k_tau (4), L)`` (16,
+:data:`PARAMETER_NAMES`).
+
+Controller (Lee, Leok and McClamroch, CDC 2010, with integral action)
+---------------------------------------------------------------------
+At the controller's nominal parameters, with :math:`e_p = p - p_r`,
+:math:`e_v = \dot p - \dot p_r` and the integral states
+:math:`\dot\xi = (e_p, e_R)` (``n_xi = 6``; the integral on attitude as in Goodarzi,
+Lee and Lee, "Geometric nonlinear PID control of a quadrotor UAV on SE(3)", ECC 2013):
+
+.. math::
+
+    F_d = m(\ddot p_r - K_D e_v - K_P e_p - K_I \xi_p + g e_3), \qquad
+    T = F_d \cdot R e_3,
+
+    b_3 = F_d/\|F_d\|,\ b_2 = \frac{b_3\times b_{1r}}{\|b_3\times b_{1r}\|},\
+    b_1 = b_2\times b_3,\ R_c = [b_1\ b_2\ b_3], \quad b_{1r} = (\cos\psi_r, \sin\psi_r, 0),
+
+    e_R = \tfrac12\mathrm{vee}(R_c^T R - R^T R_c), \qquad e_\omega = \omega - R^T R_c\,\omega_r,
+
+    \tau = J_O\big(-K_{RP} e_R - K_{RD} e_\omega - K_{RI}\xi_R
+        - [\omega]_\times R^T R_c\,\omega_r + R^T R_c\,\dot\omega_r\big)
+        + \omega\times J_O\omega + m g\, r_c\times R^T e_3,
+
+and :math:`u = A^{-1}(T, \tau)`. Lee et al. differentiate :math:`R_c` itself for
+:math:`\omega_c, \dot\omega_c`, which needs the measured acceleration and jerk; like
+Mellinger and Kumar (ICRA 2011) the feed-forward :math:`\omega_r, \dot\omega_r` here
+comes from the reference by differential flatness (:class:`FlatReference`), and
+:math:`R_c = R_r` when the errors vanish.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import casadi as ca
+import numpy as np
+
+from ..system import ClosedLoopSystem
+from .tilthex import _gram_defect, _skew, _vee
+
+__all__ = [
+    "CONTROLLER_STATE_NAMES",
+    "DEFAULT_GAINS",
+    "FlatReference",
+    "INPUT_NAMES",
+    "NOMINAL_MODEL",
+    "PARAMETER_NAMES",
+    "PARAMETER_SLICES",
+    "POSITION_ROWS",
+    "QuadrotorGains",
+    "QuadrotorModel",
+    "REFERENCE_NAMES",
+    "REFERENCE_SIZE",
+    "STATE_NAMES",
+    "allocation",
+    "control",
+    "controller_dynamics",
+    "dynamics",
+    "flat_state",
+    "hover_input",
+    "hover_state",
+    "input_bounds",
+    "make_system",
+    "nominal_parameters",
+    "parameter_names",
+    "physical_uncertainty",
+    "reference",
+    "rotor_positions",
+    "uncertainty",
+]
+
+N_STATES = 18
+N_INPUTS = 4
+N_CONTROLLER_STATES = 6
+N_PARAMETERS = 16
+#: Rows of the position in the state (for tubes and plots).
+POSITION_ROWS = slice(0, 3)
+
+#: Arm angles theta_i (rad) and spin directions sigma_i (+1 counter-clockwise about z).
+ARM_ANGLES: tuple[float, ...] = (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)
+SPIN_DIRECTIONS: tuple[int, ...] = (-1, 1, -1, 1)
+
+STATE_NAMES: tuple[str, ...] = (
+    "x", "y", "z",
+    "R11", "R21", "R31", "R12", "R22", "R32", "R13", "R23", "R33",
+    "vx", "vy", "vz",
+    "wx", "wy", "wz",
+)
+INPUT_NAMES: tuple[str, ...] = tuple(f"omega_{i}^2" for i in range(1, 5))
+CONTROLLER_STATE_NAMES: tuple[str, ...] = (
+    "int_ex", "int_ey", "int_ez", "int_eRx", "int_eRy", "int_eRz",
+)
+PARAMETER_NAMES: tuple[str, ...] = (
+    ("m", "J_xx", "J_yy", "J_zz", "r_cx", "r_cy", "r_cz")
+    + tuple(f"k_f{i}" for i in range(1, 5))
+    + tuple(f"k_tau{i}" for i in range(1, 5))
+    + ("L",)
+)
+PARAMETER_SLICES: dict[str, slice] = {
+    "mass": slice(0, 1),
+    "inertia": slice(1, 4),
+    "com_offset": slice(4, 7),
+    "thrust_coefficients": slice(7, 11),
+    "drag_coefficients": slice(11, 15),
+    "arm_length": slice(15, 16),
+}
+#: The reference ``r`` of the controller: flat outputs and the feed-forward from them.
+REFERENCE_NAMES: tuple[str, ...] = (
+    "x_r", "y_r", "z_r", "vx_r", "vy_r", "vz_r", "ax_r", "ay_r", "az_r", "yaw_r",
+    "wx_r", "wy_r", "wz_r", "dwx_r", "dwy_r", "dwz_r",
+)
+REFERENCE_SIZE = len(REFERENCE_NAMES)
+
+_E3 = ca.DM([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class QuadrotorModel:
+    """Nominal data of the quadrotor (SI units): the RotorS AscTec Hummingbird (see module)."""
+
+    #: Total mass (kg): body 0.68 kg and four 9 g rotors.
+    mass: float = 0.716
+    #: Principal moments of inertia about the CoM (kg m^2), the RotorS body inertia
+    #: (the rotors add about 2 % about x and y, left out as in RotorS' controller).
+    inertia: tuple[float, float, float] = (0.007, 0.007, 0.012)
+    #: Centre-to-rotor distance (m).
+    arm_length: float = 0.17
+    #: Thrust coefficient k_f (N per (rad/s)^2), RotorS ``motor_constant``.
+    thrust_coefficient: float = 8.54858e-6
+    #: Drag-moment coefficient k_tau (N m per (rad/s)^2): ``moment_constant`` 0.016 m x k_f.
+    drag_coefficient: float = 0.016 * 8.54858e-6
+    #: Nominal CoM offset from the rotor-plane centre, body frame (m).
+    com_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Gravitational acceleration (m/s^2).
+    gravity: float = 9.81
+    #: Rotor radius (m), RotorS ``radius_rotor`` (8-inch propellers).
+    rotor_radius: float = 0.1
+    #: Slowest commanded rotor speed (rad/s): the motors keep spinning.
+    speed_min: float = 100.0
+    #: Fastest rotor speed (rad/s), RotorS ``max_rot_velocity``.
+    speed_max: float = 838.0
+    #: Gain k_R (1/s) of the orthonormality-restoring term in dR/dt (not physical).
+    orthonormalisation_gain: float = 2.0
+
+    def __post_init__(self):
+        for name in ("mass", "arm_length", "thrust_coefficient", "drag_coefficient",
+                     "rotor_radius", "speed_max"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"QuadrotorModel.{name} must be a finite number > 0, "
+                                 f"got {value!r}")
+        for name in ("gravity", "speed_min", "orthonormalisation_gain"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"QuadrotorModel.{name} must be a finite number >= 0, "
+                                 f"got {value!r}")
+        if self.speed_min >= self.speed_max:
+            raise ValueError(f"QuadrotorModel.speed_min ({self.speed_min}) must be below "
+                             f"speed_max ({self.speed_max})")
+        for name in ("inertia", "com_offset"):
+            value = getattr(self, name)
+            if len(value) != 3 or not all(math.isfinite(v) for v in value):
+                raise ValueError(f"QuadrotorModel.{name} must be 3 finite numbers, got {value!r}")
+        if min(self.inertia) <= 0:
+            raise ValueError(f"QuadrotorModel.inertia must be positive, got {self.inertia!r}")
+
+    @property
+    def hover_speed(self) -> float:
+        """Rotor speed (rad/s) of the nominal hover."""
+        return math.sqrt(self.mass * self.gravity / (4.0 * self.thrust_coefficient))
+
+
+#: The nominal quadrotor.
+NOMINAL_MODEL = QuadrotorModel()
+
+
+@dataclass(frozen=True)
+class QuadrotorGains:
+    r"""Gains of the position and attitude loops (accelerations per unit error).
+
+    Each error channel :math:`\dddot e + K_D\ddot e + K_P\dot e + K_I e = 0` (to first
+    order) sits at a triple real pole: :math:`K_P = 3\lambda^2`, :math:`K_D = 3\lambda`,
+    :math:`K_I = \lambda^3`. Defaults: :math:`\lambda = 2` rad/s for position (as the
+    Tilthex) and :math:`\lambda = 10` rad/s for attitude, five times faster as the
+    cascade needs; with the 12.5 ms / 25 ms motor time constants of RotorS (40-80 rad/s)
+    the attitude loop keeps a factor of four from the actuators. Lee et al.'s own
+    example (4.34 kg, :math:`k_x/m = 3.7`, :math:`k_R/J \approx 107`) is of the same order.
+    """
+
+    position_p: float = 12.0
+    position_d: float = 6.0
+    position_i: float = 8.0
+    attitude_p: float = 300.0
+    attitude_d: float = 30.0
+    attitude_i: float = 1000.0
+
+    def __post_init__(self):
+        for item in fields(self):
+            value = getattr(self, item.name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"QuadrotorGains.{item.name} must be a finite number >= 0, "
+                                 f"got {value!r}")
+
+    @classmethod
+    def critically_damped(cls, position_pole: float = 2.0, attitude_pole: float = 10.0):
+        """Gains that put each channel at a triple pole ``-position_pole`` / ``-attitude_pole``."""
+        for name, value in (("position_pole", position_pole), ("attitude_pole", attitude_pole)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0 (rad/s), got {value!r}")
+        lp, la = float(position_pole), float(attitude_pole)
+        return cls(3 * lp**2, 3 * lp, lp**3, 3 * la**2, 3 * la, la**3)
+
+
+#: The default gains, ``QuadrotorGains.critically_damped(2.0, 10.0)``.
+DEFAULT_GAINS = QuadrotorGains()
+
+
+# --------------------------------------------------------------------------- helpers
+def _column(value, rows: int, name: str):
+    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        try:
+            value = ca.DM(np.asarray(value, dtype=float).reshape(-1))
+        except (TypeError, ValueError) as error:
+            raise TypeError(f"{name} must be numeric or CasADi, got {type(value).__name__}") \
+                from error
+    if value.numel() != rows:
+        raise ValueError(f"{name} must have {rows} entries, got shape {value.shape}")
+    return ca.reshape(value, rows, 1)
+
+
+def _split_state(q):
+    q = _column(q, N_STATES, "q")
+    return q[0:3], ca.reshape(q[3:12], 3, 3), q[12:15], q[15:18]
+
+
+def _split_parameters(p):
+    """``(m, J (3), r_c, k_f, k_tau, L)``."""
+    p = _column(p, N_PARAMETERS, "p")
+    return p[0], p[1:4], p[4:7], p[7:11], p[11:15], p[15]
+
+
+def _inertia_about_centre(m, J, r_c):
+    """``J_O = J - m [r_c]x^2``: the inertia about the rotor-plane centre."""
+    S = _skew(r_c)
+    return ca.diag(J) - m * ca.mtimes(S, S)
+
+
+# --------------------------------------------------------------------------- model terms
+def allocation(p):
+    r"""The 4x4 map :math:`A(p)` from squared rotor speeds to (thrust, moment about O)."""
+    _, _, _, k_f, k_tau, L = _split_parameters(p)
+    rows = [[], [], [], []]
+    for i, (theta, sigma) in enumerate(zip(ARM_ANGLES, SPIN_DIRECTIONS)):
+        rows[0].append(k_f[i])
+        rows[1].append(k_f[i] * L * round(math.sin(theta)))
+        rows[2].append(-k_f[i] * L * round(math.cos(theta)))
+        rows[3].append(-sigma * k_tau[i])
+    return ca.vertcat(*(ca.horzcat(*row) for row in rows))
+
+
+def dynamics(q, u, p, *, model: QuadrotorModel = NOMINAL_MODEL):
+    """Plant ``dq/dt = f(q, u, p)`` (module docstring); CasADi 18x1."""
+    _, R, v, w = _split_state(q)
+    u = _column(u, N_INPUTS, "u")
+    m, J, r_c, *_ = _split_parameters(p)
+    J_O = _inertia_about_centre(m, J, r_c)
+    wrench = ca.mtimes(allocation(p), u)
+    gravity_body = model.gravity * R[2, :].T  # g R^T e_3
+    force = wrench[0] * _E3 - m * gravity_body - m * ca.cross(w, ca.cross(w, r_c))
+    moment = wrench[1:4] - ca.cross(w, ca.mtimes(J_O, w)) - m * ca.cross(r_c, gravity_body)
+    dw = (moment - ca.cross(r_c, force)) / J
+    acceleration = ca.mtimes(R, force / m + ca.cross(r_c, dw))
+    dR = ca.mtimes(R, _skew(w) - 0.5 * model.orthonormalisation_gain * _gram_defect(R))
+    return ca.vertcat(v, ca.reshape(dR, 9, 1), acceleration, dw)
+
+
+def _commanded(q, xi, r, p, gains: QuadrotorGains, gravity: float):
+    """``(F_d, R_c, e_R)`` of the controller (module docstring)."""
+    pos, R, v, _ = _split_state(q)
+    xi = _column(xi, N_CONTROLLER_STATES, "xi")
+    r = _column(r, REFERENCE_SIZE, "r")
+    m = _split_parameters(p)[0]
+    e_p, e_v = pos - r[0:3], v - r[3:6]
+    F_d = m * (r[6:9] - gains.position_d * e_v - gains.position_p * e_p
+               - gains.position_i * xi[0:3] + gravity * _E3)
+    b3 = F_d / ca.norm_2(F_d)
+    b1r = ca.vertcat(ca.cos(r[9]), ca.sin(r[9]), 0.0)
+    b2 = ca.cross(b3, b1r)
+    b2 = b2 / ca.norm_2(b2)
+    R_c = ca.horzcat(ca.cross(b2, b3), b2, b3)
+    A = ca.mtimes(R_c.T, R)
+    return F_d, R_c, 0.5 * _vee(A - A.T)
+
+
+def control(q, xi, r, p, *, model: QuadrotorModel = NOMINAL_MODEL,
+            gains: QuadrotorGains = DEFAULT_GAINS):
+    """Geometric SE(3) tracking with integral action at nominal ``p`` (module docstring)."""
+    _, R, _, w = _split_state(q)
+    xi = _column(xi, N_CONTROLLER_STATES, "xi")
+    r = _column(r, REFERENCE_SIZE, "r")
+    m, J, r_c, *_ = _split_parameters(p)
+    J_O = _inertia_about_centre(m, J, r_c)
+    F_d, R_c, e_R = _commanded(q, xi, r, p, gains, model.gravity)
+    thrust = ca.dot(F_d, R[:, 2])
+    relative = ca.mtimes(R.T, R_c)
+    w_ref = ca.mtimes(relative, r[10:13])
+    e_w = w - w_ref
+    dw = (-gains.attitude_p * e_R - gains.attitude_d * e_w - gains.attitude_i * xi[3:6]
+          - ca.cross(w, w_ref) + ca.mtimes(relative, r[13:16]))
+    moment = (ca.mtimes(J_O, dw) + ca.cross(w, ca.mtimes(J_O, w))
+              + m * model.gravity * ca.cross(r_c, R[2, :].T))
+    return ca.solve(allocation(p), ca.vertcat(thrust, moment))
+
+
+def controller_dynamics(q, xi, r, p, *, model: QuadrotorModel = NOMINAL_MODEL,
+                        gains: QuadrotorGains = DEFAULT_GAINS):
+    r"""Integral action :math:`\dot\xi = (e_p, e_R)` (CasADi 6x1)."""
+    pos, *_ = _split_state(q)
+    _, _, e_R = _commanded(q, xi, r, p, gains, model.gravity)
+    return ca.vertcat(pos - _column(r, REFERENCE_SIZE, "r")[0:3], e_R)
+
+
+# --------------------------------------------------------------------------- flatness
+def flat_state(acceleration, jerk, snap, yaw, yaw_rate, yaw_acceleration, *,
+               gravity: float = 9.81):
+    r"""Attitude, body rates and their derivative from the flat outputs (differential flatness).
+
+    :math:`t = \ddot p + g e_3`, :math:`b_3 = t/\|t\|`, :math:`R_r = [b_1\ b_2\ b_3]`
+    built as :math:`R_c` in the controller from :math:`b_3` and the yaw;
+    :math:`[\omega_r]_\times = R_r^T \dot R_r` and :math:`\dot\omega_r` follow by the
+    chain rule (CasADi forward derivatives along :math:`(\dddot p, \psi^{(1)})` and
+    :math:`(p^{(4)}, \psi^{(2)})`), exact for any smooth flat trajectory with
+    :math:`t \ne 0`. Returns ``(R_r 3x3, omega_r 3x1, domega_r 3x1)`` as CasADi.
+    """
+    a, yw = ca.SX.sym("a", 3), ca.SX.sym("yaw")
+    j, dyw = ca.SX.sym("j", 3), ca.SX.sym("dyaw")
+    s, ddyw = ca.SX.sym("s", 3), ca.SX.sym("ddyaw")
+    t = a + gravity * _E3
+    b3 = t / ca.norm_2(t)
+    b2 = ca.cross(b3, ca.vertcat(ca.cos(yw), ca.sin(yw), 0.0))
+    b2 = b2 / ca.norm_2(b2)
+    R = ca.horzcat(ca.cross(b2, b3), b2, b3)
+    inputs, rates = ca.vertcat(a, yw), ca.vertcat(j, dyw)
+    dR = ca.reshape(ca.jtimes(ca.vec(R), inputs, rates), 3, 3)
+    w = _vee(ca.mtimes(R.T, dR))
+    dw = ca.jtimes(w, ca.vertcat(inputs, rates), ca.vertcat(rates, s, ddyw))
+    function = ca.Function("flat_state", [a, j, s, yw, dyw, ddyw], [R, w, dw])
+    return tuple(function(acceleration, jerk, snap, yaw, yaw_rate, yaw_acceleration))
+
+
+#: Rest-to-rest profile s(tau) of degree 9: s(0) = 0, s(1) = 1, derivatives 1-4 zero at
+#: both ends (so snap, hence the feed-forward angular acceleration, is continuous).
+_PROFILE = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
+
+
+class FlatReference:
+    r"""A rest-to-rest flat-output reference for :func:`make_system`.
+
+    Position and yaw move from ``start`` to ``goal`` (each ``(x, y, z, yaw)``, m and
+    rad) along :math:`y(t) = y_0 + (y_1 - y_0)\, s(t/T)` with the degree-9 profile
+    ``s`` (zero velocity up to snap at both ends); outside ``[0, T]`` it holds the end
+    points. ``reference(t)`` is CasADi-traceable and ``sample(times)`` vectorised, both
+    returning the 16 entries of :data:`REFERENCE_NAMES` (attitude feed-forward from
+    :func:`flat_state`). :meth:`rotation` gives :math:`R_r(t)`.
+    """
+
+    def __init__(self, start, goal, duration: float, *, gravity: float = 9.81):
+        self.start = _pose("start", start)
+        self.goal = _pose("goal", goal)
+        if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration must be a finite number > 0 (s), got {duration!r}")
+        self.duration = float(duration)
+        self.gravity = float(gravity)
+        t = ca.SX.sym("t")
+        values, rotation = self._expression(t)
+        self._function = ca.Function("flat_reference", [t], [values, ca.vec(rotation)])
+
+    def _expression(self, t):
+        T = self.duration
+        tau = ca.fmin(ca.fmax(t / T, 0.0), 1.0)
+        delta = ca.DM(self.goal - self.start)
+        derivatives = []
+        coefficients = _PROFILE
+        for order in range(5):
+            value = sum(c * tau**k for k, c in enumerate(coefficients) if c)
+            derivatives.append(delta * value / T**order)
+            coefficients = np.arange(1, coefficients.size) * coefficients[1:]
+        derivatives[0] = derivatives[0] + ca.DM(self.start)
+        y, dy, ddy, dddy, ddddy = derivatives
+        R, w, dw = flat_state(ddy[0:3], dddy[0:3], ddddy[0:3], y[3], dy[3], ddy[3],
+                              gravity=self.gravity)
+        return ca.vertcat(y[0:3], dy[0:3], ddy[0:3], y[3], w, dw), R
+
+    def __call__(self, t):
+        values, _ = self._function(t)
+        return values if isinstance(t, (ca.SX, ca.MX)) else np.array(values).reshape(-1)
+
+    def sample(self, times) -> np.ndarray:
+        """The reference at ``times`` (s) as ``(len(times), 16)``."""
+        times = np.asarray(times, dtype=float).reshape(-1)
+        values, _ = self._function.map(times.size)(times[None, :])
+        return np.array(values).T
+
+    def rotation(self, t: float) -> np.ndarray:
+        """The flat attitude :math:`R_r(t)` (3, 3)."""
+        return np.array(self._function(float(t))[1]).reshape(3, 3, order="F")
+
+
+def _pose(name: str, value) -> np.ndarray:
+    array = np.asarray(value, dtype=float).reshape(-1)
+    if array.size != 4 or not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be 4 finite numbers (x, y, z in m, yaw in rad), "
+                         f"got {value!r}")
+    return array
+
+
+def reference(start, goal, duration: float, *,
+              model: QuadrotorModel = NOMINAL_MODEL) -> FlatReference:
+    """Rest-to-rest :class:`FlatReference` from ``start`` to ``goal`` (x, y, z, yaw)."""
+    return FlatReference(start, goal, duration, gravity=model.gravity)
+
+
+# --------------------------------------------------------------------------- numeric helpers
+def parameter_names() -> tuple[str, ...]:
+    """Names of the 16 parameters."""
+    return PARAMETER_NAMES
+
+
+def nominal_parameters(*, model: QuadrotorModel = NOMINAL_MODEL) -> np.ndarray:
+    """Nominal ``p`` (16,)."""
+    return np.concatenate([[model.mass], model.inertia, model.com_offset,
+                           np.full(4, model.thrust_coefficient),
+                           np.full(4, model.drag_coefficient), [model.arm_length]])
+
+
+def uncertainty(*, mass: float = 0.0, inertia: float = 0.0, com: float = 0.0,
+                thrust_coeff: float = 0.0, drag_coeff: float = 0.0, arm_length: float = 0.0,
+                initial_position: float = 0.0, model: QuadrotorModel = NOMINAL_MODEL):
+    """An :class:`~sensitube.Uncertainty` for this parameter layout.
+
+    ``mass``, ``inertia``, ``thrust_coeff``, ``drag_coeff`` and ``arm_length`` are
+    fractions of the nominal values; ``com`` (m) bounds each r_c component and
+    ``initial_position`` (m) each initial-position component.
+    """
+    from ..tubes import Uncertainty
+
+    nominal = nominal_parameters(model=model)
+    fractions = {"mass": mass, "inertia": inertia, "thrust_coefficients": thrust_coeff,
+                 "drag_coefficients": drag_coeff, "arm_length": arm_length}
+    bounds = np.zeros_like(nominal)
+    for block, fraction in fractions.items():
+        if not (math.isfinite(fraction) and fraction >= 0):
+            raise ValueError(f"{block} fraction must be >= 0, got {fraction!r}")
+        bounds[PARAMETER_SLICES[block]] = fraction * np.abs(nominal[PARAMETER_SLICES[block]])
+    bounds[PARAMETER_SLICES["com_offset"]] = com
+    initial = np.zeros(N_STATES)
+    initial[POSITION_ROWS] = initial_position
+    return Uncertainty(bounds, initial)
+
+
+def physical_uncertainty(*, mass: float = 0.10, inertia: float = 0.10, com: float = 0.005,
+                         thrust_coeff: float = 0.10, drag_coeff: float = 0.10,
+                         arm_length: float = 0.02, initial_position: float = 0.15):
+    """The preset: 10 % on m, J, k_f and k_tau, 5 mm on each CoM component (3 % of the
+    arm), 2 % (3.4 mm) on the arm length and 0.15 m on each initial-position component
+    as in the paper's Sect. V-A (16 + 3 uncertain quantities)."""
+    return uncertainty(mass=mass, inertia=inertia, com=com, thrust_coeff=thrust_coeff,
+                       drag_coeff=drag_coeff, arm_length=arm_length,
+                       initial_position=initial_position)
+
+
+def hover_state(pose=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+    """State ``(18,)`` at rest at ``pose = (x, y, z, yaw)`` (m, rad), level."""
+    x, y, z, yaw = _pose("pose", pose)
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.concatenate([[x, y, z], R.reshape(-1, order="F"), np.zeros(6)])
+
+
+def hover_input(params=None, *, model: QuadrotorModel = NOMINAL_MODEL) -> np.ndarray:
+    """Squared rotor speeds ``(4,)`` that hold the level robot at rest at ``params``."""
+    p = nominal_parameters(model=model) if params is None else \
+        np.asarray(_column(params, N_PARAMETERS, "params")).reshape(-1)
+    m, r_c = p[0], p[4:7]
+    weight = m * model.gravity
+    wrench = np.concatenate([[weight], weight * np.cross(r_c, [0.0, 0.0, 1.0])])
+    return np.linalg.solve(np.array(allocation(p)), wrench)
+
+
+def input_bounds(*, model: QuadrotorModel = NOMINAL_MODEL) -> tuple[np.ndarray, np.ndarray]:
+    """``(u_min, u_max)``, each ``(4,)``: squared rotor-speed limits in rad^2/s^2."""
+    return np.full(4, model.speed_min**2), np.full(4, model.speed_max**2)
+
+
+def rotor_positions(q, p=None):
+    r"""World-frame rotor centres :math:`p + R\,L(\cos\theta_i, \sin\theta_i, 0)` as 3x4.
+
+    With ``p`` the arm length is the parameter ``p[15]`` (its uncertainty enters the
+    output sensitivities); without, the nominal one. CasADi in gives CasADi out
+    (for collision constraints, ``output_sensitivity``), numbers give ``(3, 4)``.
+    """
+    pos, R, _, _ = _split_state(q)
+    L = NOMINAL_MODEL.arm_length if p is None else _split_parameters(p)[5]
+    arms = ca.DM(np.array([[round(math.cos(a)) for a in ARM_ANGLES],
+                           [round(math.sin(a)) for a in ARM_ANGLES], [0.0] * 4]))
+    centres = ca.repmat(pos, 1, 4) + L * ca.mtimes(R, arms)
+    symbolic = isinstance(q, (ca.SX, ca.MX)) or isinstance(p, (ca.SX, ca.MX))
+    return centres if symbolic else np.array(ca.DM(centres))
+
+
+# --------------------------------------------------------------------------- factory
+def make_system(*, model: QuadrotorModel = NOMINAL_MODEL, gains: QuadrotorGains = DEFAULT_GAINS,
+                compile: bool | None = None) -> ClosedLoopSystem:
+    """The quadrotor in closed loop with the geometric controller.
+
+    ``n_q = 18``, ``n_u = 4``, ``n_xi = 6``, ``n_p = 16``, ``n_r = 16`` (a
+    :class:`FlatReference`, e.g. from :func:`reference`).
+    """
+    if not isinstance(model, QuadrotorModel):
+        raise TypeError(f"model must be a QuadrotorModel, got {type(model).__name__}")
+    if not isinstance(gains, QuadrotorGains):
+        raise TypeError(f"gains must be QuadrotorGains, got {type(gains).__name__}")
+    return ClosedLoopSystem(
+        lambda q, u, p: dynamics(q, u, p, model=model),
+        lambda q, xi, r, p: control(q, xi, r, p, model=model, gains=gains),
+        n_q=N_STATES, n_u=N_INPUTS, n_p=N_PARAMETERS, n_r=REFERENCE_SIZE,
+        controller_dynamics=lambda q, xi, r, p: controller_dynamics(q, xi, r, p, model=model,
+                                                                    gains=gains),
+        n_xi=N_CONTROLLER_STATES,
+        state_names=STATE_NAMES, input_names=INPUT_NAMES, parameter_names=PARAMETER_NAMES,
+        compile=compile,
+    )
