@@ -62,9 +62,10 @@ Uncertain parameters
 Controller (Lee, Leok and McClamroch, CDC 2010, with integral action)
 ---------------------------------------------------------------------
 At the controller's nominal parameters, with :math:`e_p = p - p_r`,
-:math:`e_v = \dot p - \dot p_r` and the integral states
-:math:`\dot\xi = (e_p, e_R)` (``n_xi = 6``; the integral on attitude as in Goodarzi,
-Lee and Lee, "Geometric nonlinear PID control of a quadrotor UAV on SE(3)", ECC 2013):
+:math:`e_v = \dot p - \dot p_r` and the integral state :math:`\dot\xi_p = e_p`
+(``n_xi = 3``; optionally :math:`\dot\xi_R = e_R` too, ``n_xi = 6``, the attitude
+integral of Goodarzi, Lee and Lee, "Geometric nonlinear PID control of a quadrotor UAV
+on SE(3)", ECC 2013, off by default, see :class:`QuadrotorGains`):
 
 .. math::
 
@@ -131,7 +132,6 @@ __all__ = [
 
 N_STATES = 18
 N_INPUTS = 4
-N_CONTROLLER_STATES = 6
 N_PARAMETERS = 16
 #: Rows of the position in the state (for tubes and plots).
 POSITION_ROWS = slice(0, 3)
@@ -240,19 +240,29 @@ class QuadrotorGains:
 
     Each error channel :math:`\dddot e + K_D\ddot e + K_P\dot e + K_I e = 0` (to first
     order) sits at a triple real pole: :math:`K_P = 3\lambda^2`, :math:`K_D = 3\lambda`,
-    :math:`K_I = \lambda^3`. Defaults: :math:`\lambda = 2` rad/s for position (as the
-    Tilthex) and :math:`\lambda = 10` rad/s for attitude, five times faster as the
-    cascade needs; with the 12.5 ms / 25 ms motor time constants of RotorS (40-80 rad/s)
-    the attitude loop keeps a factor of four from the actuators. Lee et al.'s own
-    example (4.34 kg, :math:`k_x/m = 3.7`, :math:`k_R/J \approx 107`) is of the same order.
+    :math:`K_I = \lambda^3`. Defaults: :math:`\lambda = 2` rad/s for position and
+    :math:`\lambda = 6` rad/s for attitude, as the Tilthex (:class:`~sensitube.robots.
+    tilthex.TilthexGains`): the attitude loop three times faster than the position loop
+    it serves, and a factor of seven below the RotorS motor time constants (12.5 ms up,
+    25 ms down). Faster attitude poles ask for more than the rotors give: from a
+    0.15 m offset on each axis the slowest rotor drops to 239 rad/s with
+    :math:`\lambda = 6`, and to the 100 rad/s floor already with :math:`\lambda = 8`
+    (the largest speeds 529 and 606 rad/s, of 838).
+
+    The attitude integral is off by default (``attitude_i = 0``, and then ``n_xi = 3``):
+    the position integral alone removes the steady error of a CoM offset (the thrust
+    tilts until the position error vanishes), while an attitude integral winds up during
+    every manoeuvre (:math:`R_c` moves) and unwinds with the position loop, which here
+    left a 1.8 cm error 5 s after a 0.15 m step instead of < 1 mm. Set
+    ``attitude_integral=True`` in :meth:`critically_damped` for the triple pole.
     """
 
     position_p: float = 12.0
     position_d: float = 6.0
     position_i: float = 8.0
-    attitude_p: float = 300.0
-    attitude_d: float = 30.0
-    attitude_i: float = 1000.0
+    attitude_p: float = 108.0
+    attitude_d: float = 18.0
+    attitude_i: float = 0.0
 
     def __post_init__(self):
         for item in fields(self):
@@ -262,16 +272,24 @@ class QuadrotorGains:
                                  f"got {value!r}")
 
     @classmethod
-    def critically_damped(cls, position_pole: float = 2.0, attitude_pole: float = 10.0):
-        """Gains that put each channel at a triple pole ``-position_pole`` / ``-attitude_pole``."""
+    def critically_damped(cls, position_pole: float = 2.0, attitude_pole: float = 6.0,
+                          attitude_integral: bool = False):
+        """Triple poles ``-position_pole`` and ``-attitude_pole`` (rad/s); without
+        ``attitude_integral`` the attitude keeps the PD part (``K_RI = 0``)."""
         for name, value in (("position_pole", position_pole), ("attitude_pole", attitude_pole)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0 (rad/s), got {value!r}")
         lp, la = float(position_pole), float(attitude_pole)
-        return cls(3 * lp**2, 3 * lp, lp**3, 3 * la**2, 3 * la, la**3)
+        return cls(3 * lp**2, 3 * lp, lp**3, 3 * la**2, 3 * la,
+                   la**3 if attitude_integral else 0.0)
+
+    @property
+    def n_integrators(self) -> int:
+        """Controller states: 3 (position integral), 6 with the attitude integral."""
+        return 6 if self.attitude_i > 0 else 3
 
 
-#: The default gains, ``QuadrotorGains.critically_damped(2.0, 10.0)``.
+#: The default gains, ``QuadrotorGains.critically_damped(2.0, 6.0)``.
 DEFAULT_GAINS = QuadrotorGains()
 
 
@@ -337,7 +355,7 @@ def dynamics(q, u, p, *, model: QuadrotorModel = NOMINAL_MODEL):
 def _commanded(q, xi, r, p, gains: QuadrotorGains, gravity: float):
     """``(F_d, R_c, e_R)`` of the controller (module docstring)."""
     pos, R, v, _ = _split_state(q)
-    xi = _column(xi, N_CONTROLLER_STATES, "xi")
+    xi = _column(xi, gains.n_integrators, "xi")
     r = _column(r, REFERENCE_SIZE, "r")
     m = _split_parameters(p)[0]
     e_p, e_v = pos - r[0:3], v - r[3:6]
@@ -356,7 +374,7 @@ def control(q, xi, r, p, *, model: QuadrotorModel = NOMINAL_MODEL,
             gains: QuadrotorGains = DEFAULT_GAINS):
     """Geometric SE(3) tracking with integral action at nominal ``p`` (module docstring)."""
     _, R, _, w = _split_state(q)
-    xi = _column(xi, N_CONTROLLER_STATES, "xi")
+    xi = _column(xi, gains.n_integrators, "xi")
     r = _column(r, REFERENCE_SIZE, "r")
     m, J, r_c, *_ = _split_parameters(p)
     J_O = _inertia_about_centre(m, J, r_c)
@@ -365,8 +383,10 @@ def control(q, xi, r, p, *, model: QuadrotorModel = NOMINAL_MODEL,
     relative = ca.mtimes(R.T, R_c)
     w_ref = ca.mtimes(relative, r[10:13])
     e_w = w - w_ref
-    dw = (-gains.attitude_p * e_R - gains.attitude_d * e_w - gains.attitude_i * xi[3:6]
+    dw = (-gains.attitude_p * e_R - gains.attitude_d * e_w
           - ca.cross(w, w_ref) + ca.mtimes(relative, r[13:16]))
+    if gains.n_integrators == 6:
+        dw = dw - gains.attitude_i * xi[3:6]
     moment = (ca.mtimes(J_O, dw) + ca.cross(w, ca.mtimes(J_O, w))
               + m * model.gravity * ca.cross(r_c, R[2, :].T))
     return ca.solve(allocation(p), ca.vertcat(thrust, moment))
@@ -374,10 +394,13 @@ def control(q, xi, r, p, *, model: QuadrotorModel = NOMINAL_MODEL,
 
 def controller_dynamics(q, xi, r, p, *, model: QuadrotorModel = NOMINAL_MODEL,
                         gains: QuadrotorGains = DEFAULT_GAINS):
-    r"""Integral action :math:`\dot\xi = (e_p, e_R)` (CasADi 6x1)."""
+    r"""Integral action :math:`\dot\xi = e_p`, or :math:`(e_p, e_R)` with the attitude
+    integral (CasADi 3x1 or 6x1)."""
     pos, *_ = _split_state(q)
-    _, _, e_R = _commanded(q, xi, r, p, gains, model.gravity)
-    return ca.vertcat(pos - _column(r, REFERENCE_SIZE, "r")[0:3], e_R)
+    e_p = pos - _column(r, REFERENCE_SIZE, "r")[0:3]
+    if gains.n_integrators == 3:
+        return e_p
+    return ca.vertcat(e_p, _commanded(q, xi, r, p, gains, model.gravity)[2])
 
 
 # --------------------------------------------------------------------------- flatness
@@ -573,7 +596,8 @@ def make_system(*, model: QuadrotorModel = NOMINAL_MODEL, gains: QuadrotorGains 
                 compile: bool | None = None) -> ClosedLoopSystem:
     """The quadrotor in closed loop with the geometric controller.
 
-    ``n_q = 18``, ``n_u = 4``, ``n_xi = 6``, ``n_p = 16``, ``n_r = 16`` (a
+    ``n_q = 18``, ``n_u = 4``, ``n_xi = 3`` (6 with an attitude integral), ``n_p = 16``,
+    ``n_r = 16`` (a
     :class:`FlatReference`, e.g. from :func:`reference`).
     """
     if not isinstance(model, QuadrotorModel):
@@ -586,7 +610,7 @@ def make_system(*, model: QuadrotorModel = NOMINAL_MODEL, gains: QuadrotorGains 
         n_q=N_STATES, n_u=N_INPUTS, n_p=N_PARAMETERS, n_r=REFERENCE_SIZE,
         controller_dynamics=lambda q, xi, r, p: controller_dynamics(q, xi, r, p, model=model,
                                                                     gains=gains),
-        n_xi=N_CONTROLLER_STATES,
+        n_xi=gains.n_integrators,
         state_names=STATE_NAMES, input_names=INPUT_NAMES, parameter_names=PARAMETER_NAMES,
         compile=compile,
     )

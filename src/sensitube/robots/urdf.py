@@ -1,0 +1,659 @@
+r"""Any fixed-base URDF manipulator, in closed loop with computed-torque PID control.
+
+The rigid-body terms come from adam-robotics (CasADi backend; ``pip install
+'sensitube[urdf]'``): the mass matrix :math:`M_0(\theta)` (CRBA) and the bias
+:math:`h_0(\theta, \dot\theta)` (RNEA: Coriolis, centrifugal and gravity) of the URDF,
+the floating-base rows dropped (the root link is fixed to the world). The worked robot
+is the UR5 of example-robot-data (:func:`ur5_path`).
+
+State, input, equations of motion
+---------------------------------
+:math:`q = (\theta, \dot\theta)` (``2 n``, rad and rad/s), :math:`u = \tau` (N m, the
+joint torques), and
+
+.. math::
+
+    M(\theta; p)\,\ddot\theta + h(\theta, \dot\theta; p) + D\,\dot\theta = \tau,
+
+    M = M_0 + \sum_i (s_i - 1) M_i + M_L, \qquad h = h_0 + \sum_i (s_i - 1) h_i + h_L .
+
+Uncertain quantities (each block optional, in this order in ``p``):
+
+- ``payload``: a point mass :math:`m_L` at :math:`c_L` in the tip link's frame
+  (``m_L, c_Lx, c_Ly, c_Lz``);
+- ``friction``: the viscous friction :math:`D = \mathrm{diag}(d_j)` of each joint
+  (N m s/rad);
+- ``link_masses``: a scale :math:`s_i` on each moving link's URDF inertia (mass and
+  rotational inertia together, the CoM kept: a uniform change of density).
+
+The extra bodies (the payload, and :math:`(s_i - 1)` times link :math:`i`) follow from
+Lagrange's equations on adam's forward kinematics :math:`H_i(\theta)`: with
+:math:`c(\theta)` the world CoM, :math:`J_v = \partial c/\partial\theta`,
+:math:`\omega = J_\omega\dot\theta` (:math:`[\omega]_\times = \dot R R^T`),
+:math:`T = \tfrac12 m\|J_v\dot\theta\|^2 + \tfrac12\omega^T R I R^T\omega` and
+:math:`V = -m\, g^T c`,
+
+.. math::
+
+    M_b = m J_v^T J_v + J_\omega^T R I R^T J_\omega, \qquad
+    h_b = \frac{\partial (M_b\dot\theta)}{\partial\theta}\dot\theta
+          - \frac{\partial T}{\partial\theta} + \frac{\partial V}{\partial\theta} .
+
+Controller
+----------
+Computed torque with PID at the controller's nominal parameters :math:`p_n`,
+:math:`e = \theta - \theta_r`, :math:`\dot\xi = e` (``n_xi = n``):
+
+.. math::
+
+    \tau = M(\theta; p_n)\big(\ddot\theta_r - K_D \dot e - K_P e - K_I \xi\big)
+           + h(\theta, \dot\theta; p_n) + D_n\dot\theta .
+
+The reference is :class:`JointReference` (``r = (\theta_r, \dot\theta_r,
+\ddot\theta_r)``, ``n_r = 3 n``).
+
+What is supported
+-----------------
+Fixed-base serial or tree URDFs with revolute, continuous or prismatic joints that
+adam 0.5 can build: the UR3/UR5/UR10 and the Unitree Z1 of example-robot-data are
+tested. :func:`make_urdf_system` evaluates the model once at :math:`\theta = 0` and
+turns any failure into a ``ValueError`` naming the file (adam 0.5.0 fails on
+example-robot-data's ``panda.urdf``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ..system import ClosedLoopSystem
+
+__all__ = [
+    "ComputedTorqueGains",
+    "DEFAULT_GAINS",
+    "JointReference",
+    "URDFRobot",
+    "example_robot_path",
+    "make_urdf_system",
+    "make_ur5_system",
+    "ur5_path",
+]
+
+_INSTALL_HINT = "pip install 'sensitube[urdf]' (adam-robotics, liecasadi, example-robot-data)"
+
+
+# --------------------------------------------------------------------------- files
+def example_robot_path(relative: str) -> Path:
+    """The installed path of a file of example-robot-data, e.g.
+    ``"ur_description/urdf/ur5_joint_limited_robot.urdf"``."""
+    import importlib.metadata as metadata
+
+    try:
+        files = metadata.files("example-robot-data") or []
+    except metadata.PackageNotFoundError:
+        raise ModuleNotFoundError(f"example-robot-data is not installed: {_INSTALL_HINT}") \
+            from None
+    suffix = "robots/" + relative.strip("/")
+    for item in files:
+        if str(item).endswith(suffix):
+            return Path(item.locate())
+    raise ValueError(f"relative: example-robot-data has no file {relative!r}")
+
+
+def ur5_path() -> Path:
+    """The UR5 URDF shipped by example-robot-data."""
+    return example_robot_path("ur_description/urdf/ur5_joint_limited_robot.urdf")
+
+
+@contextlib.contextmanager
+def _quiet_urdf_parser():
+    """Silence urdf_parser_py's warnings about tags it does not know (transmissions...)."""
+    from urdf_parser_py.xml_reflection import core
+
+    previous, core.on_error = core.on_error, lambda message: None
+    try:
+        yield
+    finally:
+        core.on_error = previous
+
+
+# --------------------------------------------------------------------------- gains, reference
+@dataclass(frozen=True)
+class ComputedTorqueGains:
+    r"""Joint-space PID gains (1/s^2, 1/s, 1/s^3), the same for every joint.
+
+    The error :math:`\dddot e + K_D\ddot e + K_P\dot e + K_I e = 0` of the nominal loop
+    sits at a triple real pole :math:`-\lambda` (:meth:`critically_damped`). The
+    default :math:`\lambda = 6` rad/s (:math:`K_P = 108`, :math:`K_D = 18`,
+    :math:`K_I = 216`) is a moderate computed-torque tuning for an industrial arm
+    (natural frequencies of 5-15 rad/s are usual; the UR5's joint servo loops run at
+    several hundred Hz).
+    """
+
+    proportional: float = 108.0
+    derivative: float = 18.0
+    integral: float = 216.0
+
+    def __post_init__(self):
+        for name in ("proportional", "derivative", "integral"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"ComputedTorqueGains.{name} must be a finite number >= 0, "
+                                 f"got {value!r}")
+
+    @classmethod
+    def critically_damped(cls, pole: float = 6.0) -> "ComputedTorqueGains":
+        """Gains with a triple pole at ``-pole`` (rad/s)."""
+        if not (isinstance(pole, (int, float)) and math.isfinite(pole) and pole > 0):
+            raise ValueError(f"pole must be a finite number > 0 (rad/s), got {pole!r}")
+        return cls(3 * pole**2, 3 * pole, pole**3)
+
+
+#: Default gains: a triple pole at 6 rad/s.
+DEFAULT_GAINS = ComputedTorqueGains()
+
+#: Rest-to-rest profile of degree 7 (zero velocity, acceleration and jerk at both ends).
+_PROFILE = np.array([0, 0, 0, 0, 35, -84, 70, -20], dtype=float)
+
+
+class JointReference:
+    r"""Rest-to-rest joint reference :math:`\theta_r(t) = \theta_0 + (\theta_1 - \theta_0)
+    s(t/T)`, ``s`` the degree-7 profile, holding the end points outside ``[0, T]``.
+
+    ``reference(t)`` (CasADi-traceable) and ``sample(times)`` give
+    ``(theta_r, dtheta_r, ddtheta_r)`` (``3 n``).
+    """
+
+    def __init__(self, start, goal, duration: float):
+        self.start = np.asarray(start, dtype=float).reshape(-1)
+        self.goal = np.asarray(goal, dtype=float).reshape(-1)
+        if self.start.shape != self.goal.shape or not np.all(np.isfinite(self.start)) \
+                or not np.all(np.isfinite(self.goal)):
+            raise ValueError(f"start and goal must be finite joint vectors of one size, got "
+                             f"shapes {self.start.shape} and {self.goal.shape}")
+        if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration must be a finite number > 0 (s), got {duration!r}")
+        self.duration = float(duration)
+        t = ca.SX.sym("t")
+        tau = ca.fmin(ca.fmax(t / self.duration, 0.0), 1.0)
+        delta = ca.DM(self.goal - self.start)
+        rows, coefficients = [], _PROFILE
+        for order in range(3):
+            value = sum(c * tau**k for k, c in enumerate(coefficients) if c)
+            rows.append(delta * value / self.duration**order)
+            coefficients = np.arange(1, coefficients.size) * coefficients[1:]
+        rows[0] = rows[0] + ca.DM(self.start)
+        self._function = ca.Function("joint_reference", [t], [ca.vertcat(*rows)])
+
+    def __call__(self, t):
+        value = self._function(t)
+        return value if isinstance(t, (ca.SX, ca.MX)) else np.array(value).reshape(-1)
+
+    def sample(self, times) -> np.ndarray:
+        """The reference at ``times`` (s): ``(len(times), 3 n)``."""
+        times = np.asarray(times, dtype=float).reshape(-1)
+        return np.array(self._function.map(times.size)(times[None, :])).T
+
+
+# --------------------------------------------------------------------------- the robot
+@dataclass(frozen=True)
+class _Link:
+    name: str
+    mass: float
+    com: np.ndarray        # CoM in the link frame (m)
+    inertia: np.ndarray    # 3x3 inertia about the CoM, in the link frame (kg m^2)
+
+
+@dataclass(frozen=True, eq=False)
+class URDFRobot:
+    """What :func:`make_urdf_system` built: names, limits, parameter layout and kinematics.
+
+    Attributes
+    ----------
+    path, joints, root, tip :
+        The URDF file, the actuated joints (in state order), the link fixed to the
+        world and the tip link (where the payload sits).
+    moving_links :
+        The links whose mass each ``link_masses`` scale multiplies (moved by a joint).
+    parameter_names, nominal :
+        The layout of ``p`` and its nominal value.
+    position_limits, velocity_limits, effort_limits :
+        ``(n,)`` arrays from the URDF (``inf`` where it gives none).
+    """
+
+    path: Path
+    joints: tuple[str, ...]
+    root: str
+    tip: str
+    moving_links: tuple[str, ...]
+    parameter_names: tuple[str, ...]
+    nominal: np.ndarray
+    position_limits: tuple[np.ndarray, np.ndarray]
+    velocity_limits: np.ndarray
+    effort_limits: np.ndarray
+    gravity: float
+    _kinematics: object = field(repr=False)
+    _links: dict = field(repr=False)
+    _blocks: dict = field(repr=False)
+
+    # ---------------------------------------------------------------- sizes and names
+    @property
+    def n_joints(self) -> int:
+        return len(self.joints)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self.joints + tuple(f"d_{name}" for name in self.joints)
+
+    def nominal_parameters(self) -> np.ndarray:
+        """The nominal ``p`` (a copy)."""
+        return self.nominal.copy()
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(tau_min, tau_max)`` from the URDF effort limits (N m)."""
+        return -self.effort_limits.copy(), self.effort_limits.copy()
+
+    def rest_state(self, joint_positions) -> np.ndarray:
+        """State ``(2 n,)`` at rest at ``joint_positions`` (rad)."""
+        theta = np.asarray(joint_positions, dtype=float).reshape(-1)
+        if theta.size != self.n_joints:
+            raise ValueError(f"joint_positions must have {self.n_joints} entries, got "
+                             f"{theta.size}")
+        return np.concatenate([theta, np.zeros(self.n_joints)])
+
+    def reference(self, start, goal, duration: float) -> JointReference:
+        """Rest-to-rest :class:`JointReference` between joint vectors ``start`` and ``goal``."""
+        for name, value in (("start", start), ("goal", goal)):
+            if np.size(value) != self.n_joints:
+                raise ValueError(f"{name} must have {self.n_joints} joint positions, "
+                                 f"got {np.size(value)}")
+        return JointReference(start, goal, duration)
+
+    def uncertainty(self, *, payload_mass: float = 0.0, payload_com: float = 0.0,
+                    friction: float = 0.0, link_mass: float = 0.0,
+                    initial_joint: float = 0.0):
+        """An :class:`~sensitube.Uncertainty`: ``payload_mass`` (kg) and ``payload_com``
+        (m, each component) absolute, ``friction`` and ``link_mass`` fractions of the
+        nominal, ``initial_joint`` (rad) on each initial joint position."""
+        from ..tubes import Uncertainty
+
+        bounds = np.zeros(self.nominal.size)
+        values = {"payload_mass": payload_mass, "payload_com": payload_com,
+                  "friction": friction * np.abs(self.nominal[self._blocks.get("friction",
+                                                                              slice(0, 0))]),
+                  "link_masses": link_mass}
+        for block, value in values.items():
+            if block in self._blocks:
+                bounds[self._blocks[block]] = value
+            elif np.any(np.asarray(value) != 0):
+                raise ValueError(f"{block}: this system has no {block} parameters "
+                                 f"(make_urdf_system(..., {block.split('_')[0]}=True))")
+        initial = np.zeros(2 * self.n_joints)
+        initial[: self.n_joints] = initial_joint
+        return Uncertainty(bounds, initial)
+
+    def default_uncertainty(self):
+        """The preset of the docs: 0.5 kg and 2 cm on the payload, 50 % on the friction,
+        5 % on each link's mass and 0.01 rad on each initial joint position."""
+        return self.uncertainty(
+            payload_mass=0.5 if "payload_mass" in self._blocks else 0.0,
+            payload_com=0.02 if "payload_com" in self._blocks else 0.0,
+            friction=0.5 if "friction" in self._blocks else 0.0,
+            link_mass=0.05 if "link_masses" in self._blocks else 0.0,
+            initial_joint=0.01)
+
+    # ---------------------------------------------------------------- model terms
+    def _split(self, p):
+        blocks = self._blocks
+        n = self.n_joints
+        payload = (p[blocks["payload_mass"]][0], p[blocks["payload_com"]]) \
+            if "payload_mass" in blocks else None
+        friction = p[blocks["friction"]] if "friction" in blocks else ca.DM.zeros(n)
+        scales = p[blocks["link_masses"]] if "link_masses" in blocks else None
+        return payload, friction, scales
+
+    def transform(self, link: str, theta):
+        """Homogeneous transform (CasADi 4x4) of ``link`` in the root link's frame."""
+        if link not in self._kinematics:
+            raise ValueError(f"link: {link!r} is not a link of {self.path.name}")
+        return self._kinematics[link](theta)
+
+    def dynamics_terms(self, theta, dtheta, p):
+        """``(M, h, D)`` of the module's equation of motion (CasADi)."""
+        base_M, base_h = self._kinematics["__terms__"](theta, dtheta)
+        payload, friction, scales = self._split(p)
+        M, h = base_M, base_h
+        g = ca.DM([0.0, 0.0, -self.gravity])
+        if scales is not None:
+            for i, name in enumerate(self.moving_links):
+                link = self._links[name]
+                M_i, h_i = _body_terms(self.transform(name, theta), link.mass, ca.DM(link.com),
+                                       ca.DM(link.inertia), theta, dtheta, g)
+                M = M + (scales[i] - 1.0) * M_i
+                h = h + (scales[i] - 1.0) * h_i
+        if payload is not None:
+            M_L, h_L = _body_terms(self.transform(self.tip, theta), payload[0], payload[1],
+                                   None, theta, dtheta, g)
+            M, h = M + M_L, h + h_L
+        if isinstance(M, ca.SX):  # one graph for the repeated kinematics of the links
+            M, h = ca.cse([M, h])
+        return M, h, ca.diag(friction)
+
+    def dynamics(self, q, u, p):
+        r""":math:`\dot q = (\dot\theta,\ M^{-1}(\tau - h - D\dot\theta))` (CasADi)."""
+        n = self.n_joints
+        theta, dtheta = q[:n], q[n:]
+        M, h, D = self.dynamics_terms(theta, dtheta, p)
+        return ca.vertcat(dtheta, ca.solve(M, u - h - ca.mtimes(D, dtheta)))
+
+    def control(self, q, xi, r, p, gains: ComputedTorqueGains = DEFAULT_GAINS):
+        """Computed torque with PID at ``p`` (the controller's nominal parameters)."""
+        n = self.n_joints
+        theta, dtheta = q[:n], q[n:]
+        M, h, D = self.dynamics_terms(theta, dtheta, p)
+        acceleration = (r[2 * n:] - gains.derivative * (dtheta - r[n:2 * n])
+                        - gains.proportional * (theta - r[:n]) - gains.integral * xi)
+        return ca.mtimes(M, acceleration) + h + ca.mtimes(D, dtheta)
+
+    def controller_dynamics(self, q, xi, r, p):
+        r""":math:`\dot\xi = \theta - \theta_r`."""
+        return q[: self.n_joints] - r[: self.n_joints]
+
+    # ---------------------------------------------------------------- outputs
+    def point_position(self, link: str | None = None, offset=(0.0, 0.0, 0.0)):
+        """An output ``(q, p) -> y (3x1)``: the root-frame position of ``offset`` (m, in
+        ``link``'s frame; default the tip). For ``output_sensitivity`` and collision
+        constraints."""
+        link = self.tip if link is None else link
+        if link not in self._kinematics:
+            raise ValueError(f"link: {link!r} is not a link of {self.path.name}")
+        offset = np.asarray(offset, dtype=float).reshape(-1)
+        if offset.size != 3:
+            raise ValueError(f"offset must have 3 entries, got {offset.size}")
+
+        def output(q, p=None):
+            H = self.transform(link, q[: self.n_joints])
+            return H[:3, 3] + ca.mtimes(H[:3, :3], ca.DM(offset))
+
+        return output
+
+    def positions(self, states, link: str | None = None, offset=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """Numeric positions ``(..., 3)`` of a point of ``link`` along states ``(..., 2 n)``."""
+        states = np.asarray(states, dtype=float)
+        theta = ca.SX.sym("theta", self.n_joints)
+        function = ca.Function("position", [theta],
+                               [self.point_position(link, offset)(theta)])
+        flat = states.reshape(-1, states.shape[-1])[:, : self.n_joints]
+        values = np.array(function.map(flat.shape[0])(flat.T)).T
+        return values.reshape(states.shape[:-1] + (3,))
+
+    def numeric_terms(self, theta, dtheta, p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(M, h, D)`` as numpy arrays at numeric arguments (for checks and tests)."""
+        return tuple(np.array(ca.DM(term)) for term in self.dynamics_terms(
+            ca.DM(np.asarray(theta, dtype=float)), ca.DM(np.asarray(dtheta, dtype=float)),
+            ca.DM(np.asarray(p, dtype=float))))
+
+
+def _body_terms(H, mass, com, inertia, theta, dtheta, gravity):
+    """``(M_b, h_b)`` of a rigid body attached to a link with pose ``H(theta)`` (module doc).
+
+    ``h_b`` is Newton-Euler projected on the Jacobians (equal to the Lagrange form of the
+    module docstring): :math:`J_v^T m(\dot J_v\dot\theta - g) + J_\omega^T(I_w \dot
+    J_\omega\dot\theta + \omega\times I_w\omega)`, :math:`I_w = R I R^T`, the
+    :math:`\dot J\dot\theta` terms as directional derivatives along
+    :math:`\dot\theta`. ``inertia`` (3x3 about the CoM, link frame) may be ``None``
+    for a point mass.
+    """
+    R = H[:3, :3]
+    centre = H[:3, 3] + ca.mtimes(R, com)
+    J_v = ca.jacobian(centre, theta)
+    velocity = ca.mtimes(J_v, dtheta)
+    bias_acceleration = ca.jtimes(velocity, theta, dtheta)
+    M_b = mass * ca.mtimes(J_v.T, J_v)
+    h_b = mass * ca.mtimes(J_v.T, bias_acceleration - gravity)
+    if inertia is not None:
+        dR = ca.reshape(ca.jtimes(ca.vec(R), theta, dtheta), 3, 3)
+        S = ca.mtimes(dR, R.T)
+        omega = ca.vertcat(S[2, 1], S[0, 2], S[1, 0])
+        J_w = ca.jacobian(omega, dtheta)
+        bias_angular = ca.jtimes(omega, theta, dtheta)
+        I_world = ca.mtimes(ca.mtimes(R, inertia), R.T)
+        M_b = M_b + ca.mtimes(ca.mtimes(J_w.T, I_world), J_w)
+        h_b = h_b + ca.mtimes(J_w.T, ca.mtimes(I_world, bias_angular)
+                              + ca.cross(omega, ca.mtimes(I_world, omega)))
+    return M_b, h_b
+
+
+# --------------------------------------------------------------------------- parsing
+def _parse(path: Path):
+    try:
+        from urdf_parser_py.urdf import URDF
+    except ModuleNotFoundError:
+        raise ModuleNotFoundError(f"urdf_parser_py (from adam-robotics) is missing: "
+                                  f"{_INSTALL_HINT}") from None
+    try:
+        with _quiet_urdf_parser():
+            return URDF.from_xml_string(path.read_bytes())
+    except Exception as error:
+        raise ValueError(f"path: {path} is not a URDF that urdf_parser_py can read: "
+                         f"{error}") from None
+
+
+def _rpy_matrix(rpy) -> np.ndarray:
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
+                              math.cos(y), math.sin(y))
+    return np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ \
+        np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ \
+        np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+
+
+def _link_inertial(link) -> _Link:
+    inertial = link.inertial
+    if inertial is None or inertial.mass is None:
+        return _Link(link.name, 0.0, np.zeros(3), np.zeros((3, 3)))
+    origin = inertial.origin
+    xyz = np.zeros(3) if origin is None or origin.xyz is None else np.asarray(origin.xyz, float)
+    rpy = np.zeros(3) if origin is None or origin.rpy is None else np.asarray(origin.rpy, float)
+    i = inertial.inertia
+    local = np.array([[i.ixx, i.ixy, i.ixz], [i.ixy, i.iyy, i.iyz], [i.ixz, i.iyz, i.izz]],
+                     dtype=float) if i is not None else np.zeros((3, 3))
+    Rot = _rpy_matrix(rpy)
+    return _Link(link.name, float(inertial.mass), xyz, Rot @ local @ Rot.T)
+
+
+def _chain(parents: dict, root: str, link: str) -> list:
+    """Joints from ``root`` down to ``link`` (``parents[child] = (joint, parent)``)."""
+    joints = []
+    while link != root:
+        if link not in parents:
+            return None
+        joint, link = parents[link]
+        joints.append(joint)
+    return joints[::-1]
+
+
+# --------------------------------------------------------------------------- factory
+def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None = None, *,
+                     gains: ComputedTorqueGains = DEFAULT_GAINS, payload: bool = True,
+                     friction: bool = True, link_masses: bool = True,
+                     payload_mass: float = 1.0, payload_com=(0.0, 0.0, 0.05),
+                     joint_friction: float = 2.0, gravity: float = 9.81,
+                     compile: bool | None = None) -> tuple[ClosedLoopSystem, URDFRobot]:
+    """A fixed-base URDF arm in closed loop with computed-torque PID (module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+        The URDF file.
+    joints : sequence of str, optional
+        The actuated joints, in state order; default the non-fixed joints from
+        ``root`` to ``tip``. Other joints are locked at 0.
+    root, tip : str, optional
+        The link fixed to the world (default the URDF's root link) and the tip link
+        carrying the payload (default the deepest link, first in file order).
+    gains : ComputedTorqueGains
+    payload, friction, link_masses : bool
+        Which uncertain blocks ``p`` has (module docstring).
+    payload_mass, payload_com, joint_friction :
+        Nominal payload mass (kg) and CoM (m, tip frame), and the nominal viscous
+        friction of every joint (N m s/rad) where the URDF gives no ``damping``.
+    gravity : float
+        m/s^2, along -z of the root frame.
+
+    Returns
+    -------
+    (ClosedLoopSystem, URDFRobot)
+        ``n_q = 2 n``, ``n_u = n``, ``n_xi = n``, ``n_r = 3 n``.
+    """
+    try:
+        from adam.casadi import KinDynComputations
+    except ModuleNotFoundError:
+        raise ModuleNotFoundError(f"adam-robotics is not installed: {_INSTALL_HINT}") from None
+    if not isinstance(path, (str, Path)):
+        raise TypeError(f"path must be a str or Path, got {type(path).__name__}")
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"path: URDF file {str(path)!r} does not exist")
+    if not isinstance(gains, ComputedTorqueGains):
+        raise TypeError(f"gains must be ComputedTorqueGains, got {type(gains).__name__}")
+    urdf = _parse(path)
+    links = {link.name: _link_inertial(link) for link in urdf.links}
+    parents = {joint.child: (joint, joint.parent) for joint in urdf.joints}
+    tree_root = next((name for name in links if name not in parents), None)
+    if tree_root is None or any(j.type == "floating" for j in urdf.joints):
+        raise ValueError(f"path: {path.name} is not a fixed-base tree (floating joint or no "
+                         "root link)")
+    if root is None:
+        root = tree_root
+    elif root not in links:
+        raise ValueError(f"root: {root!r} is not a link of {path.name}")
+    to_root = _chain(parents, tree_root, root)
+    moved = [j.name for j in to_root if j.type != "fixed"]
+    if moved:
+        raise ValueError(f"root: link {root!r} is moved by joint(s) {moved}; the root must be "
+                         "fixed to the world")
+    depth = {name: len(c) for name in links if (c := _chain(parents, root, name)) is not None}
+    if tip is None:
+        tip = max(depth, key=lambda name: (depth[name], -list(links).index(name)))
+    elif tip not in links:
+        raise ValueError(f"tip: {tip!r} is not a link of {path.name}")
+    elif tip not in depth:
+        raise ValueError(f"tip: link {tip!r} does not hang below root {root!r}")
+    actuated = {j.name: j for j in urdf.joints if j.type != "fixed"}
+    if joints is None:
+        joints = [j.name for j in _chain(parents, root, tip) if j.type != "fixed"]
+    else:
+        if isinstance(joints, str):
+            raise TypeError("joints must be a sequence of joint names, not a str")
+        joints = list(joints)
+        unknown = [name for name in joints if name not in actuated]
+        if unknown:
+            raise ValueError(f"joints: {unknown} are not movable joints of {path.name} "
+                             f"(movable: {sorted(actuated)})")
+        if len(set(joints)) != len(joints):
+            raise ValueError(f"joints: repeated names in {joints}")
+    if not joints:
+        raise ValueError(f"joints: no movable joint between root {root!r} and tip {tip!r}")
+    unsupported = [f"{name} ({actuated[name].type})" for name in joints
+                   if actuated[name].type not in ("revolute", "continuous", "prismatic")]
+    if unsupported:
+        raise ValueError(f"joints: unsupported joint types {unsupported} in {path.name}")
+    n = len(joints)
+
+    # links moved by the chosen joints, with mass
+    moving = []
+    for name, link in links.items():
+        chain = _chain(parents, tree_root, name)
+        if link.mass > 0 and chain and any(j.name in joints for j in chain):
+            moving.append(name)
+
+    try:
+        with _quiet_urdf_parser(), contextlib.redirect_stdout(None):
+            kd = KinDynComputations(str(path), joints_name_list=joints,
+                                    gravity=np.array([0.0, 0.0, -float(gravity), 0, 0, 0]))
+        H, theta, dtheta = ca.SX.eye(4), ca.SX.sym("theta", n), ca.SX.sym("dtheta", n)
+        M_full = kd.mass_matrix_fun()(H, theta)
+        h_full = kd.bias_force_fun()(H, theta, ca.SX.zeros(6), dtheta)
+        terms = ca.Function("terms", [theta, dtheta], [M_full[6:, 6:], h_full[6:]])
+        root_inverse = ca.inv(kd.forward_kinematics_fun(root)(H, theta)) if root != tree_root \
+            else ca.SX.eye(4)
+        kinematics = {"__terms__": terms}
+        for name in links:
+            if name in depth:
+                kinematics[name] = ca.Function(
+                    f"H_{name}", [theta], [ca.mtimes(root_inverse,
+                                                     kd.forward_kinematics_fun(name)(H, theta))])
+        M0 = np.array(terms(np.zeros(n), np.zeros(n))[0])
+    except Exception as error:
+        import adam
+
+        raise ValueError(f"path: adam-robotics {getattr(adam, '__version__', '')} cannot build "
+                         f"the rigid-body terms of {path} ({type(error).__name__}: "
+                         f"{str(error).splitlines()[0] if str(error) else ''})") from None
+    eigenvalues = np.linalg.eigvalsh(0.5 * (M0 + M0.T))
+    if not np.all(np.isfinite(M0)) or eigenvalues[0] <= 0:
+        raise ValueError(f"path: the mass matrix of {path.name} at theta = 0 is not positive "
+                         f"definite (smallest eigenvalue {eigenvalues[0]:.3g}); does every "
+                         "joint in `joints` move a link with mass?")
+
+    names, nominal, blocks = [], [], {}
+
+    def add(block, block_names, values):
+        blocks[block] = slice(len(names), len(names) + len(block_names))
+        names.extend(block_names)
+        nominal.extend(values)
+
+    if payload:
+        add("payload_mass", ["m_payload"], [float(payload_mass)])
+        add("payload_com", ["c_payload_x", "c_payload_y", "c_payload_z"],
+            np.asarray(payload_com, dtype=float).reshape(3).tolist())
+    if friction:
+        damping = []
+        for name in joints:
+            dynamics = actuated[name].dynamics
+            value = getattr(dynamics, "damping", None) if dynamics is not None else None
+            damping.append(float(value) if value else float(joint_friction))
+        add("friction", [f"d_{name}" for name in joints], damping)
+    if link_masses:
+        add("link_masses", [f"s_{name}" for name in moving], [1.0] * len(moving))
+
+    def limits(attribute, default):
+        values = []
+        for name in joints:
+            limit = actuated[name].limit
+            value = getattr(limit, attribute, None) if limit is not None else None
+            values.append(default if value is None or (attribute != "lower" and value == 0)
+                          else float(value))
+        return np.array(values)
+
+    lower, upper = limits("lower", -np.inf), limits("upper", np.inf)
+    continuous = np.array([actuated[name].type == "continuous" for name in joints])
+    lower[continuous], upper[continuous] = -np.inf, np.inf
+    robot = URDFRobot(
+        path=path, joints=tuple(joints), root=root, tip=tip, moving_links=tuple(moving),
+        parameter_names=tuple(names), nominal=np.array(nominal, dtype=float),
+        position_limits=(lower, upper), velocity_limits=limits("velocity", np.inf),
+        effort_limits=limits("effort", np.inf), gravity=float(gravity),
+        _kinematics=kinematics, _links=links, _blocks=blocks,
+    )
+    system = ClosedLoopSystem(
+        robot.dynamics,
+        lambda q, xi, r, p: robot.control(q, xi, r, p, gains),
+        n_q=2 * n, n_u=n, n_p=len(names), n_r=3 * n,
+        controller_dynamics=robot.controller_dynamics, n_xi=n,
+        state_names=robot.state_names, input_names=tuple(f"tau_{name}" for name in joints),
+        parameter_names=names, compile=compile,
+    )
+    return system, robot
+
+
+def make_ur5_system(**options) -> tuple[ClosedLoopSystem, URDFRobot]:
+    """:func:`make_urdf_system` on the UR5 of example-robot-data (tip ``tool0``)."""
+    options.setdefault("tip", "tool0")
+    return make_urdf_system(ur5_path(), **options)
