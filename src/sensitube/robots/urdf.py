@@ -394,13 +394,19 @@ class URDFRobot:
 
     def numeric_terms(self, theta, dtheta, p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(M, h, D)`` as numpy arrays at numeric arguments (for checks and tests)."""
-        return tuple(np.array(ca.DM(term)) for term in self.dynamics_terms(
-            ca.DM(np.asarray(theta, dtype=float)), ca.DM(np.asarray(dtheta, dtype=float)),
-            ca.DM(np.asarray(p, dtype=float))))
+        function = self._kinematics.get("__numeric_terms__")
+        if function is None:
+            n = self.n_joints
+            symbols = (ca.SX.sym("theta", n), ca.SX.sym("dtheta", n),
+                       ca.SX.sym("p", self.nominal.size))
+            function = ca.Function("terms", list(symbols), list(self.dynamics_terms(*symbols)))
+            self._kinematics["__numeric_terms__"] = function
+        values = function(*(np.asarray(v, dtype=float) for v in (theta, dtheta, p)))
+        return tuple(np.array(v) for v in values)
 
 
 def _body_terms(H, mass, com, inertia, theta, dtheta, gravity):
-    """``(M_b, h_b)`` of a rigid body attached to a link with pose ``H(theta)`` (module doc).
+    r"""``(M_b, h_b)`` of a rigid body attached to a link with pose ``H(theta)`` (module doc).
 
     ``h_b`` is Newton-Euler projected on the Jacobians (equal to the Lagrange form of the
     module docstring): :math:`J_v^T m(\dot J_v\dot\theta - g) + J_\omega^T(I_w \dot
@@ -591,9 +597,9 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
                                                      kd.forward_kinematics_fun(name)(H, theta))])
         M0 = np.array(terms(np.zeros(n), np.zeros(n))[0])
     except Exception as error:
-        import adam
+        from importlib.metadata import version
 
-        raise ValueError(f"path: adam-robotics {getattr(adam, '__version__', '')} cannot build "
+        raise ValueError(f"path: adam-robotics {version('adam-robotics')} cannot build "
                          f"the rigid-body terms of {path} ({type(error).__name__}: "
                          f"{str(error).splitlines()[0] if str(error) else ''})") from None
     eigenvalues = np.linalg.eigvalsh(0.5 * (M0 + M0.T))

@@ -1,0 +1,271 @@
+"""URDF arms: adam's rigid-body terms (and the payload and link-mass terms on top) against
+the kinetic and potential energy computed here from the URDF's inertials and forward
+kinematics, the computed-torque loop, sensitivities and the errors for bad input."""
+
+import xml.etree.ElementTree as ElementTree
+
+import numpy as np
+import pytest
+
+pytest.importorskip("adam", reason="the urdf extra (adam-robotics) is not installed")
+
+from sensitube.robots import urdf  # noqa: E402
+
+UR5 = "ur_description/urdf/ur5_joint_limited_robot.urdf"
+Z1 = "z1_description/urdf/z1.urdf"
+
+
+@pytest.fixture(scope="module")
+def ur5():
+    return urdf.make_ur5_system(compile=False)
+
+
+@pytest.fixture(scope="module")
+def z1():
+    return urdf.make_urdf_system(urdf.example_robot_path(Z1), compile=False)
+
+
+def rpy_matrix(r, p, y):
+    Rx = np.array([[1, 0, 0], [0, np.cos(r), -np.sin(r)], [0, np.sin(r), np.cos(r)]])
+    Ry = np.array([[np.cos(p), 0, np.sin(p)], [0, 1, 0], [-np.sin(p), 0, np.cos(p)]])
+    Rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def inertials(path):
+    """``{link: (mass, com (3,), inertia about the CoM in the link frame (3, 3))}``,
+    read here with ElementTree."""
+    out = {}
+    for link in ElementTree.parse(path).getroot().iter("link"):
+        inertial = link.find("inertial")
+        if inertial is None or float(inertial.find("mass").get("value")) == 0:
+            continue
+        origin = inertial.find("origin")
+        xyz = np.fromstring(origin.get("xyz", "0 0 0"), sep=" ") if origin is not None \
+            else np.zeros(3)
+        rpy = np.fromstring(origin.get("rpy", "0 0 0"), sep=" ") if origin is not None \
+            else np.zeros(3)
+        i = {k: float(v) for k, v in inertial.find("inertia").attrib.items()}
+        local = np.array([[i["ixx"], i["ixy"], i["ixz"]], [i["ixy"], i["iyy"], i["iyz"]],
+                          [i["ixz"], i["iyz"], i["izz"]]])
+        R = rpy_matrix(*rpy)
+        out[link.get("name")] = (float(inertial.find("mass").get("value")), xyz,
+                                 R @ local @ R.T)
+    return out
+
+
+class Energy:
+    """Kinetic and potential energy of the arm, its payload and scaled links, from the
+    links' forward kinematics (``robot.transform``) and finite differences only."""
+
+    def __init__(self, robot, p):
+        self.robot = robot
+        self.bodies = []
+        scales = dict(zip(robot.moving_links, p[[i for i, name in enumerate(robot.parameter_names)
+                                                 if name.startswith("s_")]]))
+        for name, (mass, com, inertia) in inertials(robot.path).items():
+            if name in robot.moving_links:
+                s = scales.get(name, 1.0)
+                self.bodies.append((name, s * mass, com, s * inertia))
+        if "m_payload" in robot.parameter_names:
+            k = robot.parameter_names.index("m_payload")
+            self.bodies.append((robot.tip, p[k], p[k + 1:k + 4], np.zeros((3, 3))))
+
+    def pose(self, theta, link):
+        H = np.array(self.robot.transform(link, theta))
+        return H[:3, :3], H[:3, 3]
+
+    def kinetic(self, theta, dtheta, eps=1e-6):
+        total = 0.0
+        for link, mass, com, inertia in self.bodies:
+            Rp, pp = self.pose(theta + eps * dtheta, link)
+            Rm, pm = self.pose(theta - eps * dtheta, link)
+            R, _ = self.pose(theta, link)
+            velocity = ((pp + Rp @ com) - (pm + Rm @ com)) / (2 * eps)
+            S = (Rp - Rm) / (2 * eps) @ R.T
+            omega = np.array([S[2, 1], S[0, 2], S[1, 0]])
+            total += 0.5 * mass * velocity @ velocity + 0.5 * omega @ (R @ inertia @ R.T) @ omega
+        return total
+
+    def potential(self, theta):
+        g = self.robot.gravity
+        return sum(mass * g * (self.pose(theta, link)[1] + self.pose(theta, link)[0] @ com)[2]
+                   for link, mass, com, _ in self.bodies)
+
+    def mass_matrix(self, theta):
+        """Polarisation of the quadratic form T = 1/2 dq^T M dq."""
+        n = theta.size
+        E = np.eye(n)
+        diagonal = [2 * self.kinetic(theta, E[i]) for i in range(n)]
+        M = np.diag(diagonal)
+        for i in range(n):
+            for j in range(i + 1, n):
+                M[i, j] = M[j, i] = self.kinetic(theta, E[i] + E[j]) - 0.5 * (
+                    diagonal[i] + diagonal[j])
+        return M
+
+    def gravity_torques(self, theta, eps=1e-6):
+        E = np.eye(theta.size)
+        return np.array([(self.potential(theta + eps * e) - self.potential(theta - eps * e))
+                         / (2 * eps) for e in E])
+
+
+def perturbed_parameters(robot, rng):
+    p = robot.nominal_parameters()
+    for i, name in enumerate(robot.parameter_names):
+        if name.startswith("s_"):
+            p[i] = rng.uniform(0.8, 1.2)
+    if "m_payload" in robot.parameter_names:
+        k = robot.parameter_names.index("m_payload")
+        p[k:k + 4] = (2.0, 0.03, -0.02, 0.08)
+    return p
+
+
+@pytest.mark.parametrize("arm", ["ur5", "z1"])
+def test_mass_matrix_and_gravity_match_the_energies(arm, request):
+    _, robot = request.getfixturevalue(arm)
+    rng = np.random.default_rng(3)
+    for p in (robot.nominal_parameters(), perturbed_parameters(robot, rng)):
+        energy = Energy(robot, p)
+        theta = rng.uniform(-1.5, 1.5, robot.n_joints)
+        M, h, _ = robot.numeric_terms(theta, np.zeros(robot.n_joints), p)
+        M_energy = energy.mass_matrix(theta)
+        np.testing.assert_allclose(M, M_energy, atol=1e-6 * np.abs(M_energy).max())
+        assert np.all(np.linalg.eigvalsh(M) > 0)
+        g_energy = energy.gravity_torques(theta)
+        np.testing.assert_allclose(h.ravel(), g_energy, atol=1e-6 * np.abs(g_energy).max())
+
+
+def test_ur5_gravity_at_hand_computed_configurations(ur5):
+    """From the numbers of ur5_joint_limited_robot.urdf, no payload.
+
+    At zero joints the shoulder-lift joint's fixed pi/2 pitch lays the arm out
+    horizontally along the upper arm's z axis: the shoulder-lift torque is g times the
+    first moment of the moving masses about its (horizontal) axis, their CoMs at 0.28 m
+    (upper arm), 0.425 + 0.25 m (forearm) and 0.425 + 0.39225 m (the three wrists; the
+    wrist offsets are along the axis or vertical). With shoulder lift and wrist 1 at
+    -pi/2 every CoM lies on the vertical through the horizontal axes: no gravity torque.
+    """
+    _, robot = ur5
+    p = robot.nominal_parameters()
+    p[robot.parameter_names.index("m_payload")] = 0.0
+    _, h, _ = robot.numeric_terms(np.zeros(6), np.zeros(6), p)
+    moment = 8.393 * 0.28 + 2.275 * 0.675 + (1.219 + 1.219 + 0.1879) * 0.81725
+    np.testing.assert_allclose(abs(h[1, 0]), robot.gravity * moment, rtol=1e-12)
+    np.testing.assert_allclose(h[0, 0], 0.0, atol=1e-12)
+    upright = np.array([0.0, -np.pi / 2, 0.0, -np.pi / 2, 0.0, 0.0])
+    _, h, _ = robot.numeric_terms(upright, np.zeros(6), p)
+    # the URDF writes pi/2 as 1.57079632679 (error 5e-12 rad, lever ~ 60 N m/rad)
+    np.testing.assert_allclose(h.ravel(), 0.0, atol=1e-9)
+
+
+def test_coriolis_terms_match_the_christoffel_form(ur5):
+    """h(q, dq) - g(q) = dM/dt dq - 1/2 d(dq^T M dq)/dq, M by finite differences."""
+    _, robot = ur5
+    rng = np.random.default_rng(7)
+    p = perturbed_parameters(robot, rng)
+    theta, dtheta = rng.uniform(-1.5, 1.5, 6), rng.uniform(-1.0, 1.0, 6)
+    _, h, _ = robot.numeric_terms(theta, dtheta, p)
+    _, g, _ = robot.numeric_terms(theta, np.zeros(6), p)
+    eps = 1e-6
+
+    def M(t):
+        return robot.numeric_terms(t, np.zeros(6), p)[0]
+
+    dM = (M(theta + eps * dtheta) - M(theta - eps * dtheta)) / (2 * eps)
+    gradient = np.array([dtheta @ (M(theta + eps * e) - M(theta - eps * e)) @ dtheta / (2 * eps)
+                         for e in np.eye(6)])
+    expected = dM @ dtheta - 0.5 * gradient
+    np.testing.assert_allclose((h - g).ravel(), expected, atol=1e-6 * np.abs(expected).max())
+
+
+def test_computed_torque_tracks_exactly_within_the_effort_limits(ur5):
+    system, robot = ur5
+    start = np.array([0.0, -1.2, 1.2, -1.57, -1.57, 0.0])
+    goal = np.array([1.2, -0.6, 0.8, -1.2, -1.57, 0.5])
+    reference = robot.reference(start, goal, 2.0)
+    run = system.simulate(robot.rest_state(start), robot.nominal_parameters(), reference,
+                          0.01, 250)
+    r = reference.sample(run.t)
+    assert np.abs(run.q[:, :6] - r[:, :6]).max() < 1e-7
+    low, high = robot.input_bounds()
+    assert np.all(run.u > low) and np.all(run.u < high)
+    # a heavier payload than the controller assumes leaves an error that the integral removes
+    p = robot.nominal_parameters()
+    p[0] += 1.0
+    run = system.simulate(robot.rest_state(start), p, robot.reference(start, start, 1.0), 0.01,
+                          400, p_controller=robot.nominal_parameters())
+    error = np.abs(run.q[:, :6] - start)
+    assert error.max() > 1e-4 and error[-1].max() < 0.05 * error.max()
+
+
+@pytest.mark.parametrize("column", ["m_payload", "c_payload_z", "d_shoulder_lift_joint",
+                                    "s_upper_arm_link", "q0_elbow"])
+def test_sensitivities_match_finite_differences_of_simulate(ur5, column):
+    system, robot = ur5
+    start = np.array([0.0, -1.2, 1.2, -1.57, -1.57, 0.0])
+    reference = robot.reference(start, start + 0.4, 1.0)
+    q0, p = robot.rest_state(start), robot.nominal_parameters()
+    dp, dq0 = np.zeros(p.size), np.zeros(12)
+    if column == "q0_elbow":
+        dq0[2] = 1e-5
+        nominal = system.propagate(q0, p, reference, 0.01, 100, parameters=[],
+                                   initial_states=[2])
+        analytic = nominal.Psi[:, :, 2] * 1e-5
+    else:
+        i = robot.parameter_names.index(column)
+        dp[i] = 1e-5 * max(abs(p[i]), 1.0)
+        nominal = system.propagate(q0, p, reference, 0.01, 100, parameters=[i],
+                                   initial_states=[])
+        analytic = nominal.Pi[:, :, i] * dp[i]
+    plus = system.simulate(q0 + dq0, p + dp, reference, 0.01, 100, p_controller=p)
+    minus = system.simulate(q0 - dq0, p - dp, reference, 0.01, 100, p_controller=p)
+    central = 0.5 * (plus.q - minus.q)
+    scale = np.abs(central).max()
+    assert scale > 0
+    np.testing.assert_allclose(analytic, central, atol=1e-5 * scale)
+
+
+def test_point_positions_are_outputs(ur5):
+    import sensitube as st
+
+    system, robot = ur5
+    zero = np.zeros(6)
+    # UR5 at zero joints: tool0 at (-(a2 + a3), -(d4 + d6), d1 - d5)... in the URDF's frames
+    # the arm lies along -x of base_link after the fixed -pi yaw of "base"; check instead
+    # the distances between joint origins, which any frame convention keeps
+    shoulder = robot.positions(robot.rest_state(zero), "upper_arm_link")
+    elbow = robot.positions(robot.rest_state(zero), "forearm_link")
+    np.testing.assert_allclose(np.linalg.norm(elbow - shoulder), np.hypot(0.425, 0.1197),
+                               rtol=1e-12)
+    nominal = system.propagate(robot.rest_state(zero), robot.nominal_parameters(),
+                               robot.reference(zero, zero + 0.2, 0.5), 0.01, 50,
+                               parameters=[], initial_states=[0])
+    out = st.output_sensitivity(nominal, robot.point_position())
+    np.testing.assert_allclose(out.y, robot.positions(nominal.q))
+    # rotating the base joint by d moves the tip by d x (z-axis x tip position), at t = 0
+    tip = out.y[0]
+    np.testing.assert_allclose(out.Psi_y[0, :, 0], np.cross([0, 0, 1.0], tip), atol=1e-12)
+
+
+def test_bad_inputs_are_named(tmp_path):
+    with pytest.raises(ValueError, match="path"):
+        urdf.make_urdf_system(tmp_path / "missing.urdf")
+    with pytest.raises(ValueError, match="joints"):
+        urdf.make_urdf_system(urdf.ur5_path(), joints=["shoulder_pan_joint", "no_such_joint"])
+    with pytest.raises(ValueError, match="tip"):
+        urdf.make_urdf_system(urdf.ur5_path(), tip="no_such_link")
+    with pytest.raises(ValueError, match="root"):
+        urdf.make_urdf_system(urdf.ur5_path(), root="no_such_link")
+    with pytest.raises(ValueError, match="root"):
+        urdf.make_urdf_system(urdf.ur5_path(), root="forearm_link")
+    with pytest.raises(ValueError, match="panda.urdf"):
+        urdf.make_urdf_system(urdf.example_robot_path("panda_description/urdf/panda.urdf"))
+    broken = tmp_path / "broken.urdf"
+    broken.write_text("<robot name='x'><link name='a'>")
+    with pytest.raises(ValueError, match="path"):
+        urdf.make_urdf_system(broken)
+    with pytest.raises(TypeError, match="gains"):
+        urdf.make_urdf_system(urdf.ur5_path(), gains=(1, 2, 3))
+    with pytest.raises(ValueError, match="relative"):
+        urdf.example_robot_path("nowhere/robot.urdf")
