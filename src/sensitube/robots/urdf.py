@@ -299,13 +299,14 @@ class URDFRobot:
 
     def default_uncertainty(self):
         """The preset of the docs: 0.5 kg and 2 cm on the payload, 50 % on the friction,
-        5 % on each link's mass and 0.01 rad on each initial joint position."""
+        5 % on each link's mass (URDF masses are CAD or weighed values) and 2 mrad on
+        each initial joint position (calibration; the encoders resolve far less)."""
         return self.uncertainty(
             payload_mass=0.5 if "payload_mass" in self._blocks else 0.0,
             payload_com=0.02 if "payload_com" in self._blocks else 0.0,
             friction=0.5 if "friction" in self._blocks else 0.0,
             link_mass=0.05 if "link_masses" in self._blocks else 0.0,
-            initial_joint=0.01)
+            initial_joint=0.002)
 
     # ---------------------------------------------------------------- model terms
     def _split(self, p):
@@ -489,7 +490,7 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
                      gains: ComputedTorqueGains = DEFAULT_GAINS, payload: bool = True,
                      friction: bool = True, link_masses: bool = True,
                      payload_mass: float = 1.0, payload_com=(0.0, 0.0, 0.05),
-                     joint_friction: float = 2.0, gravity: float = 9.81,
+                     friction_per_effort: float = 0.01, gravity: float = 9.81,
                      compile: bool | None = None) -> tuple[ClosedLoopSystem, URDFRobot]:
     """A fixed-base URDF arm in closed loop with computed-torque PID (module docstring).
 
@@ -506,9 +507,15 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
     gains : ComputedTorqueGains
     payload, friction, link_masses : bool
         Which uncertain blocks ``p`` has (module docstring).
-    payload_mass, payload_com, joint_friction :
-        Nominal payload mass (kg) and CoM (m, tip frame), and the nominal viscous
-        friction of every joint (N m s/rad) where the URDF gives no ``damping``.
+    payload_mass, payload_com, friction_per_effort :
+        Nominal payload mass (kg) and CoM (m, tip frame); where the URDF gives no joint
+        ``damping`` the nominal viscous friction is ``friction_per_effort`` (s) times
+        the joint's effort limit (1.5 and 0.28 N m s/rad for the UR5's 150 and 28 N m
+        joints; 1 N m s/rad without a limit). An assumption, not an identification:
+        the controller cancels its nominal friction, so a shortfall
+        :math:`\Delta d` acts as negative damping :math:`\Delta d / M_{jj}`, which must
+        stay below :math:`K_D` (the UR5's last joint has :math:`M_{jj} \approx 0.017`
+        kg m^2 with the payload, and the URDF no motor armature).
     gravity : float
         m/s^2, along -z of the root frame.
 
@@ -624,7 +631,9 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
         for name in joints:
             dynamics = actuated[name].dynamics
             value = getattr(dynamics, "damping", None) if dynamics is not None else None
-            damping.append(float(value) if value else float(joint_friction))
+            effort = getattr(actuated[name].limit, "effort", None)
+            damping.append(float(value) if value else
+                           friction_per_effort * float(effort) if effort else 1.0)
         add("friction", [f"d_{name}" for name in joints], damping)
     if link_masses:
         add("link_masses", [f"s_{name}" for name in moving], [1.0] * len(moving))
