@@ -492,7 +492,7 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
                      payload_mass: float = 1.0, payload_com=(0.0, 0.0, 0.05),
                      friction_per_effort: float = 0.01, gravity: float = 9.81,
                      compile: bool | None = None) -> tuple[ClosedLoopSystem, URDFRobot]:
-    """A fixed-base URDF arm in closed loop with computed-torque PID (module docstring).
+    r"""A fixed-base URDF arm in closed loop with computed-torque PID (module docstring).
 
     Parameters
     ----------
