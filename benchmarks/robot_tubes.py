@@ -132,7 +132,9 @@ def plot(case, t, tube, random, worst_runs, worst):
     figure, axes = plt.subplots(3, 1, figsize=(8, 6.4), sharex=True)
     for axis, name in enumerate("xyz"):
         ax = axes[axis]
-        ax.plot(t, 1e3 * random[:, :, axis].T, color="tab:blue", alpha=0.12, lw=0.6)
+        ax.fill_between(t, 1e3 * random[:, :, axis].min(0), 1e3 * random[:, :, axis].max(0),
+                        color="tab:blue", alpha=0.25, lw=0)
+        ax.plot(t, 1e3 * random[:40, :, axis].T, color="tab:blue", alpha=0.5, lw=0.4)
         ax.plot(t, 1e3 * tube[:, axis], "k--", lw=1.2, label="tube (eq. 17)")
         ax.plot(t, -1e3 * tube[:, axis], "k--", lw=1.2)
         hits = [(k, worst_runs[i, k, axis]) for i, (k, a, _) in enumerate(worst) if a == axis]
@@ -140,7 +142,8 @@ def plot(case, t, tube, random, worst_runs, worst):
                 color="tab:red", ms=4, label="linear worst cases (at their time)")
         ax.set_ylabel(f"{name} − {name}$_n$ [mm]")
         ax.grid(alpha=0.3)
-    axes[0].plot([], [], color="tab:blue", alpha=0.5, label=f"{random.shape[0]} perturbed runs")
+    axes[0].fill_between([], [], [], color="tab:blue", alpha=0.25,
+                         label=f"envelope of {random.shape[0]} perturbed runs (40 drawn)")
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title(f"{case['title']}\n{case['label']}: deviation from nominal", fontsize=10)

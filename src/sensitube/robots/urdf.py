@@ -55,10 +55,19 @@ The reference is :class:`JointReference` (``r = (\theta_r, \dot\theta_r,
 What is supported
 -----------------
 Fixed-base serial or tree URDFs with revolute, continuous or prismatic joints that
-adam 0.5 can build: the UR3/UR5/UR10 and the Unitree Z1 of example-robot-data are
-tested. :func:`make_urdf_system` evaluates the model once at :math:`\theta = 0` and
-turns any failure into a ``ValueError`` naming the file (adam 0.5.0 fails on
-example-robot-data's ``panda.urdf``).
+adam 0.5 can build: the tests check the UR5 and the Unitree Z1 of example-robot-data
+(the UR3, UR10, xArm7, Kinova Gen2 and SO-100 build too). :func:`make_urdf_system`
+evaluates the model once at :math:`\theta = 0` and turns any failure into a
+``ValueError`` naming the file (adam 0.5.0 fails on example-robot-data's
+``panda.urdf``).
+
+Cost
+----
+The closed loop of the UR5 with all 16 parameters traces to about 13 000 CasADi
+instructions (the Tilthex: 1 700), so its first ``propagate`` compiles a large C
+kernel (1 to 6 minutes on a shared 2-core machine, cached by content hash afterwards);
+``compile=False`` evaluates through CasADi instead (about 30 ms per step with all
+sensitivities).
 """
 
 from __future__ import annotations
