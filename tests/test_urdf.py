@@ -231,9 +231,7 @@ def test_point_positions_are_outputs(ur5):
 
     system, robot = ur5
     zero = np.zeros(6)
-    # UR5 at zero joints: tool0 at (-(a2 + a3), -(d4 + d6), d1 - d5)... in the URDF's frames
-    # the arm lies along -x of base_link after the fixed -pi yaw of "base"; check instead
-    # the distances between joint origins, which any frame convention keeps
+    # shoulder-lift to elbow origins: 0.425 m along the upper arm and 0.1197 m across it
     shoulder = robot.positions(robot.rest_state(zero), "upper_arm_link")
     elbow = robot.positions(robot.rest_state(zero), "forearm_link")
     np.testing.assert_allclose(np.linalg.norm(elbow - shoulder), np.hypot(0.425, 0.1197),
@@ -269,3 +267,8 @@ def test_bad_inputs_are_named(tmp_path):
         urdf.make_urdf_system(urdf.ur5_path(), gains=(1, 2, 3))
     with pytest.raises(ValueError, match="relative"):
         urdf.example_robot_path("nowhere/robot.urdf")
+    _, bare = urdf.make_urdf_system(urdf.ur5_path(), payload=False, friction=False,
+                                    link_masses=False, compile=False)
+    assert bare.parameter_names == ()
+    with pytest.raises(ValueError, match="payload=True"):
+        bare.uncertainty(payload_mass=0.1)

@@ -575,15 +575,15 @@ def input_bounds(*, model: QuadrotorModel = NOMINAL_MODEL) -> tuple[np.ndarray, 
     return np.full(4, model.speed_min**2), np.full(4, model.speed_max**2)
 
 
-def rotor_positions(q, p=None):
+def rotor_positions(q, p=None, *, model: QuadrotorModel = NOMINAL_MODEL):
     r"""World-frame rotor centres :math:`p + R\,L(\cos\theta_i, \sin\theta_i, 0)` as 3x4.
 
     With ``p`` the arm length is the parameter ``p[15]`` (its uncertainty enters the
-    output sensitivities); without, the nominal one. CasADi in gives CasADi out
+    output sensitivities); without, ``model.arm_length``. CasADi in gives CasADi out
     (for collision constraints, ``output_sensitivity``), numbers give ``(3, 4)``.
     """
     pos, R, _, _ = _split_state(q)
-    L = NOMINAL_MODEL.arm_length if p is None else _split_parameters(p)[5]
+    L = model.arm_length if p is None else _split_parameters(p)[5]
     arms = ca.DM(np.array([[round(math.cos(a)) for a in ARM_ANGLES],
                            [round(math.sin(a)) for a in ARM_ANGLES], [0.0] * 4]))
     centres = ca.repmat(pos, 1, 4) + L * ca.mtimes(R, arms)

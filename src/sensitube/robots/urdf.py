@@ -296,12 +296,14 @@ class URDFRobot:
                   "friction": friction * np.abs(self.nominal[self._blocks.get("friction",
                                                                               slice(0, 0))]),
                   "link_masses": link_mass}
+        switches = {"payload_mass": "payload", "payload_com": "payload",
+                    "friction": "friction", "link_masses": "link_masses"}
         for block, value in values.items():
             if block in self._blocks:
                 bounds[self._blocks[block]] = value
             elif np.any(np.asarray(value) != 0):
                 raise ValueError(f"{block}: this system has no {block} parameters "
-                                 f"(make_urdf_system(..., {block.split('_')[0]}=True))")
+                                 f"(make_urdf_system(..., {switches[block]}=True))")
         initial = np.zeros(2 * self.n_joints)
         initial[: self.n_joints] = initial_joint
         return Uncertainty(bounds, initial)
