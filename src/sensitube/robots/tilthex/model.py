@@ -106,6 +106,7 @@ import numpy as np
 
 from .reference import REFERENCE_SIZE, rpy_to_rotation
 from ...core.system import ClosedLoopSystem
+from ..so3 import gram_defect as _gram_defect, skew as _skew, vee as _vee
 
 __all__ = [
     "CONTROLLER_STATE_NAMES",
@@ -349,27 +350,6 @@ def _as_casadi(value, rows: int, name: str):
     if value.numel() != rows:
         raise ValueError(f"{name} must have {rows} entries, got shape {value.shape}")
     return ca.reshape(value, rows, 1)
-
-
-def _skew(v):
-    return ca.vertcat(
-        ca.horzcat(0, -v[2], v[1]),
-        ca.horzcat(v[2], 0, -v[0]),
-        ca.horzcat(-v[1], v[0], 0),
-    )
-
-
-def _vee(S):
-    return ca.vertcat(S[2, 1], S[0, 2], S[1, 0])
-
-
-def _gram_defect(R):
-    """:math:`R^T R - I` with its six distinct entries computed once."""
-    entries = {}
-    for i in range(3):
-        for j in range(i, 3):
-            entries[i, j] = entries[j, i] = ca.dot(R[:, i], R[:, j]) - (1.0 if i == j else 0.0)
-    return ca.vertcat(*(ca.horzcat(*(entries[i, j] for j in range(3))) for i in range(3)))
 
 
 def _split_state(q):
