@@ -10,10 +10,11 @@ stay inside ``tilthex.input_bounds()`` = [1e4, 3.6e5] rad^2/s^2 over the whole f
 (the test suite checks it). Roll and pitch stay small (at most 0.05 rad): with 20 deg
 tilt the hovering Tilthex can hold about 0.16 rad before a propeller's squared speed
 would leave its limits, and the reference's own accelerations need part of that margin.
-The perturbed flights are another matter: correcting up to 0.15 m of initial-position
-error while the reference accelerates, about a fifth of them (1192 of 1500 stay inside
-with seed 2024) command squared speeds outside the limits between t = 0.2 and 0.9 s.
-The simulator does not saturate; ``sampled_runs_within_input_limits`` reports it.
+The moves are 1.1-1.6 m in 3 s: with the longer moves of a first choice (2.5 m) the
+perturbed flights, which also correct up to 0.15 m of initial-position error, commanded
+squared speeds outside the limits in 308 of 1500 runs; with these, 12 of 1500 (seed
+2024) touch them, briefly. The simulator does not saturate;
+``sampled_runs_within_input_limits`` reports the count.
 """
 
 from __future__ import annotations
@@ -25,13 +26,13 @@ from .scenario import Field, TableList, check_at_most, check_steps, load_scenari
 from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
                      report_summary)
 
-#: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing. With
-#: the default gains the nominal inputs span about [3.0e4, 2.4e5], [1.8e4, 2.4e5] and
-#: [2.1e4, 2.4e5] rad^2/s^2, inside the limits [1e4, 3.6e5].
+#: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing: moves
+#: of 1.1-1.6 m in 3 s (peak reference acceleration about 0.9 m/s^2), which leave the
+#: controller the thrust margin to correct the 0.15 m initial-position errors of Sect. V-A.
 DEFAULT_CASES = (
-    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [2.0, 1.0, 2.0, 0.0, 0.0, 0.5]},
-    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-1.5, 1.5, 1.5, 0.05, -0.05, -0.6]},
-    {"start": [1.0, -1.0, 2.0, 0.0, 0.0, 0.3], "goal": [0.0, 1.0, 1.0, -0.05, 0.05, -0.5]},
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [1.0, 0.5, 1.5, 0.0, 0.0, 0.5]},
+    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-0.8, 0.8, 1.3, 0.05, -0.05, -0.6]},
+    {"start": [1.0, -1.0, 2.0, 0.0, 0.0, 0.3], "goal": [0.5, 0.0, 1.5, -0.05, 0.05, -0.3]},
 )
 
 POSE = Field("vector", length=6, required=True, help="[x, y, z, roll, pitch, yaw] in m and rad")

@@ -299,8 +299,9 @@ class TilthexGains:
     - With the 30 ms motor lag of :mod:`sensitube.robots.tilthex.truth` (about 33 rad/s) the
       attitude pole at 6 rad/s keeps a factor of five of separation from the actuators.
     - The 0.15 m initial-position bound of Sect. V-A then asks for a correction of about
-      :math:`K_P \cdot 0.15 \approx 1.8` m/s^2, inside the thrust margin of the
-      platform, so the validation flights stay within the input limits.
+      :math:`K_P \cdot 0.15 \approx 1.8` m/s^2. With the default validation flights
+      (1.1-1.6 m in 3 s) 1488 of the 1500 perturbed flights keep their squared speeds
+      within the limits; longer, faster moves leave the platform too little margin.
 
     The first release used 8 and 12 rad/s (:math:`K_P = 192`), which damped every
     position error within a second and made the position tubes sub-millimetre.
