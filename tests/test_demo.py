@@ -43,3 +43,21 @@ def test_demo_report_renders_without_errors(demo_run):
     pngs = sum(1 for _ in demo_run.rglob("*.png"))
     assert int(state["figures"]) == pngs and pngs >= 8
     assert state["plots"] == "1"
+
+
+def test_demo_plans_with_the_bounds_its_residual_study_identified(demo_run):
+    residual = json.loads((demo_run / "residual" / "summary.json").read_text())
+    plan = json.loads((demo_run / "plan" / "summary.json").read_text())
+    assert plan["uncertainty"]["residual_wrench"] == residual["residual_bounds"]
+
+
+def test_demo_headline_names_every_study(demo_run, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "400")  # one line per row: rich wraps at the console width
+    summary = json.loads((demo_run / "summary.json").read_text())
+    demo.print_headline(summary)
+    text = capsys.readouterr().err
+    inside = summary["validate"]["totals"]["inside"]["proposed"]
+    assert "validate (Fig. 2)" in text and f"{inside}/24 runs inside" in text
+    assert "residual (Fig. 3)" in text and "plan (Fig. 5)" in text
+    robust = summary["plan"]["robust"]["mc"]
+    assert f"violations {robust['violations']}/{robust['samples']}" in text

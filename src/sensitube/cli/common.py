@@ -12,7 +12,7 @@ from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.model import DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE
 from .scenario import Field, ScenarioError, source_of
 
-__all__ = ["CONTROLLER", "add_output_options", "add_campaign_options", "default_out",
+__all__ = ["CONTROLLER", "add_scheduler_option", "add_output_options", "add_campaign_options", "default_out",
            "report_summary", "memory_estimate", "available_memory",
            "check_memory"]
 
@@ -47,6 +47,11 @@ def add_campaign_options(parser: argparse.ArgumentParser,
     parser.add_argument("--samples", type=int, default=None, metavar="N", help=samples_help)
     parser.add_argument("--seed", type=int, default=None, metavar="S",
                         help="random seed (overrides the scenario)")
+    add_scheduler_option(parser)
+
+
+def add_scheduler_option(parser: argparse.ArgumentParser) -> None:
+    """``--scheduler``: a dask.distributed address (default: $SENSITUBE_SCHEDULER)."""
     parser.add_argument("--scheduler", default=os.environ.get("SENSITUBE_SCHEDULER"),
                         metavar="ADDRESS",
                         help="dask.distributed scheduler for the simulations "
