@@ -15,14 +15,16 @@ from sensitube.cli.scenario import ScenarioError
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
+# A short, flyable case (a 0.1 m move in 1 s keeps the nominal inputs inside the limits,
+# so a run prints no warning).
 TINY = """
-duration = 0.2
+duration = 1.0
 dt = 0.02
 samples = 2
-worst_case_times = [0.2]
+worst_case_times = [1.0]
 [[case]]
 start = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
-goal = [0.2, 0.0, 1.0, 0.0, 0.0, 0.0]
+goal = [0.1, 0.0, 1.0, 0.0, 0.0, 0.0]
 """
 
 

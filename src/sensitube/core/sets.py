@@ -373,10 +373,11 @@ class Superquadric(UncertaintySet):
     def worst_case(self, G, n) -> np.ndarray:
         """:math:`D\\sigma^*`, :math:`\\sigma^*_j = \\mathrm{sign}(z_j)(|z_j|/\\|z\\|_q)^{q-1}`, :math:`z = DG^Tn`."""
         z = self._single(G, n)
-        length = _lq_norm(z, self.q)
-        if length == 0:
+        scale = np.abs(z).max(initial=0.0)
+        if scale == 0:
             return np.zeros(self.size)
-        return np.sign(z) * (np.abs(z) / length) ** (self.q - 1.0) * self.semi_axes
+        z = z / scale  # sigma* is scale-free; this keeps denormal z exact
+        return np.sign(z) * (np.abs(z) / _lq_norm(z, self.q)) ** (self.q - 1.0) * self.semi_axes
 
     def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
         """Uniform in the set, by the construction of Barthe et al. (2005) (see the class)."""
