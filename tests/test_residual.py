@@ -213,6 +213,18 @@ def test_bounds_are_deterministic_for_a_seed():
     assert np.all(first >= 0.95 * constant)
 
 
+def test_calibration_flight_i_does_not_depend_on_the_number_of_repeats():
+    """Each calibration flight draws its offset and noise from its own stream (issue 14)."""
+    from sensitube.studies.residual import calibrate
+
+    options = dict(settings=REDUCED_SETTINGS, calibration=ONE_CALIBRATION, velocity_noise=0.01)
+    one, three = calibrate(5, repeats=1, **options), calibrate(5, repeats=3, **options)
+    np.testing.assert_array_equal(three.initial_offsets[0][:1], one.initial_offsets[0])
+    # the same flight (batched numpy in the observer may round differently in the last bit)
+    np.testing.assert_allclose(three.estimates[0][:1], one.estimates[0], rtol=1e-12, atol=1e-14)
+    assert not np.array_equal(three.initial_offsets[0][1], three.initial_offsets[0][0])
+
+
 def test_a_controller_mass_offset_is_an_exact_plant_mass_offset():
     # the claim of residual_study's docstring: m_c = m + d  <->  m_p = m^2 / (m + d)
     system = th.make_system()

@@ -281,7 +281,10 @@ def calibrate(
                         ("angular_velocity_noise", angular_velocity_noise)):
         if not (np.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[0])
+    # Flight i of trajectory j draws its initial offset and its measurement noise from
+    # its own stream, child (j, i) of the seed: the first k flights of a trajectory are
+    # the same whatever ``repeats`` is.
+    streams = np.random.SeedSequence(seed).spawn(2)[0].spawn(len(calibration))
     system = settings.truth_system()
     p = tilthex.nominal_parameters()
     estimates, actual, offsets, saturated, inputs = [], [], [], [], []
@@ -293,13 +296,15 @@ def calibrate(
                                           settings.n_steps)
         inputs.append(input_limit_report(f"residual calibration trajectory {j + 1}",
                                          nominal.t, nominal.u, lower, upper))
-        d_q0 = _offsets(rng, settings.initial_position, repeats)
+        flights = [np.random.default_rng(child) for child in streams[j].spawn(repeats)]
+        d_q0 = np.array([_offsets(rng, settings.initial_position, 1)[0] for rng in flights])
         q, u = _fly(system, settings, trajectory, d_q0, np.tile(p, (repeats, 1)), scheduler,
                     advance)
         measured = q[..., : tilthex.N_STATES].copy()
-        measured[..., 12:15] += velocity_noise * rng.standard_normal(measured[..., 12:15].shape)
-        measured[..., 15:18] += (angular_velocity_noise
-                                 * rng.standard_normal(measured[..., 15:18].shape))
+        for i, rng in enumerate(flights):
+            measured[i, :, 12:15] += velocity_noise * rng.standard_normal(measured[i, :, 12:15].shape)
+            measured[i, :, 15:18] += (angular_velocity_noise
+                                      * rng.standard_normal(measured[i, :, 15:18].shape))
         saturated.append([_saturated_fraction(run) for run in u])
         estimates.append(estimate_residual(measured, u, settings.dt, settings.observer_gain, p))
         actual.append(true_residual(q, u, p, truth=settings.truth))
