@@ -44,3 +44,22 @@ def test_a_script_error_is_reported(tmp_path):
     page = make_page(tmp_path)
     page.write_text(page.read_text().replace("<nav>", "<script>undefinedFunction();</script><nav>"))
     assert "undefinedFunction" in render(page)["errors"]
+
+
+def test_report_shows_exactly_the_sections_it_was_given(tmp_path):
+    """Read the page back (no browser): titles, escaped text, the table's cells with
+    numbers right-aligned, the PNG bytes and the plot's data are what went in."""
+    from report_page import read_page
+
+    page = make_page(tmp_path)
+    png = (tmp_path / "line.png").read_bytes()
+    first, second = read_page(page)
+    assert first.title == "A" and second.title == "B"
+    assert first.paragraphs == ["text <b>escaped</b>"] and second.paragraphs == []
+    assert first.header == ["k", "v"]
+    assert first.rows == [["a", "1"]] and first.numeric == [[False, True]]
+    assert second.rows == []
+    assert first.images == [png] and second.images == [png]
+    assert first.plot["data"][0]["z"] == [0, 1]
+    assert first.plot["layout"]["title"]["text"] == "path"
+    assert second.plot is None
