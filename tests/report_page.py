@@ -37,6 +37,7 @@ class _Reader(HTMLParser):
         self._text: list[str] | None = None
         self._target = None
         self._json = False
+        self._in_body = False
 
     def handle_starttag(self, tag, attrs):
         attrs = dict(attrs)
@@ -60,8 +61,6 @@ class _Reader(HTMLParser):
             section.images.append(base64.b64decode(attrs["src"][len(prefix):]))
         elif tag == "script" and attrs.get("type") == "application/json":
             self._text, self._json = [], True
-
-    _in_body = False
 
     def handle_data(self, data):
         if self._text is not None:
