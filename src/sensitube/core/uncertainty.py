@@ -6,7 +6,9 @@ them (the ellipsoid of eq. 13 by default; a box or a superquadric of
 :mod:`sensitube.core.sets`), and maps the sensitivities of a :class:`Trajectory`
 (:math:`\Gamma = [\Pi\ \Psi]`, :math:`[\Theta\ \Phi]`, :math:`[\Pi_y\ \Psi_y]`) to
 state, input and output tubes with the set's support function (eq. 17 for the
-ellipsoid, :func:`sensitube.core.tubes.tube_radius`).
+ellipsoid, :func:`sensitube.core.tubes.tube_radius`). With ``signals``, a
+:class:`~sensitube.BoundedSignal`, the listed parameters are time-varying signals
+instead of constants, and their first-order radius adds to every tube (issue 12).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 
 from ._checks import as_finite_array, as_index, as_nonnegative_vector
 from .sets import Box, Ellipsoid, ProductSet, Superquadric, _as_exponent
+from .signals import BoundedSignal
 from .trajectory import OutputSensitivity, Trajectory
 
 __all__ = ["SET_KINDS", "Uncertainty"]
@@ -59,12 +62,22 @@ class Uncertainty:
         ``None`` (default): one set of kind ``set`` over all of γ. Otherwise the
         parameters lie in a set of kind ``set`` and, independently, the initial state
         in one of this kind (a :class:`~sensitube.ProductSet`): the radii add.
+    signals : BoundedSignal or None, keyword-only
+        Parameters that are unknown signals :math:`|w_j(t)| \le b_j` (a residual wrench),
+        not constants. They leave the constant set: their entries of
+        ``parameter_bounds`` are set to 0 (so :meth:`sample`, :meth:`worst_case` and
+        :attr:`W` ignore them), and every state, input and output tube adds the signal
+        radius of :meth:`BoundedSignal.state_radius`, :meth:`~BoundedSignal.input_radius`
+        or :meth:`~BoundedSignal.output_radius`. Those need the closed loop: the tube
+        methods then take ``system=`` (a ValueError names it when it is missing).
 
     Notes
     -----
     :math:`\Gamma = [\Pi\ \Psi]` and, for the ellipsoid, :math:`W = \mathrm{diag}(\Delta
     p_{\max}^2, \Delta q_{0,\max}^2)` (Sect. III, end). Every tube is the support
-    function of :attr:`tube_set` mapped by the sensitivities (eq. 17 for the ellipsoid).
+    function of :attr:`tube_set` mapped by the sensitivities (eq. 17 for the ellipsoid),
+    plus, with ``signals``, the signal radius: the radii of independent constant and
+    time-varying quantities add (the support function of a Minkowski sum).
     """
 
     parameter_bounds: np.ndarray
@@ -74,6 +87,7 @@ class Uncertainty:
     set: str = "ellipsoid"
     p: float = 4.0
     initial_state_set: str | None = None
+    signals: BoundedSignal | None = None
     _sets: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -87,6 +101,16 @@ class Uncertainty:
         if self.initial_state_set is not None:
             _set_kind("initial_state_set", self.initial_state_set)
         object.__setattr__(self, "p", _as_exponent(self.p))
+        if self.signals is not None:
+            if not isinstance(self.signals, BoundedSignal):
+                raise TypeError(f"signals must be a BoundedSignal or None, got "
+                                f"{type(self.signals).__name__}")
+            if max(self.signals.parameters) >= p.size:
+                raise ValueError(f"signals: parameters {list(self.signals.parameters)} must "
+                                 f"be indices into parameter_bounds ({p.size} entries)")
+            constant = self.parameter_bounds.copy()
+            constant[list(self.signals.parameters)] = 0.0  # they leave the constant set
+            object.__setattr__(self, "parameter_bounds", constant)
         object.__setattr__(self, "_sets", (self._make_set(True), self._make_set(False)))
 
     def _make_set(self, full: bool):
@@ -154,17 +178,27 @@ class Uncertainty:
     def _join(self, d_p: np.ndarray, d_q0: np.ndarray) -> np.ndarray:
         return np.concatenate([d_p, d_q0], axis=-1) if self.include_initial_state else d_p
 
-    def _tubes(self, G: np.ndarray, directions, radius: Radius | None) -> np.ndarray:
+    def _tubes(self, G: np.ndarray, directions, radius: Radius | None,
+               signal_radius: Callable[[], np.ndarray] | None = None) -> np.ndarray:
         """Every tube of this class: the support function of :attr:`tube_set` mapped by
         the sensitivities ``G`` of the constant quantities (or an explicit ellipsoid
-        ``radius`` formula of ``(G, W, n)``). Time-varying bounded signals will add
-        their own term here."""
+        ``radius`` formula of ``(G, W, n)``), plus ``signal_radius()``, the bounded
+        signals' radius of the same rows, when :attr:`signals` is set."""
         if radius is None:
-            return self.tube_set.radius(G, directions)
-        if self.set != "ellipsoid" or self.initial_state_set is not None:
+            constant = self.tube_set.radius(G, directions)
+        elif self.set != "ellipsoid" or self.initial_state_set is not None:
             raise ValueError(f"radius= takes a formula of the ellipsoid's W, but set = "
                              f"{self.set!r}: leave radius out to use the set's own radius")
-        return radius(G, self.W, directions)
+        else:
+            constant = radius(G, self.W, directions)
+        if self.signals is None:
+            return constant
+        return constant + signal_radius()
+
+    def _require_system(self, system, method: str):
+        if self.signals is not None and system is None:
+            raise ValueError(f"Uncertainty.{method}: system must be given (the closed loop of "
+                             f"the trajectory) when signals are set")
 
     def gamma(self, trajectory: Trajectory) -> np.ndarray:
         """:math:`\\Gamma = [\\Pi\\ \\Psi]` ``(N+1, n_q, n_p + n_q)`` (or Π alone)."""
@@ -177,24 +211,57 @@ class Uncertainty:
         return self._join(trajectory.Theta, trajectory.Phi)
 
     def state_tubes(self, trajectory: Trajectory, directions=None,
-                    radius: Radius | None = None) -> np.ndarray:
+                    radius: Radius | None = None, *, system=None) -> np.ndarray:
         """State tube radii ``(N+1, n_q)`` (eq. 18), or along ``directions``.
 
         By default the radius of :attr:`tube_set` (eq. 17 for the ellipsoid). For the
         ellipsoid, ``radius`` may pick another formula of ``(G, W, n)``:
-        :func:`tube_radius` or :func:`legacy_tube_radius`.
+        :func:`tube_radius` or :func:`legacy_tube_radius`. With :attr:`signals`,
+        ``system`` (the :class:`~sensitube.ClosedLoopSystem` that propagated
+        ``trajectory``) is required and :meth:`BoundedSignal.state_radius` is added;
+        ``directions`` is, as for the set's radius, one ``(n_q,)`` direction or ``(D, n_q)``
+        directions at every time (result ``(N+1, D)``).
         """
-        return self._tubes(self.gamma(trajectory), directions, radius)
+        self._require_system(system, "state_tubes")
+        return self._tubes(self.gamma(trajectory), directions, radius,
+                           lambda: self._signal_state_radius(system, trajectory, directions))
 
-    def input_tubes(self, trajectory: Trajectory, radius: Radius | None = None) -> np.ndarray:
-        """Input tube radii ``(N+1, n_u)`` from :math:`[\\Theta\\ \\Phi]`."""
-        return self._tubes(self.input_gamma(trajectory), None, radius)
+    def _signal_state_radius(self, system, trajectory: Trajectory, directions) -> np.ndarray:
+        if directions is None:
+            return self.signals.state_radius(system, trajectory)
+        n = np.asarray(directions, dtype=float)
+        if n.ndim == 1:
+            return self.signals.state_radius(system, trajectory, n)
+        C = np.zeros((n.shape[0], system.n_x))  # (D, n_q): the same D directions at every time
+        C[:, : system.n_q] = n
+        return self.signals.radius(system, trajectory, C)
 
-    def output_tubes(self, output: OutputSensitivity, radius: Radius | None = None) -> np.ndarray:
-        """Output tube radii ``(N+1, n_y)`` from :math:`[\\Pi_y\\ \\Psi_y]` (eqs. 6, 27)."""
+    def input_tubes(self, trajectory: Trajectory, radius: Radius | None = None, *,
+                    system=None) -> np.ndarray:
+        """Input tube radii ``(N+1, n_u)`` from :math:`[\\Theta\\ \\Phi]`, plus
+        :meth:`BoundedSignal.input_radius` with :attr:`signals` (``system`` required)."""
+        self._require_system(system, "input_tubes")
+        return self._tubes(self.input_gamma(trajectory), None, radius,
+                           lambda: self.signals.input_radius(system, trajectory))
+
+    def output_tubes(self, output: OutputSensitivity, radius: Radius | None = None, *,
+                     system=None, trajectory: Trajectory | None = None,
+                     output_function: Callable | None = None) -> np.ndarray:
+        """Output tube radii ``(N+1, n_y)`` from :math:`[\\Pi_y\\ \\Psi_y]` (eqs. 6, 27).
+
+        With :attr:`signals`, :meth:`BoundedSignal.output_radius` is added; it needs
+        ``system``, the ``trajectory`` the output was evaluated on and the traceable
+        ``output_function(q, p)`` that gave ``output``.
+        """
         if output.Pi_y is None:
             raise ValueError("output has no sensitivities: evaluate it on a propagated trajectory")
-        return self._tubes(self._join(output.Pi_y, output.Psi_y), None, radius)
+        self._require_system(system, "output_tubes")
+        if self.signals is not None and (trajectory is None or output_function is None):
+            raise ValueError("Uncertainty.output_tubes: trajectory and output_function must "
+                             "be given when signals are set")
+        return self._tubes(self._join(output.Pi_y, output.Psi_y), None, radius,
+                           lambda: self.signals.output_radius(system, trajectory,
+                                                              output_function))
 
     def sample(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
         """``count`` perturbations uniform in :attr:`uncertainty_set` (the γ-ellipsoid by
