@@ -28,7 +28,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import interrupts
-from .sampling import sample_ellipsoid
 from .system import ClosedLoopSystem, DivergenceError
 
 __all__ = ["Perturbations", "Reducer", "reduce_batches", "sample_deviations", "simulate_batches"]
@@ -71,11 +70,13 @@ class Perturbations:
 
 def sample_deviations(uncertainty, rng: np.random.Generator, count: int
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """``count`` deviations uniform in the γ-ellipsoid of ``uncertainty`` (an
-    :class:`~sensitube.Uncertainty`): ``(Δp (count, n_p), Δq0 (count, n_q))``.
+    """``count`` deviations uniform in the set of ``uncertainty`` (an
+    :class:`~sensitube.Uncertainty`; its ``uncertainty_set``, the γ-ellipsoid by
+    default): ``(Δp (count, n_p), Δq0 (count, n_q))``.
 
     ``rng`` gives one 63-bit entropy value to a :class:`numpy.random.SeedSequence`;
-    sample ``i`` is drawn (by :func:`sensitube.sample_ellipsoid`) from the generator of
+    sample ``i`` is drawn (by the set's ``sample``, :func:`sensitube.sample_ellipsoid` for
+    the ellipsoid) from the generator of
     its ``i``-th spawned child, which does not depend on ``count``. So the first ``k``
     samples are the same for every ``count >= k``, and ``rng`` advances by the same
     amount whatever ``count`` is (a second case drawn from it is unchanged too).
@@ -83,10 +84,10 @@ def sample_deviations(uncertainty, rng: np.random.Generator, count: int
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0:
         raise ValueError(f"count must be an integer >= 0, got {count!r}")
     root = np.random.SeedSequence(int(rng.integers(2**63)))
-    semi_axes = uncertainty.semi_axes
-    samples = np.zeros((int(count), semi_axes.size))
+    the_set = uncertainty.uncertainty_set  # the ellipsoid's sample is sample_ellipsoid's
+    samples = np.zeros((int(count), uncertainty.semi_axes.size))
     for i, child in enumerate(root.spawn(int(count))):
-        samples[i] = sample_ellipsoid(np.random.default_rng(child), semi_axes, 1)[0]
+        samples[i] = the_set.sample(np.random.default_rng(child), 1)[0]
     return samples[:, : uncertainty.n_p], samples[:, uncertainty.n_p :]
 
 

@@ -5,7 +5,8 @@ with the nominal, the tube as a band between dashed bounds, and the runs, one co
 tube kind of ``result.figure_kinds``. :func:`plot_deviation` draws the
 deviations from the nominal on a symmetric-log axis, which shows how far inside (or
 outside) a run stays where the tube is thin. The counts in the titles are over all runs;
-only a subset is drawn.
+only a subset is drawn: the first 120 runs inside each tube and the first 120 outside,
+which are the runs the campaign keeps (``result.kept_runs``).
 """
 
 from __future__ import annotations
@@ -68,7 +69,9 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
                                 sharex=True, sharey="row", squeeze=False)
     for column, kind in enumerate(kinds):
         radius = result.tubes[kind]
-        shown_in, shown_out = _shown(result.inside_runs[kind])
+        inside = result.inside_runs[kind]  # rows of samples_q: the runs kept_runs
+        shown_in, shown_out = _shown(inside if result.kept_runs is None
+                                     else inside[result.kept_runs])
         for row, name in enumerate(_AXES):
             axis = axes[row, column]
             for runs, colour, alpha in ((shown_in, _INSIDE, 0.15), (shown_out, _OUTSIDE, 0.6)):

@@ -43,20 +43,22 @@ With ``input_limits`` each case also reports the nominal inputs and the input tu
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from ..core.campaign import Perturbations, sample_deviations, simulate_batches
+from ..core.adversarial import nonlinear_worst_case
+from ..core.campaign import Perturbations, reduce_batches, sample_deviations, simulate_batches
 from .input_limits import input_limit_report
 from ..core.system import ClosedLoopSystem
 from ..core.trajectory import Trajectory
 from ..core.tubes import legacy_tube_radius, tube_radius
-from ..core.uncertainty import Uncertainty
+from ..core.uncertainty import SET_KINDS, Uncertainty
 
-__all__ = ["FIGURE_KINDS", "TUBE_KINDS", "CaseResult", "position_tubes", "validate_case",
-           "run_validation"]
+__all__ = ["FIGURE_KINDS", "SET_KINDS", "TUBE_KINDS", "CaseResult", "position_tubes",
+           "set_tubes", "validate_case", "adversarial_check", "run_validation"]
 
 #: The tubes compared: the three of Fig. 2, in the order of its panels, and a diagnostic.
 TUBE_KINDS = ("proposed", "without_initial_state", "legacy", "legacy_whole_state")
@@ -68,6 +70,8 @@ _KEPT_ALIASES = {"legacy_position_ellipsoid": "legacy"}
 #: Tube medians are taken from this time on (s): the initial-position bound dominates
 #: the first half second.
 MEDIAN_FROM_S = 0.5
+#: Random runs kept per figure tube: the first this many inside it, and outside it.
+SHOWN_RUNS = 120
 
 _TOLERANCE = 1e-9
 _ZERO_RADIUS = 1e-12
@@ -102,11 +106,123 @@ def _largest_ratio(deviation: np.ndarray, radius: np.ndarray) -> float | None:
     return float(np.max(deviation[positive] / radius[positive]))
 
 
+def set_tubes(nominal: Trajectory, uncertainty: Uncertainty,
+              axes: slice = slice(0, 3)) -> dict[str, dict[str, np.ndarray]]:
+    """The first-order position tubes of every set of :data:`SET_KINDS` over the bounds of
+    ``uncertainty``: ``{set: {"proposed": (N+1, 3), "without_initial_state": (N+1, 3)}}``
+    (the support function of that set mapped by the position rows of Γ, or of Π)."""
+    rows = np.concatenate([nominal.Pi[:, axes], nominal.Psi[:, axes]], axis=-1)
+    tubes = {}
+    for kind in SET_KINDS:
+        of_set = replace(uncertainty, set=kind)
+        tubes[kind] = {"proposed": of_set.uncertainty_set.radius(rows),
+                       "without_initial_state":
+                           of_set.without_initial_state().tube_set.radius(rows[..., :of_set.n_p])}
+    return tubes
+
+
+def _worst_points(system, nominal, uncertainty, worst_case_times, dt, n_steps, axes):
+    """The linear worst cases of ``uncertainty``'s set: ``[(step, axis, sign)]`` and
+    their perturbations ``(Δp (W, n_p), Δq0 (W, n_q))``."""
+    steps = np.unique(np.clip(np.rint(np.asarray(worst_case_times) / dt).astype(int), 1, n_steps))
+    indices = np.arange(system.n_q)[axes]
+    worst = [(k, axis, sign) for k in steps for axis in range(indices.size) for sign in (1.0, -1.0)]
+    d_p, d_q0 = [], []
+    for k, axis, sign in worst:
+        direction = np.zeros(system.n_q)
+        direction[indices[axis]] = sign
+        d_p_k, d_q0_k = uncertainty.worst_case(nominal, k, direction)
+        d_p.append(d_p_k)
+        d_q0.append(d_q0_k)
+    return steps, worst, np.array(d_p), np.array(d_q0)
+
+
+class _CampaignReduction:
+    """The reducer of :func:`~sensitube.core.campaign.reduce_batches` for one case
+    (issue 14, item 14): memory O(batch), not O(samples).
+
+    Runs ``0 .. samples - 1`` are the random ones, the rest the linear worst cases
+    ``worst``. Per tube (a name -> radius ``(N+1, k)``) it keeps each random run's
+    inside flag, the count of inside points and the largest deviation/radius ratio;
+    for the worst cases the signed deviation at their own time and axis and their
+    positions; over the random runs the input extremes and how many keep every input
+    within ``limits``; and the positions of the runs the figures draw: for every tube
+    of ``figure_tubes`` the first ``shown`` runs inside it and the first ``shown``
+    outside. Every quantity is a count, a maximum or a run kept whole, so the outcome
+    is that of the whole campaign held at once, whatever the batches.
+    """
+
+    def __init__(self, centre, axes, tubes: dict, samples: int, worst: list, limits,
+                 figure_tubes, shown: int):
+        self.centre, self.axes, self.tubes, self.samples = centre, axes, tubes, samples
+        self.worst, self.limits, self.figure_tubes, self.shown = worst, limits, figure_tubes, shown
+        self.inside_runs = {name: np.zeros(samples, dtype=bool) for name in tubes}
+        self.inside_points = dict.fromkeys(tubes, 0)
+        self.sampled_ratio = dict.fromkeys(tubes)
+        self.kept: dict[int, np.ndarray] = {}
+        self.drawn = {name: [0, 0] for name in figure_tubes}  # (inside, outside) kept so far
+        self.worst_q = np.empty((len(worst),) + centre.shape)
+        self.u_min, self.u_max, self.runs_within_limits = np.inf, -np.inf, 0
+
+    def __call__(self, start: int, q: np.ndarray, u: np.ndarray) -> None:
+        random = max(0, min(len(q), self.samples - start))
+        if random:
+            self._random(start, q[:random, :, self.axes], u[:random])
+        if random < len(q):
+            first = start + random - self.samples
+            self.worst_q[first: first + len(q) - random] = q[random:, :, self.axes]
+
+    def _random(self, start: int, q: np.ndarray, u: np.ndarray) -> None:
+        deviation = np.abs(q - self.centre)
+        rows = slice(start, start + len(q))
+        for name, radius in self.tubes.items():
+            within = _within(deviation, radius)
+            self.inside_runs[name][rows] = np.all(within, axis=(1, 2))
+            self.inside_points[name] += int(within.sum())
+            ratio = _largest_ratio(deviation, radius)
+            if ratio is not None:
+                old = self.sampled_ratio[name]
+                self.sampled_ratio[name] = ratio if old is None else max(old, ratio)
+        for r in range(len(q)):
+            keep = False
+            for name, counts in self.drawn.items():
+                side = 0 if self.inside_runs[name][start + r] else 1
+                if counts[side] < self.shown:
+                    counts[side] += 1
+                    keep = True
+            if keep:
+                self.kept[start + r] = q[r].copy()
+        if self.limits is not None:
+            lower, upper = self.limits
+            self.u_min, self.u_max = min(self.u_min, float(u.min())), max(self.u_max, float(u.max()))
+            self.runs_within_limits += int(np.all((u >= lower) & (u <= upper), axis=(1, 2)).sum())
+
+    def signed_worst(self) -> np.ndarray:
+        """``sign (q_k - q_{n,k})`` of each worst case at its own time and axis ``(W,)``."""
+        return np.array([sign * (self.worst_q[i, k, axis] - self.centre[k, axis])
+                         for i, (k, axis, sign) in enumerate(self.worst)])
+
+    def tube_summary(self, name: str, n_points: int) -> dict:
+        """``inside``, ``inside_fraction_of_points``, ``sampled_worst_ratio``,
+        ``worst_ratio`` and ``worst_ratio_min`` of one tube."""
+        signed = self.signed_worst()
+        radii = np.array([self.tubes[name][k, axis] for k, axis, _ in self.worst])
+        worst_ratio = _largest_ratio(signed, radii)
+        return {"inside": int(self.inside_runs[name].sum()),
+                "inside_fraction_of_points": self.inside_points[name] / n_points,
+                "sampled_worst_ratio": self.sampled_ratio[name],
+                "worst_ratio": worst_ratio,
+                "worst_ratio_min": None if worst_ratio is None else -_largest_ratio(-signed, radii)}
+
+
 @dataclass(frozen=True)
 class CaseResult:
     """Outcome of one boundary-condition case (the keys of ``summary.json``).
 
     ``inside_runs[kind]`` flags each random run ``(samples,)`` that stays in that tube.
+    ``samples_q`` holds the positions of the random runs ``kept_runs`` only (the ones
+    the figures draw; every run when ``samples`` is small), row ``i`` for run
+    ``kept_runs[i]``.
     """
 
     nominal: Trajectory
@@ -115,6 +231,7 @@ class CaseResult:
     worst_q: np.ndarray
     summary: dict
     inside_runs: dict[str, np.ndarray]
+    kept_runs: np.ndarray | None = None
 
     @property
     def figure_kinds(self) -> list[str]:
@@ -140,58 +257,50 @@ def validate_case(
     scheduler: str | None = None,
     advance: Callable[[int], None] = lambda n: None,
     batch_size: int = 250,
+    adversarial: bool = False,
 ) -> CaseResult:
     """Run one case: tubes, ``samples`` random perturbations and the linear worst cases.
+
+    The perturbations are uniform in ``uncertainty``'s set (``uncertainty.set``; the
+    paper's ellipsoid by default), and the linear worst cases are that set's. The keys
+    of :data:`TUBE_KINDS` compare them with the ellipsoid's tubes (eq. 17), ``by_set``
+    with the tubes of every set of :data:`SET_KINDS` (:func:`set_tubes`). The runs are
+    reduced batch by batch (:class:`_CampaignReduction`).
 
     ``worst_case_times`` are in seconds and are rounded to the grid. ``input_limits``
     ``(lower, upper)`` adds the input figures of :func:`input_limit_report` (``name``
     is the case's name in its warning line), the extremes of the sampled runs' inputs and
     how many sampled runs keep every input inside the limits (the simulator itself does
-    not saturate).
+    not saturate). ``adversarial`` adds the nonlinear worst cases of
+    :func:`adversarial_check` under ``summary["adversarial"]``.
     """
     nominal = system.propagate(q0, nominal_parameters, reference, dt, n_steps)
     tubes = position_tubes(nominal, uncertainty, axes)
+    by_set = set_tubes(nominal, uncertainty, axes)
     centre = nominal.q[:, axes]
 
     d_p, d_q0 = sample_deviations(uncertainty, rng, samples)  # sample i: its own stream
-    random_runs = Perturbations.around(q0, nominal_parameters, d_q0, d_p)
-    steps = np.unique(np.clip(np.rint(np.asarray(worst_case_times) / dt).astype(int), 1, n_steps))
-    n_axes = centre.shape[1]
-    worst = [(k, axis, sign) for k in steps for axis in range(n_axes) for sign in (1.0, -1.0)]
-    worst_dp, worst_dq0 = [], []
-    for k, axis, sign in worst:
-        direction = np.zeros(system.n_q)
-        direction[np.arange(system.n_q)[axes][axis]] = sign
-        d_p_k, d_q0_k = uncertainty.worst_case(nominal, k, direction)
-        worst_dp.append(d_p_k)
-        worst_dq0.append(d_q0_k)
-    worst_runs = Perturbations.around(q0, nominal_parameters, np.array(worst_dq0), np.array(worst_dp))
-    runs = Perturbations(*(np.concatenate([a, b]) for a, b in (
-        (random_runs.q0, worst_runs.q0), (random_runs.p, worst_runs.p),
-        (random_runs.p_controller, worst_runs.p_controller))))
-    q, u = simulate_batches(system, runs, reference, dt, n_steps, scheduler=scheduler,
-                            advance=advance, batch_size=batch_size)
-    samples_q, worst_q = q[:samples, :, axes], q[samples:, :, axes]
+    steps, worst, worst_dp, worst_dq0 = _worst_points(system, nominal, uncertainty,
+                                                      worst_case_times, dt, n_steps, axes)
+    runs = Perturbations.around(q0, nominal_parameters, np.concatenate([d_q0, worst_dq0]),
+                                np.concatenate([d_p, worst_dp]))
+    all_tubes = {**tubes, **{(kind, tube): radius for kind, of_set in by_set.items()
+                             for tube, radius in of_set.items()}}
+    reduction = _CampaignReduction(centre, axes, all_tubes, samples, worst, input_limits,
+                                   [kind for kind in FIGURE_KINDS if kind in tubes], SHOWN_RUNS)
+    reduce_batches(system, runs, reference, dt, n_steps, reduction, batch_size=batch_size,
+                   scheduler=scheduler, advance=advance)
 
-    deviation = np.abs(samples_q - centre)
-    signed = np.array([sign * (worst_q[i, k, axis] - centre[k, axis])
-                       for i, (k, axis, sign) in enumerate(worst)])
     late = nominal.t >= MEDIAN_FROM_S - 1e-9 * dt
-    summary = {"samples": int(samples), "inside": {}, "worst_ratio": {}, "worst_ratio_min": {},
-               "sampled_worst_ratio": {}, "inside_fraction_of_points": {},
+    summary = {"samples": int(samples), "set": uncertainty.set, "inside": {}, "worst_ratio": {},
+               "worst_ratio_min": {}, "sampled_worst_ratio": {}, "inside_fraction_of_points": {},
                "position_tube_median_m": float(np.median(tubes["proposed"][late]))
                if late.any() else None}
-    reasons, inside_runs = {}, {}
-    for kind, radius in tubes.items():
-        within = _within(deviation, radius)
-        inside_runs[kind] = np.all(within, axis=(1, 2))
-        summary["inside"][kind] = int(inside_runs[kind].sum())
-        summary["inside_fraction_of_points"][kind] = float(within.mean())
-        summary["sampled_worst_ratio"][kind] = _largest_ratio(deviation, radius)
-        radii = np.array([radius[k, axis] for k, axis, _ in worst])
-        summary["worst_ratio"][kind] = _largest_ratio(signed, radii)
-        summary["worst_ratio_min"][kind] = (None if summary["worst_ratio"][kind] is None
-                                            else -_largest_ratio(-signed, radii))
+    n_points = samples * centre.size
+    reasons = {}
+    for kind in tubes:
+        for key, value in reduction.tube_summary(kind, n_points).items():
+            summary[key][kind] = value
         if summary["worst_ratio"][kind] is None:
             reasons[f"worst_ratio.{kind}"] = (
                 "the tube radius is 0 at every worst-case time; deviations are counted in "
@@ -204,18 +313,96 @@ def validate_case(
             summary[key][alias] = summary[key][kind]
     if reasons:
         summary["undefined_ratio_reasons"] = reasons
+    summary["by_set"] = _by_set_summary(reduction, by_set, n_points)
     summary["worst_case_times_s"] = [float(k * dt) for k in steps]
     if input_limits is not None:
         lower, upper = input_limits
         summary.update(input_limit_report(name, nominal.t, nominal.u, lower, upper,
                                           tube=uncertainty.input_tubes(nominal)))
-        sampled_u = u[:samples]
-        summary["sampled_input_min"] = float(sampled_u.min())
-        summary["sampled_input_max"] = float(sampled_u.max())
-        summary["sampled_runs_within_input_limits"] = int(np.all(
-            (sampled_u >= lower) & (sampled_u <= upper), axis=(1, 2)).sum())
-    return CaseResult(nominal=nominal, tubes=tubes, samples_q=samples_q, worst_q=worst_q,
-                      summary=summary, inside_runs=inside_runs)
+        summary["sampled_input_min"] = reduction.u_min
+        summary["sampled_input_max"] = reduction.u_max
+        summary["sampled_runs_within_input_limits"] = reduction.runs_within_limits
+    if adversarial:
+        summary["adversarial"] = adversarial_check(
+            system, nominal_parameters, q0, reference, uncertainty, nominal, dt=dt,
+            n_steps=n_steps, worst_case_times=worst_case_times, axes=axes,
+            input_limits=input_limits, name=name)
+    kept = np.array(sorted(reduction.kept), dtype=int)
+    samples_q = (np.array([reduction.kept[i] for i in kept]) if kept.size
+                 else np.empty((0,) + centre.shape))
+    return CaseResult(nominal=nominal, tubes=tubes, samples_q=samples_q,
+                      worst_q=reduction.worst_q, summary=summary,
+                      inside_runs={kind: reduction.inside_runs[kind] for kind in tubes},
+                      kept_runs=kept)
+
+
+def _by_set_summary(reduction: _CampaignReduction, by_set: dict, n_points: int) -> dict:
+    """``{set: {key: {tube: value}}}`` with the keys of :meth:`_CampaignReduction.tube_summary`."""
+    summary = {}
+    for kind, of_set in by_set.items():
+        summary[kind] = {}
+        for tube in of_set:
+            for key, value in reduction.tube_summary((kind, tube), n_points).items():
+                summary[kind].setdefault(key, {})[tube] = value
+    return summary
+
+
+def adversarial_check(system: ClosedLoopSystem, nominal_parameters, q0, reference,
+                      uncertainty: Uncertainty, nominal: Trajectory, *, dt: float, n_steps: int,
+                      worst_case_times, axes: slice = slice(0, 3), input_limits=None,
+                      name: str = "case", max_iterations: int = 20) -> dict:
+    """The nonlinear worst cases (issue 12, item 4) against the tube of every set.
+
+    At each worst-case time, along each position axis and sign,
+    :func:`sensitube.nonlinear_worst_case` maximises the real deviation over
+    ``uncertainty``'s set, from its linear worst case. For each set of
+    :data:`SET_KINDS`, ``by_set[set]`` gives ``nonlinear_worst_ratio`` (the largest
+    real deviation found over that set's tube along the same direction),
+    ``linear_worst_ratio`` (the linear worst cases alone) and ``inflation_factor`` =
+    max(1, nonlinear_worst_ratio), the factor that makes the tube hold at every point
+    checked. ``seconds`` and ``evaluations`` are the search's cost. With
+    ``input_limits``, the maximisers are simulated again (one batch) and
+    ``adversarial_inputs_within_limits`` says whether every one keeps every input within
+    the limits, with the extremes and the count (a maximiser at a corner of the box can
+    need inputs no actuator gives).
+    """
+    result = nonlinear_worst_case(system, q0, nominal_parameters, reference, uncertainty,
+                                  dt=dt, n_steps=n_steps, times=worst_case_times, axes=axes,
+                                  nominal=nominal, max_iterations=max_iterations)
+    summary = {"set": uncertainty.set, "seconds": float(result.seconds),
+               "evaluations": int(result.evaluations), "points": int(result.deviation.size),
+               "by_set": {}}
+    for kind in SET_KINDS:
+        radius = replace(uncertainty, set=kind).state_tubes(nominal, result.directions)[result.steps]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            linear = np.where(radius > _ZERO_RADIUS, result.linear_deviation / radius, np.nan)
+        ratio = result.ratios(radius)
+        worst = float(np.nanmax(ratio)) if np.any(np.isfinite(ratio)) else None
+        summary["by_set"][kind] = {
+            "nonlinear_worst_ratio": worst,
+            "linear_worst_ratio": float(np.nanmax(linear)) if np.any(np.isfinite(linear)) else None,
+            "inflation_factor": None if worst is None else max(1.0, worst)}
+    if input_limits is not None:
+        lower, upper = input_limits
+        delta = result.delta.reshape(-1, result.delta.shape[-1])
+        runs = Perturbations.around(q0, nominal_parameters, delta[:, uncertainty.n_p:],
+                                    delta[:, :uncertainty.n_p])
+        _, u = simulate_batches(system, runs, reference, dt, n_steps)
+        reports = [input_limit_report(name, nominal.t, run, lower, upper, warn=lambda line: None)
+                   for run in u]
+        within = sum(report["nominal_inputs_within_limits"] for report in reports)
+        summary.update({
+            "adversarial_inputs_within_limits": within == len(reports),
+            "adversarial_runs_within_input_limits": int(within),
+            "adversarial_input_min": min(report["nominal_input_min"] for report in reports),
+            "adversarial_input_max": max(report["nominal_input_max"] for report in reports)})
+        if within < len(reports):
+            print(f"warning: {name}: {len(reports) - within} of {len(reports)} adversarial "
+                  f"maximisers command inputs outside the limits [{np.min(lower):.4g}, "
+                  f"{np.max(upper):.4g}] (range {summary['adversarial_input_min']:.4g} .. "
+                  f"{summary['adversarial_input_max']:.4g}); the nonlinear worst case is "
+                  "not flyable", file=sys.stderr)
+    return summary
 
 
 def run_validation(scenario: dict, out: str, *, quiet: bool = False,
