@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..core.uncertainty import SET_KINDS
 from .scenario import Field, TableList, check_at_most, check_steps, load_scenario
 from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
                      report_summary)
@@ -53,25 +54,62 @@ SCHEMA = {
         "tilt": Field("float", 0.10, minimum=0.0, help="fraction of nominal"),
         "com": Field("float", 0.01, minimum=0.0, help="m, each component"),
         "initial_position": Field("float", 0.15, minimum=0.0, help="m, each component"),
+        "set": Field("str", "ellipsoid", choices=SET_KINDS,
+                     help="the set the perturbations are sampled in (issue 12)"),
+        "p": Field("float", 4.0, minimum=2.0, help="the superquadric's exponent (>= 2)"),
     },
+    "adversarial": Field("bool", False, help="also search the nonlinear worst cases"),
 }
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add_output_options(parser, "validate")
     add_campaign_options(parser)
+    parser.add_argument("--set", default=None, metavar="|".join(SET_KINDS),
+                        help="sample in this set (overrides [uncertainty] set)")
+    parser.add_argument("--adversarial", action="store_true", default=None,
+                        help="also run the nonlinear worst-case search (overrides the scenario)")
 
 
 def run(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed,
+                                                     "adversarial": args.adversarial})
+    if args.set is not None:  # checked here, not by argparse: one line, exit 2
+        if args.set not in SET_KINDS:
+            raise ValueError(f"--set: expected one of {', '.join(SET_KINDS)}, got {args.set!r}")
+        scenario["uncertainty"]["set"] = args.set
     n_steps = check_steps(scenario, args.scenario)
     check_at_most(scenario, args.scenario, "worst_case_times", "duration")
-    check_memory(args.scenario, "'samples', 'duration', 'dt'", n_steps,
-                 scenario["samples"] + 6 * len(scenario["worst_case_times"]))
+    check_memory(args.scenario, "'samples', 'duration', 'dt'", n_steps,  # reduced per batch
+                 held_runs(scenario["samples"], scenario["batch_size"], n_steps,
+                           6 * len(scenario["worst_case_times"])))
     from ..studies.validation import run_validation
 
     summary = run_validation(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
     return report_summary(args, summary, print_table)
+
+
+def held_runs(samples: int, batch_size: int, n_steps: int, worst: int) -> int:
+    """Runs a campaign holds at once: one batch (capped as
+    :func:`sensitube.core.campaign.reduce_batches` caps it), the random runs the figures
+    keep (:data:`sensitube.studies.validation.SHOWN_RUNS` inside and outside each of
+    the three tubes of Fig. 2, at most) and the linear worst cases; plus, as the runs
+    of the same bytes in :func:`~sensitube.cli.common.memory_estimate`, what every
+    sample keeps: its deviations and perturbed parameters (about 1 kB) and its inside
+    flags."""
+    from ..core.campaign import MAX_BATCH_BYTES
+    from ..robots.tilthex import model as tilthex
+    from ..studies.validation import FIGURE_KINDS, SHOWN_RUNS
+
+    run_bytes = 8 * (n_steps + 1) * (2 * tilthex.N_STATES + tilthex.N_CONTROLLER_STATES
+                                     + tilthex.N_INPUTS)
+    batch = max(1, min(batch_size, MAX_BATCH_BYTES // run_bytes))
+    n_gamma = tilthex.N_PARAMETERS + tilthex.N_STATES
+    per_sample = 8 * (n_gamma + 2 * (tilthex.N_STATES + 2 * tilthex.N_PARAMETERS)) + 16
+    per_run = 16 * (n_steps + 1) * (2 * tilthex.N_STATES + tilthex.N_CONTROLLER_STATES
+                                    + tilthex.N_INPUTS)  # as memory_estimate counts a run
+    return (min(batch, samples + worst) + min(samples, 2 * SHOWN_RUNS * len(FIGURE_KINDS))
+            + worst + -(-samples * per_sample // per_run))
 
 
 def _ratio(value) -> str:
@@ -99,6 +137,7 @@ def print_table(summary: dict) -> None:
                           str(case["inside"][kind]), _ratio(case["worst_ratio"][kind]),
                           _ratio(case["sampled_worst_ratio"][kind]))
     console.print(table)
+    print_set_table(console, summary)
     lower, upper = summary["input_limits"]
     table = Table(title="Tube size and squared propeller speeds u (10³ rad²/s²)",
                   caption=f"limits {_thousands(lower, upper)}; tube median over t ≥ 0.5 s; "
@@ -114,4 +153,27 @@ def print_table(summary: dict) -> None:
                       _thousands(case["sampled_input_min"], case["sampled_input_max"]),
                       f"{case['sampled_runs_within_input_limits']}/{case['samples']}",
                       "yes" if case["nominal_inputs_within_limits"] else "NO")
+    console.print(table)
+
+
+def print_set_table(console, summary: dict) -> None:
+    """Runs sampled in ``summary["set"]`` against the proposed tube of every set (the
+    comparison of Pupa et al.), and with ``--adversarial`` the nonlinear worst cases."""
+    from rich.table import Table
+
+    from ..core.uncertainty import SET_KINDS
+
+    table = Table(title=f"Runs sampled in the {summary['set']} vs the proposed tube of each set",
+                  caption="worst ratio: the sampled set's linear worst cases; nonlinear: "
+                          "--adversarial (inflation = max(1, ratio))")
+    for column in ("case", "tube set", "inside", "worst ratio", "nonlinear ratio", "inflation"):
+        table.add_column(column, justify="left" if column == "tube set" else "right")
+    for i, case in enumerate(summary["cases"]):
+        for kind in SET_KINDS:
+            of_set = case["by_set"][kind]
+            adversarial = case.get("adversarial", {}).get("by_set", {}).get(kind, {})
+            table.add_row(str(i), kind, f"{of_set['inside']['proposed']}/{case['samples']}",
+                          _ratio(of_set["worst_ratio"]["proposed"]),
+                          _ratio(adversarial.get("nonlinear_worst_ratio")),
+                          _ratio(adversarial.get("inflation_factor")))
     console.print(table)

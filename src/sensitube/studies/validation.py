@@ -405,6 +405,21 @@ def adversarial_check(system: ClosedLoopSystem, nominal_parameters, q0, referenc
     return summary
 
 
+def with_set(make_uncertainty: Callable[..., Uncertainty], table: dict) -> Uncertainty:
+    """``make_uncertainty(**bounds)`` on the sampling set of a scenario's
+    ``[uncertainty]`` table: its ``set`` and ``p`` keys (absent: the ellipsoid)."""
+    bounds = {key: value for key, value in table.items() if key not in ("set", "p")}
+    uncertainty = make_uncertainty(**bounds)
+    return replace(uncertainty, set=table.get("set", "ellipsoid"), p=table.get("p", uncertainty.p))
+
+
+def set_totals(cases: list[dict]) -> dict:
+    """Runs inside each set's tubes, summed over the cases: ``{set: {tube: count}}``."""
+    return {kind: {tube: sum(case["by_set"][kind]["inside"][tube] for case in cases)
+                   for tube in cases[0]["by_set"][kind]["inside"]}
+            for kind in SET_KINDS}
+
+
 def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                    scheduler: str | None = None) -> dict:
     """The Tilthex campaign of Sect. V-A for a resolved ``validate`` scenario.
@@ -426,7 +441,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
         gains = gains_from(scenario)
         system = tilthex.make_system(gains=gains)
         nominal_parameters = tilthex.nominal_parameters()
-        uncertainty = tilthex.physical_uncertainty(**scenario["uncertainty"])
+        uncertainty = with_set(tilthex.physical_uncertainty, scenario["uncertainty"])
         lower, upper = tilthex.input_bounds()
     dt, duration = scenario["dt"], scenario["duration"]
     n_steps = int(round(duration / dt))
@@ -448,7 +463,8 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                     rng=rng, dt=dt, n_steps=n_steps,
                     worst_case_times=np.array(scenario["worst_case_times"]),
                     input_limits=(lower, upper), name=f"validate case {index}",
-                    scheduler=scheduler, advance=advance, batch_size=scenario["batch_size"])
+                    scheduler=scheduler, advance=advance, batch_size=scenario["batch_size"],
+                    adversarial=scenario.get("adversarial", False))
             with watch("figures"):
                 title = f"case {index}: {case['start']} -> {case['goal']}"
                 plot_case(result, folder / f"case{index}.png", title=title)
@@ -459,8 +475,14 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
         summary = {
             "cases": cases,
             "tube_kinds": list(TUBE_KINDS),
+            "set": uncertainty.set,
+            **({"p": uncertainty.p} if uncertainty.set == "superquadric" else {}),
+            **({"adversarial_inputs_within_limits": all(
+                case["adversarial"]["adversarial_inputs_within_limits"] for case in cases)}
+               if scenario.get("adversarial") else {}),
             "figure_kinds": list(FIGURE_KINDS),
-            "totals": {"samples": samples * len(cases), "inside": totals},
+            "totals": {"samples": samples * len(cases), "inside": totals,
+                       "by_set": set_totals(cases)},
             "controller": {**scenario["controller"], "gains": asdict(gains)},
             "input_limits": [float(lower.min()), float(upper.max())],
             "input_limits_unit": "rad^2/s^2",
