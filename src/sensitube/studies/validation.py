@@ -74,21 +74,44 @@ MEDIAN_FROM_S = 0.5
 SHOWN_RUNS = 120
 
 _TOLERANCE = 1e-9
+#: Grid times per chunk of the whole-state legacy radius (memory O(chunk), not O(N)).
+_TUBE_CHUNK = 1000
 _ZERO_RADIUS = 1e-12
 
 
 def position_tubes(nominal: Trajectory, uncertainty: Uncertainty,
                    axes: slice = slice(0, 3)) -> dict[str, np.ndarray]:
-    """The tubes of :data:`TUBE_KINDS` for the state components ``axes``: ``(N+1, 3)`` each."""
-    gamma = uncertainty.gamma(nominal)
+    """The tubes of :data:`TUBE_KINDS` for the state components ``axes``: ``(N+1, 3)`` each.
+
+    Only the rows ``axes`` of Γ are stacked whole; the whole-state diagnostic, which
+    needs every row, is computed :data:`_TUBE_CHUNK` grid times at a time (each time on
+    its own), so the memory beyond the trajectory is that of three rows of Γ."""
+    nominal.require_sensitivities("position_tubes")
+    rows = _stacked(nominal, uncertainty, axes)
     W = uncertainty.W
     without_psi = uncertainty.without_initial_state()
+    whole = np.empty(rows.shape[:2])
+    for first in range(0, rows.shape[0], _TUBE_CHUNK):
+        times = slice(first, first + _TUBE_CHUNK)
+        whole[times] = legacy_tube_radius(_stacked(nominal, uncertainty, slice(None), times),
+                                          W)[:, axes]
     return {
-        "proposed": tube_radius(gamma[:, axes], W),
-        "without_initial_state": tube_radius(without_psi.gamma(nominal)[:, axes], without_psi.W),
-        "legacy": legacy_tube_radius(gamma[:, axes], W),
-        "legacy_whole_state": legacy_tube_radius(gamma, W)[:, axes],
+        "proposed": tube_radius(rows, W),
+        "without_initial_state": tube_radius(rows[..., : uncertainty.n_p], without_psi.W),
+        "legacy": legacy_tube_radius(rows, W),
+        "legacy_whole_state": whole,
     }
+
+
+def _stacked(nominal: Trajectory, uncertainty: Uncertainty, rows: slice,
+             times: slice = slice(None)) -> np.ndarray:
+    """Rows ``rows`` of :math:`\\Gamma = [\\Pi\\ \\Psi]` (Π alone when the tubes leave Ψ out)
+    at the grid ``times``: ``uncertainty.gamma(nominal)[times, rows]`` without stacking
+    the rest."""
+    parts = [nominal.Pi[times, rows]]
+    if uncertainty.include_initial_state:
+        parts.append(nominal.Psi[times, rows])
+    return np.concatenate(parts, axis=-1)
 
 
 def _within(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
