@@ -166,3 +166,20 @@ def test_bad_sets_are_one_line_errors_and_write_nothing(tmp_path, text, flags, m
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and message in err
     assert not (tmp_path / "out").exists()
+
+
+def test_long_runs_are_drawn_decimated_with_every_extreme_kept():
+    from sensitube.report.validation import _decimated
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 200.0, 20_001)
+    runs = np.cumsum(rng.normal(size=(5, t.size)), axis=1)
+    runs[2, 12_345] = 1e3  # a one-sample excursion
+    lines = _decimated(t, runs, points=4000)
+    assert lines.shape[0] == 5 and lines.shape[1] <= 4001
+    np.testing.assert_array_equal(lines[:, :, 1].max(axis=1), runs.max(axis=1))
+    np.testing.assert_array_equal(lines[:, :, 1].min(axis=1), runs.min(axis=1))
+    assert np.all(np.diff(lines[:, :, 0], axis=1) > 0)  # in time order
+    np.testing.assert_array_equal(lines[:, -1], np.stack([np.full(5, 200.0), runs[:, -1]], -1))
+    short = _decimated(t[:300], runs[:, :300])
+    np.testing.assert_array_equal(short[:, :, 1], runs[:, :300])

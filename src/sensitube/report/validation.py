@@ -34,11 +34,30 @@ _SHOWN_RUNS = 120
 #: Deviations below this (m) are drawn linearly, above it logarithmically.
 _LINEAR_BELOW_M = 1e-3
 _INSIDE, _OUTSIDE, _TUBE = "tab:blue", "tab:orange", "tab:red"
+#: Vertices per drawn run, at most about this many (a panel is some 500 pixels wide).
+_LINE_POINTS = 4000
 
 
 def _shown(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the drawn runs: the first ``_SHOWN_RUNS`` inside, and outside."""
     return np.flatnonzero(inside)[:_SHOWN_RUNS], np.flatnonzero(~inside)[:_SHOWN_RUNS]
+
+
+def _decimated(t: np.ndarray, runs: np.ndarray, points: int = _LINE_POINTS) -> np.ndarray:
+    """Line vertices ``(R, n, 2)`` of ``runs (R, N+1)`` over ``t``, at most about ``points``
+    per run: on long horizons each bucket of consecutive grid times keeps its minimum
+    and its maximum (in time order), so every excursion is still drawn."""
+    size = t.size
+    if size <= points:
+        return np.stack(np.broadcast_arrays(t, runs), axis=-1)
+    width = -(-2 * size // points)
+    buckets = size // width
+    block = runs[:, : buckets * width].reshape(runs.shape[0], buckets, width)
+    first = np.arange(buckets) * width
+    ends = np.stack([first + block.argmin(axis=2), first + block.argmax(axis=2)], axis=-1)
+    index = np.concatenate([np.sort(ends, axis=-1).reshape(runs.shape[0], -1),
+                            np.full((runs.shape[0], 1), size - 1)], axis=1)
+    return np.stack([t[index], np.take_along_axis(runs, index, axis=1)], axis=-1)
 
 
 def plot_case(result, path: Path, title: str = "") -> None:
@@ -76,7 +95,7 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
             axis = axes[row, column]
             for runs, colour, alpha in ((shown_in, _INSIDE, 0.15), (shown_out, _OUTSIDE, 0.6)):
                 if runs.size:  # one collection per colour: fast with hundreds of runs
-                    lines = np.stack(np.broadcast_arrays(t, runs_q[runs, :, row]), axis=-1)
+                    lines = _decimated(t, runs_q[runs, :, row])
                     axis.add_collection(LineCollection(lines, colors=colour, alpha=alpha,
                                                        linewidths=0.6))
             lower, upper = middle[:, row] - radius[:, row], middle[:, row] + radius[:, row]
