@@ -71,6 +71,8 @@ SCHEMA = {
     "samples": Field("int", 500, minimum=1, help="perturbed runs per plan and simulator"),
     "seed": Field("int", 2024, minimum=0),
     "batch_size": Field("int", 250, minimum=1, help="simulations per compiled call"),
+    "by_set": Field("bool", False, help="also plan with a superquadric tube, and evaluate the "
+                                       "bounded-signal residual tube (issue 12)"),
     "start": Field("vector", [0.0, 0.0, 1.5, 0.0, 0.0, 0.0], length=6, help=POSE.help),
     "goal": Field("vector", [2.5, 0.0, 1.5, 0.0, 0.0, 0.4], length=6, help=POSE.help),
     "propeller_radius": Field("float", 0.1524, minimum=0.0, exclusive=True,
@@ -113,8 +115,10 @@ def run(args: argparse.Namespace) -> int:
     check_memory(args.scenario, "'samples', 'duration', 'verification_dt'", n_steps,
                  2 * scenario["samples"], trajectories_held=4)
     from ..studies.plan import run_plan
+    from ..studies.plan_by_set import plans_by_set
 
-    summary = run_plan(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
+    summary = run_plan(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler,
+                       by_set=plans_by_set if scenario["by_set"] else None)
     return report_summary(args, summary, print_table)
 
 

@@ -959,7 +959,8 @@ def _say(message: str, quiet: bool) -> None:
         print(f"plan: {message}", file=sys.stderr, flush=True)
 
 
-def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -> dict:
+def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None,
+             by_set=None) -> dict:
     """The whole study of Sect. VI for a resolved ``plan`` scenario (see
     :mod:`sensitube.cli.plan`).
 
@@ -972,7 +973,9 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
        installed, on the truth model (mass and initial position from the same draws;
        the truth's own unmodelled dynamics replace W_residual). A run *violates* when any
        propeller-obstacle distance falls below ``r_obs + r_props`` at a grid time.
-    4. Figures and ``out/summary.json`` (written whole, with
+    4. With ``by_set``, a function of the study's pieces such as
+       :func:`sensitube.studies.plan_by_set.plans_by_set`, its result under ``by_set``.
+    5. Figures and ``out/summary.json`` (written whole, with
        :func:`sensitube.report.output.run_metadata`). Returns the summary.
     """
     from dataclasses import asdict
@@ -1059,6 +1062,9 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     summary["input_limits"] = [float(b[0]) for b in tilthex.input_bounds()]
     summary["truth_model"] = "sensitube.robots.tilthex.truth" if truth_system is not None else \
         "not installed: mc_truth not run"
+    if by_set is not None:  # issue 12 item 3, e.g. sensitube.studies.plan_by_set.plans_by_set
+        summary["by_set"] = by_set(scenario, problem, system, uncertainty, robust, runs["mc"][1],
+                                   options=options, scheduler=scheduler)
 
     with staged_output(out) as folder:
         with watch("figures"):

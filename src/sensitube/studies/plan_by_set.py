@@ -1,0 +1,136 @@
+r"""The robust plan by uncertainty set (issue 12, item 3): ``sensitube plan`` with ``by_set``.
+
+The plan study (:mod:`sensitube.studies.plan`) solves the robust TO with the
+ellipsoid's tubes (eq. 17). With the scenario key ``by_set = true`` it also
+
+* solves the same problem with the **superquadric** tube of exponent ``p``
+  (:class:`~sensitube.Superquadric`, the :math:`\ell_p` ball with the ellipsoid's
+  semi-axes: it contains the ellipsoid, so its tubes are wider). The NLP's radius is
+  :func:`sensitube.planning.set_radius.kept_set_radius_casadi` (smooth, within
+  :math:`\varepsilon` above the exact one) and the fine-grid repair checks it with the
+  set's exact radius (:meth:`Uncertainty.output_tubes`);
+* evaluates the ellipsoid and superquadric plans with the **bounded-signal residual
+  tube**: W_residual taken as a signal :math:`|w_j(t)| \le b_j`
+  (:class:`~sensitube.BoundedSignal`, ``Uncertainty(signals=...)``) instead of a
+  constant, the other quantities in the ellipsoid. This plan is *evaluated*, not
+  solved: the signal radius :math:`\sum_j b_j \sum_{s<k}|c_k\Phi(k,s+1)B_{j,s}|` is not
+  yet a constraint of the NLP (its O(N^2) pulse sums would have to be built in CasADi).
+
+For each it reports ``cost`` (the energy, J), ``clearance_m`` (smallest propeller
+clearance of the nominal flight), ``min_margin_m`` (clearance minus that set's tube)
+and the Monte Carlo violations of the same perturbations as the ellipsoid plan
+(drawn from the scenario's seed in the ellipsoid; the nominal simulator).
+
+The superquadric solve goes through a subclass of
+:class:`~sensitube.studies.plan.TrajectoryOptimisation` that replaces only its tube
+radius function (``_tube_functions``): the solver itself is unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+
+from ..core.signals import BoundedSignal
+from ..core.trajectory import output_sensitivity
+from ..core.uncertainty import Uncertainty
+from ..planning.set_radius import kept_set_radius_casadi
+from ..robots.tilthex import model as tilthex
+from .plan import (TrajectoryOptimisation, TubeConstraints, count_violations, evaluate_plan,
+                   perturbed_distances, propeller_distances)
+
+__all__ = ["SetTubeOptimisation", "residual_signal", "signal_margins", "plans_by_set"]
+
+
+class SetTubeOptimisation(TrajectoryOptimisation):
+    """:class:`TrajectoryOptimisation` whose tubes are the radius of the constraints'
+    ``uncertainty.tube_set`` (any of ellipsoid, box, superquadric), not only eq. (17)."""
+
+    def _tube_functions(self, inputs, columns):
+        sensitivities, _ = super()._tube_functions(inputs, columns)
+        strategy, m = self.constraints, len(columns)
+        G = ca.SX.sym("G", 12 * m)
+        radii = ca.Function("tube_radii", [G], [ca.vertcat(
+            kept_set_radius_casadi(strategy.uncertainty, columns, ca.reshape(G[: 6 * m], 6, m),
+                                   strategy.epsilon_input),
+            kept_set_radius_casadi(strategy.uncertainty, columns, ca.reshape(G[6 * m:], 6, m),
+                                   strategy.epsilon_distance))])
+        return sensitivities, radii
+
+
+def residual_signal(uncertainty: Uncertainty) -> Uncertainty | None:
+    """``uncertainty`` with W_residual (parameters 22-27 of
+    ``tilthex.make_system(residual_wrench=True)``) as a :class:`BoundedSignal` of the
+    same bounds; ``None`` when those bounds are all 0."""
+    indices = list(range(tilthex.N_PARAMETERS, tilthex.N_PARAMETERS + tilthex.N_RESIDUAL_WRENCH))
+    bounds = uncertainty.parameter_bounds[indices]
+    if not np.any(bounds > 0):
+        return None
+    return replace(uncertainty, signals=BoundedSignal(indices, bounds))
+
+
+def signal_margins(problem, plan, uncertainty: Uncertainty, system, dt: float) -> dict:
+    """A plan's propeller clearances against the tubes of ``uncertainty`` with signals:
+    ``min_margin_m`` (clearance minus tube), ``max_distance_tube_m`` and the input
+    tube's largest value."""
+    p = tilthex.nominal_parameters(True)
+    n_steps = int(round(problem.duration / dt))
+    trajectory = system.propagate(problem.initial_state, p, plan.reference, dt, n_steps)
+
+    def distances(q, _):
+        return propeller_distances(q, problem.obstacle)
+
+    output = output_sensitivity(trajectory, distances)
+    tubes = uncertainty.output_tubes(output, system=system, trajectory=trajectory,
+                                     output_function=distances)
+    inputs = uncertainty.input_tubes(trajectory, system=system)
+    margins = output.y - tubes - problem.safe_distance
+    u_min, u_max = tilthex.input_bounds()
+    return {"min_margin_m": float(margins.min()), "max_distance_tube_m": float(tubes.max()),
+            "max_input_tube": float(inputs.max()),
+            "input_tubes_within_limits": bool(np.all(trajectory.u + inputs <= u_max)
+                                              and np.all(trajectory.u - inputs >= u_min))}
+
+
+def _entry(plan, evaluation, violations) -> dict:
+    summary = evaluation.summary
+    return {"converged": plan.converged, "iterations": plan.iterations,
+            "solve_time_s": plan.solve_time_s, "cost": summary["cost"],
+            "clearance_m": summary["min_clearance_m"], "min_margin_m": summary["min_margin_m"],
+            "max_distance_tube_m": summary["max_distance_tube_m"], "mc": violations}
+
+
+def plans_by_set(scenario: dict, problem, system, uncertainty: Uncertainty, robust, runs, *,
+                 p: float = 4.0, options: dict | None = None, scheduler=None) -> dict:
+    """``by_set`` of the plan summary (see the module docstring).
+
+    ``robust`` is the study's ellipsoid plan, ``runs`` its nominal-simulator
+    :class:`~sensitube.core.campaign.Perturbations`; ``p`` the superquadric's exponent.
+    """
+    dt = scenario["verification_dt"]
+
+    def monte_carlo(plan, evaluation):
+        distances = perturbed_distances(system, runs, plan.reference, problem, dt,
+                                        scheduler=scheduler, batch_size=scenario["batch_size"])
+        return count_violations(distances, evaluation, problem)
+
+    superquadric = replace(uncertainty, set="superquadric", p=p)
+    solver = SetTubeOptimisation(problem, TubeConstraints(superquadric), solver_options=options,
+                                 warm_start=True, system=system)
+    plans = {"ellipsoid": (robust, uncertainty), "superquadric": (solver.solve(robust), superquadric)}
+    by_set = {}
+    for name, (plan, of_set) in plans.items():
+        evaluation = evaluate_plan(problem, plan.reference, of_set, dt, system=system)
+        by_set[name] = _entry(plan, evaluation, monte_carlo(plan, evaluation))
+    by_set["superquadric"]["p"] = p
+    signal = residual_signal(uncertainty)
+    if signal is not None:
+        by_set["bounded_signal_residual"] = {
+            "solved": False,
+            "note": "W_residual as a bounded signal; the plans above evaluated with that tube "
+                    "(the NLP does not take the signal radius yet)",
+            **{f"{name}_plan": signal_margins(problem, plan, signal, system, dt)
+               for name, (plan, _) in plans.items()}}
+    return by_set
