@@ -94,7 +94,11 @@ def test_box_samples_are_covered_by_the_box_tube_at_least_as_often_as_by_the_ell
     sigma = np.hstack([d_p, d_q0])[:, uncertainty.semi_axes > 0] / uncertainty.semi_axes[
         uncertainty.semi_axes > 0]
     assert np.all(np.abs(sigma) <= 1) and np.mean(np.sum(sigma**2, axis=1) > 1) > 0.9
-    by_set = run_case(case, uncertainty).summary["by_set"]
+    result = run_case(case, uncertainty)
+    by_set = result.summary["by_set"]
+    kind, radius, inside = result.set_tube  # the figures' fourth column
+    assert kind == "box" and int(inside.sum()) == by_set["box"]["inside"]["proposed"]
+    assert run_case(case, tilthex.physical_uncertainty(), samples=3).set_tube is None
     for tube in ("proposed", "without_initial_state"):
         counts = [by_set[kind]["inside"][tube] for kind in ("ellipsoid", "superquadric", "box")]
         assert counts == sorted(counts)

@@ -106,8 +106,7 @@ def held_runs(samples: int, batch_size: int, n_steps: int, worst: int) -> int:
     batch = max(1, min(batch_size, MAX_BATCH_BYTES // run_bytes))
     n_gamma = tilthex.N_PARAMETERS + tilthex.N_STATES
     per_sample = 8 * (n_gamma + 2 * (tilthex.N_STATES + 2 * tilthex.N_PARAMETERS)) + 16
-    per_run = 16 * (n_steps + 1) * (2 * tilthex.N_STATES + tilthex.N_CONTROLLER_STATES
-                                    + tilthex.N_INPUTS)  # as memory_estimate counts a run
+    per_run = 2 * run_bytes  # as memory_estimate counts a run (its arrays, and as much again)
     return (min(batch, samples + worst) + min(samples, 2 * SHOWN_RUNS * len(FIGURE_KINDS))
             + worst + -(-samples * per_sample // per_run))
 
@@ -160,8 +159,6 @@ def print_set_table(console, summary: dict) -> None:
     """Runs sampled in ``summary["set"]`` against the proposed tube of every set (the
     comparison of Pupa et al.), and with ``--adversarial`` the nonlinear worst cases."""
     from rich.table import Table
-
-    from ..core.uncertainty import SET_KINDS
 
     table = Table(title=f"Runs sampled in the {summary['set']} vs the proposed tube of each set",
                   caption="worst ratio: the sampled set's linear worst cases; nonlinear: "

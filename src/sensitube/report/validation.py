@@ -43,6 +43,22 @@ def _shown(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(inside)[:_SHOWN_RUNS], np.flatnonzero(~inside)[:_SHOWN_RUNS]
 
 
+def _panels(result) -> list[tuple[str, np.ndarray, np.ndarray, int]]:
+    """``(title, radius (N+1, 3), inside flags of the drawn rows, runs inside)`` per
+    column: the tubes of Fig. 2 and, for runs sampled in another set than the
+    ellipsoid, that set's proposed tube (``result.set_tube``)."""
+    def rows(inside):
+        return inside if result.kept_runs is None else inside[result.kept_runs]
+
+    panels = [(_LABELS[kind], result.tubes[kind], rows(result.inside_runs[kind]),
+               result.summary["inside"][kind]) for kind in result.figure_kinds]
+    if result.set_tube is not None:
+        kind, radius, inside = result.set_tube
+        panels.append((f"({chr(ord('a') + len(panels))}) {kind} tube, Π + Ψ "
+                       f"(runs sampled in the {kind})", radius, rows(inside), int(inside.sum())))
+    return panels
+
+
 def _decimated(t: np.ndarray, runs: np.ndarray, points: int = _LINE_POINTS) -> np.ndarray:
     """Line vertices ``(R, n, 2)`` of ``runs (R, N+1)`` over ``t``, at most about ``points``
     per run: on long horizons each bucket of consecutive grid times keeps its minimum
@@ -83,12 +99,11 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
     centre = result.nominal.q[:, : len(_AXES)]
     runs_q = result.samples_q - centre if relative else result.samples_q
     middle = np.zeros_like(centre) if relative else centre
-    kinds = result.figure_kinds
-    figure, axes = plt.subplots(3, len(kinds), figsize=(4.6 * len(kinds), 8.5),
+    panels = _panels(result)
+    figure, axes = plt.subplots(3, len(panels), figsize=(4.6 * len(panels), 8.5),
                                 sharex=True, sharey="row", squeeze=False)
-    for column, kind in enumerate(kinds):
-        radius = result.tubes[kind]
-        inside = result.inside_runs[kind]  # rows of samples_q: the runs kept_runs
+    for column, (label, radius, inside, count) in enumerate(panels):
+        # inside: rows of samples_q, the runs kept_runs
         shown_in, shown_out = _shown(inside if result.kept_runs is None
                                      else inside[result.kept_runs])
         for row, name in enumerate(_AXES):
@@ -107,7 +122,7 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
             if relative:
                 axis.set_yscale("symlog", linthresh=_LINEAR_BELOW_M)
             if row == 0:
-                axis.set_title(f"{_LABELS[kind]}\n{result.summary['inside'][kind]}/"
+                axis.set_title(f"{label}\n{count}/"
                                f"{result.summary['samples']} runs inside", fontsize=10)
             if column == 0:
                 axis.set_ylabel(f"{name} − {name}$_n$ [m] (symlog)" if relative else f"{name} [m]")

@@ -17,9 +17,13 @@ sensitivities, and the position tubes of :data:`TUBE_KINDS` are built:
 ``legacy_position_ellipsoid``, the key under which the first release reported the
 position-row reading as a diagnostic, is kept in ``summary.json`` as a copy of ``legacy``.
 
-Perturbations :math:`(\Delta p, \Delta q_0)` drawn uniformly in the γ-ellipsoid are
-simulated on the nonlinear closed loop (controller at the nominal parameters). A run is
-*inside* a tube when all three position components stay within it at every grid time.
+Perturbations :math:`(\Delta p, \Delta q_0)` drawn uniformly in the γ-ellipsoid (or in
+the box or superquadric of the same semi-axes, ``uncertainty.set``; issue 12) are
+simulated on the nonlinear closed loop (controller at the nominal parameters). The keys
+above compare them with the ellipsoid's tubes; ``by_set`` with the proposed and Π-only
+tubes of every set (:func:`set_tubes`), the comparison of Pupa et al. for box samples.
+A run is *inside* a tube when all three position components stay within it at every
+grid time.
 
 Uniform samples in 25 dimensions rarely come near the boundary (the radius of a
 uniform point has :math:`P(\rho > 0.9) = 1 - 0.9^{25} \approx 0.93` but its projection
@@ -35,6 +39,11 @@ a non-zero deviation (the Π-only tube at t = 0, when only the initial state is
 uncertain) counts as outside in ``inside``. When every radius a ratio would divide by
 is 0 (on a long horizon with integral action the position sensitivities decay to 0),
 the ratio is ``null`` and ``undefined_ratio_reasons`` says why.
+
+The runs are reduced batch by batch (:class:`_CampaignReduction`,
+:func:`sensitube.core.campaign.reduce_batches`): memory O(batch), not O(samples), with
+the numbers of the whole campaign held at once. :func:`adversarial_check` adds the
+nonlinear worst cases (:func:`sensitube.nonlinear_worst_case`) against every set's tube.
 
 With ``input_limits`` each case also reports the nominal inputs and the input tube of
 :math:`[\Theta\ \Phi]` against the actuator limits
@@ -245,7 +254,8 @@ class CaseResult:
     ``inside_runs[kind]`` flags each random run ``(samples,)`` that stays in that tube.
     ``samples_q`` holds the positions of the random runs ``kept_runs`` only (the ones
     the figures draw; every run when ``samples`` is small), row ``i`` for run
-    ``kept_runs[i]``.
+    ``kept_runs[i]``. ``set_tube`` is ``(set, radius (N+1, 3), inside (samples,))`` of
+    the proposed tube of the set the runs were sampled in, when it is not the ellipsoid.
     """
 
     nominal: Trajectory
@@ -255,6 +265,7 @@ class CaseResult:
     summary: dict
     inside_runs: dict[str, np.ndarray]
     kept_runs: np.ndarray | None = None
+    set_tube: tuple | None = None
 
     @property
     def figure_kinds(self) -> list[str]:
@@ -309,8 +320,11 @@ def validate_case(
                                 np.concatenate([d_p, worst_dp]))
     all_tubes = {**tubes, **{(kind, tube): radius for kind, of_set in by_set.items()
                              for tube, radius in of_set.items()}}
+    sampled_tube = None if uncertainty.set == "ellipsoid" else (uncertainty.set, "proposed")
+    figure_tubes = [kind for kind in FIGURE_KINDS if kind in tubes] + (
+        [sampled_tube] if sampled_tube else [])
     reduction = _CampaignReduction(centre, axes, all_tubes, samples, worst, input_limits,
-                                   [kind for kind in FIGURE_KINDS if kind in tubes], SHOWN_RUNS)
+                                   figure_tubes, SHOWN_RUNS)
     reduce_batches(system, runs, reference, dt, n_steps, reduction, batch_size=batch_size,
                    scheduler=scheduler, advance=advance)
 
@@ -356,7 +370,10 @@ def validate_case(
     return CaseResult(nominal=nominal, tubes=tubes, samples_q=samples_q,
                       worst_q=reduction.worst_q, summary=summary,
                       inside_runs={kind: reduction.inside_runs[kind] for kind in tubes},
-                      kept_runs=kept)
+                      kept_runs=kept,
+                      set_tube=None if sampled_tube is None else (
+                          uncertainty.set, all_tubes[sampled_tube],
+                          reduction.inside_runs[sampled_tube]))
 
 
 def _by_set_summary(reduction: _CampaignReduction, by_set: dict, n_points: int) -> dict:
