@@ -5,7 +5,8 @@ with the nominal, the tube as a band between dashed bounds, and the runs, one co
 tube kind of ``result.figure_kinds``. :func:`plot_deviation` draws the
 deviations from the nominal on a symmetric-log axis, which shows how far inside (or
 outside) a run stays where the tube is thin. The counts in the titles are over all runs;
-only a subset is drawn.
+only a subset is drawn: the first 120 runs inside each tube and the first 120 outside,
+which are the runs the campaign keeps (``result.kept_runs``).
 """
 
 from __future__ import annotations
@@ -33,11 +34,46 @@ _SHOWN_RUNS = 120
 #: Deviations below this (m) are drawn linearly, above it logarithmically.
 _LINEAR_BELOW_M = 1e-3
 _INSIDE, _OUTSIDE, _TUBE = "tab:blue", "tab:orange", "tab:red"
+#: Vertices per drawn run, at most about this many (a panel is some 500 pixels wide).
+_LINE_POINTS = 4000
 
 
 def _shown(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the drawn runs: the first ``_SHOWN_RUNS`` inside, and outside."""
     return np.flatnonzero(inside)[:_SHOWN_RUNS], np.flatnonzero(~inside)[:_SHOWN_RUNS]
+
+
+def _panels(result) -> list[tuple[str, np.ndarray, np.ndarray, int]]:
+    """``(title, radius (N+1, 3), inside flags of the drawn rows, runs inside)`` per
+    column: the tubes of Fig. 2 and, for runs sampled in another set than the
+    ellipsoid, that set's proposed tube (``result.set_tube``)."""
+    def rows(inside):
+        return inside if result.kept_runs is None else inside[result.kept_runs]
+
+    panels = [(_LABELS[kind], result.tubes[kind], rows(result.inside_runs[kind]),
+               result.summary["inside"][kind]) for kind in result.figure_kinds]
+    if result.set_tube is not None:
+        kind, radius, inside = result.set_tube
+        panels.append((f"({chr(ord('a') + len(panels))}) {kind} tube, Π + Ψ "
+                       f"(runs sampled in the {kind})", radius, rows(inside), int(inside.sum())))
+    return panels
+
+
+def _decimated(t: np.ndarray, runs: np.ndarray, points: int = _LINE_POINTS) -> np.ndarray:
+    """Line vertices ``(R, n, 2)`` of ``runs (R, N+1)`` over ``t``, at most about ``points``
+    per run: on long horizons each bucket of consecutive grid times keeps its minimum
+    and its maximum (in time order), so every excursion is still drawn."""
+    size = t.size
+    if size <= points:
+        return np.stack(np.broadcast_arrays(t, runs), axis=-1)
+    width = -(-2 * size // points)
+    buckets = size // width
+    block = runs[:, : buckets * width].reshape(runs.shape[0], buckets, width)
+    first = np.arange(buckets) * width
+    ends = np.stack([first + block.argmin(axis=2), first + block.argmax(axis=2)], axis=-1)
+    index = np.concatenate([np.sort(ends, axis=-1).reshape(runs.shape[0], -1),
+                            np.full((runs.shape[0], 1), size - 1)], axis=1)
+    return np.stack([t[index], np.take_along_axis(runs, index, axis=1)], axis=-1)
 
 
 def plot_case(result, path: Path, title: str = "") -> None:
@@ -63,17 +99,18 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
     centre = result.nominal.q[:, : len(_AXES)]
     runs_q = result.samples_q - centre if relative else result.samples_q
     middle = np.zeros_like(centre) if relative else centre
-    kinds = result.figure_kinds
-    figure, axes = plt.subplots(3, len(kinds), figsize=(4.6 * len(kinds), 8.5),
+    panels = _panels(result)
+    figure, axes = plt.subplots(3, len(panels), figsize=(4.6 * len(panels), 8.5),
                                 sharex=True, sharey="row", squeeze=False)
-    for column, kind in enumerate(kinds):
-        radius = result.tubes[kind]
-        shown_in, shown_out = _shown(result.inside_runs[kind])
+    for column, (label, radius, inside, count) in enumerate(panels):
+        # inside: rows of samples_q, the runs kept_runs
+        shown_in, shown_out = _shown(inside if result.kept_runs is None
+                                     else inside[result.kept_runs])
         for row, name in enumerate(_AXES):
             axis = axes[row, column]
             for runs, colour, alpha in ((shown_in, _INSIDE, 0.15), (shown_out, _OUTSIDE, 0.6)):
                 if runs.size:  # one collection per colour: fast with hundreds of runs
-                    lines = np.stack(np.broadcast_arrays(t, runs_q[runs, :, row]), axis=-1)
+                    lines = _decimated(t, runs_q[runs, :, row])
                     axis.add_collection(LineCollection(lines, colors=colour, alpha=alpha,
                                                        linewidths=0.6))
             lower, upper = middle[:, row] - radius[:, row], middle[:, row] + radius[:, row]
@@ -85,7 +122,7 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
             if relative:
                 axis.set_yscale("symlog", linthresh=_LINEAR_BELOW_M)
             if row == 0:
-                axis.set_title(f"{_LABELS[kind]}\n{result.summary['inside'][kind]}/"
+                axis.set_title(f"{label}\n{count}/"
                                f"{result.summary['samples']} runs inside", fontsize=10)
             if column == 0:
                 axis.set_ylabel(f"{name} − {name}$_n$ [m] (symlog)" if relative else f"{name} [m]")
