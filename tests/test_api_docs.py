@@ -14,7 +14,8 @@ CONTRACT = ["ClosedLoopSystem", "Uncertainty", "tube_radius", "legacy_tube_radiu
 
 def public_modules():
     for info in pkgutil.walk_packages(sensitube.__path__, "sensitube."):
-        yield importlib.import_module(info.name)
+        if not info.name.endswith(".__main__"):  # running it is the CLI, not an import
+            yield importlib.import_module(info.name)
 
 
 @pytest.mark.parametrize("name", CONTRACT)
