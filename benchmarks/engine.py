@@ -21,7 +21,8 @@ import time
 import casadi as ca
 import numpy as np
 
-from sensitube._engine import codegen as _codegen
+from sensitube._engine import kernels, toolchain
+from sensitube._engine.program import StageProgram
 from sensitube.core.campaign import Perturbations, simulate_batches
 from sensitube.cli.bench import DT, DURATION, machine, median
 from sensitube.cli.validate import DEFAULT_CASES
@@ -76,7 +77,7 @@ def codegen():
     system, uncertainty, q0, p, reference = setting(False)
     stages = system.reference_stages(reference, DT, N_STEPS)
     began = time.perf_counter()
-    function = _codegen.compiled(system.propagation_function(N_STEPS))
+    function = kernels.compiled(system.propagation_function(N_STEPS))
     report(engine="casadi-codegen-O3", what="build (generate + compile or load), s",
            value=time.perf_counter() - began)
     x0 = np.concatenate([q0, np.zeros(system.n_xi)])
@@ -88,19 +89,19 @@ def codegen():
 
 def compile_times():
     system, *_ = setting()
-    program = _codegen.StageProgram.from_closed_loop(system.closed_loop, system.control_law,
+    program = StageProgram.from_closed_loop(system.closed_loop, system.control_law,
                                                      system.n_x, system.n_r, system.n_p,
                                                      system.n_u)
-    flags = " ".join(_codegen._kernel_flags())
+    flags = " ".join(toolchain.kernel_flags())
     for level in ("-O1", "-O2", "-O3"):
         os.environ["SENSITUBE_CFLAGS"] = flags.replace("-O1", level)
         with tempfile.TemporaryDirectory() as cache:
             os.environ["SENSITUBE_CACHE_DIR"] = cache
-            for name, build in (("simulation", lambda: _codegen.SimulationKernel(program)),
+            for name, build in (("simulation", lambda: kernels.SimulationKernel(program)),
                                 ("sensitivity 25 columns",
-                                 lambda: _codegen.SensitivityKernel(program, 18, 25, 22)),
+                                 lambda: kernels.SensitivityKernel(program, 18, 25, 22)),
                                 ("sensitivity 40 columns",
-                                 lambda: _codegen.SensitivityKernel(program, 18, 40, 22))):
+                                 lambda: kernels.SensitivityKernel(program, 18, 40, 22))):
                 began = time.perf_counter()
                 build()
                 report(what=f"compile {name}, s", flags=level, value=time.perf_counter() - began)

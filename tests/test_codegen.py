@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import sensitube as st
-from sensitube._engine import codegen as _codegen
+from sensitube._engine import cache, environment, errors, toolchain
 from conftest import DT, N_STEPS, msd_control, msd_dynamics, msd_integrator, sine_reference
 
 needs_compiler = pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None,
@@ -266,7 +266,7 @@ def test_an_mx_only_model_falls_back_to_casadi(monkeypatch, capsys):
     one-step matrix; Pi is the derivative of expm(A(p) t) q0 (Van Loan's block matrix)."""
     from scipy.linalg import expm
 
-    monkeypatch.setattr(_codegen, "_WARNED", set())
+    monkeypatch.setattr(errors, "_WARNED", set())
     control = lambda q, xi, r, p: ca.vertcat(-2.0 * q[1])  # noqa: E731
     system = st.ClosedLoopSystem(mx_only_dynamics, control, n_q=2, n_u=1, n_p=1, n_r=0)
     assert not system.uses_kernels
@@ -292,7 +292,7 @@ def test_an_mx_only_model_falls_back_to_casadi(monkeypatch, capsys):
 
 def test_without_a_compiler_it_falls_back_with_one_warning_line(monkeypatch, capsys):
     monkeypatch.setenv("CC", "no-such-compiler-sensitube")
-    monkeypatch.setattr(_codegen, "_WARNED", set())
+    monkeypatch.setattr(errors, "_WARNED", set())
     system, q0, p, reference = build("msd", None)
     assert not system.uses_kernels
     assert system.simulate(q0, p, reference, DT, 5).q.shape == (6, 2)
@@ -307,7 +307,7 @@ def test_without_a_compiler_it_falls_back_with_one_warning_line(monkeypatch, cap
 def test_required_kernels_without_a_compiler_are_one_clear_error(monkeypatch):
     monkeypatch.setenv("CC", "no-such-compiler-sensitube")
     strict, q0, p, reference = build("msd", True)
-    with pytest.raises(_codegen.KernelsRequired) as raised:
+    with pytest.raises(errors.KernelsRequired) as raised:
         strict.propagate(q0, p, reference, DT, 5)
     assert isinstance(raised.value, ValueError) and isinstance(raised.value, RuntimeError)
     message = str(raised.value)
@@ -333,17 +333,17 @@ def test_sensitube_compile_1_without_a_compiler_exits_2_with_one_line(monkeypatc
 ])
 def test_a_bad_environment_variable_is_a_value_error_naming_it(monkeypatch, variable, value,
                                                                tmp_path):
-    readers = {"SENSITUBE_LANES": _codegen.lanes, "SENSITUBE_COMPILE": _codegen.compile_setting,
-               "SENSITUBE_THREADS": lambda: _codegen._threads(None),
-               "SENSITUBE_CACHE_MAX_MB": _codegen.cache_limit_bytes,
-               "CC": _codegen.compiler_command}
+    readers = {"SENSITUBE_LANES": toolchain.lanes, "SENSITUBE_COMPILE": environment.compile_setting,
+               "SENSITUBE_THREADS": lambda: toolchain.threads(None),
+               "SENSITUBE_CACHE_MAX_MB": cache.cache_limit_bytes,
+               "CC": environment.compiler_command}
     monkeypatch.setenv(variable, value)
     with pytest.raises(ValueError, match=variable):
         readers[variable]()
     if shutil.which("cc") or variable in ("SENSITUBE_COMPILE", "SENSITUBE_THREADS", "CC"):
         # ... and so is the first use of a system, not a ZeroDivisionError later
         monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))  # a compile, then eviction
-        monkeypatch.setattr(_codegen, "_LOADED", {})
+        monkeypatch.setattr(cache, "_LOADED", {})
         with pytest.raises(ValueError, match=variable):
             system, q0, p, reference = build("msd", None)
             system.simulate(np.tile(q0, (3, 1)), p, reference, DT, 5)
@@ -363,7 +363,7 @@ def test_cc_is_split_as_a_shell_splits_it(monkeypatch, tmp_path, cc, capsys):
         monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
     monkeypatch.setenv("CC", cc)
     monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(_codegen, "_LOADED", {})
+    monkeypatch.setattr(cache, "_LOADED", {})
     system, q0, p, reference = build("msd", None)
     assert system.uses_kernels
     reference_run, *_ = build("msd", False)
@@ -378,8 +378,8 @@ def test_cc_is_split_as_a_shell_splits_it(monkeypatch, tmp_path, cc, capsys):
 def test_a_compile_failure_warns_in_one_line_and_falls_back(monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("SENSITUBE_CFLAGS", "-fno-such-flag-sensitube")
     monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(_codegen, "_WARNED", set())
-    if not _codegen.compiler_available():
+    monkeypatch.setattr(errors, "_WARNED", set())
+    if not toolchain.compiler_available():
         pytest.skip("no C compiler")
     system, q0, p, reference = build("msd", None)
     slow, *_ = build("msd", False)
@@ -404,14 +404,14 @@ def test_libraries_are_compiled_once_and_cached_by_content(monkeypatch, tmp_path
     monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(tmp_path))
     monkeypatch.delenv("SENSITUBE_COMPILE", raising=False)
     compiles = []
-    original = _codegen.subprocess.run
+    original = toolchain.subprocess.run
 
     def counting(command, *args, **kwargs):
         if "-shared" in command:
             compiles.append(command)
         return original(command, *args, **kwargs)
 
-    monkeypatch.setattr(_codegen.subprocess, "run", counting)
+    monkeypatch.setattr(toolchain.subprocess, "run", counting)
     system, q0, p, reference = build("msd", None)
     system.propagate(q0, p, reference, DT, 5)
     first = sorted(path.name for path in tmp_path.glob("*.so"))
@@ -463,3 +463,58 @@ def test_bench_wants_a_median_of_at_least_30_runs(capsys):
 
     assert main(["bench", "--runs", "5", "--no-plan"]) == 2
     assert "--runs must be >= 30" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------- layout
+def test_the_c_templates_ship_as_package_data(tmp_path):
+    """The kernels' C lives in templates/*.c.in, found through importlib.resources, and
+    the build of pyproject.toml (what a wheel holds) copies every one of them."""
+    import warnings
+    from importlib import resources
+
+    from setuptools.config.pyprojecttoml import apply_configuration
+    from setuptools.dist import Distribution
+
+    from sensitube._engine import emitter
+
+    folder = resources.files("sensitube._engine").joinpath("templates")
+    shipped = {path.name for path in folder.iterdir() if path.name.endswith(".c.in")}
+    assert shipped == {f"{name}.c.in" for name in emitter.TEMPLATES}
+    assert "sensitube_propagate" in emitter.template("sensitivity")
+    root = os.path.join(os.path.dirname(__file__), os.pardir)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        here = os.getcwd()
+        os.chdir(root)
+        try:
+            dist = Distribution({"script_name": "setup.py"})
+            apply_configuration(dist, "pyproject.toml")
+            # only what [tool.setuptools.package-data] declares, not what a version
+            # control plugin may add from a checkout
+            dist.include_package_data = False
+            build = dist.get_command_obj("build_py")
+            build.build_lib = str(tmp_path)
+            build.compile = False
+            dist.run_command("build_py")
+        finally:
+            os.chdir(here)
+    built = tmp_path / "sensitube" / "_engine" / "templates"
+    for name in emitter.TEMPLATES:
+        assert (built / f"{name}.c.in").read_text() == folder.joinpath(f"{name}.c.in").read_text()
+
+
+def test_environment_variables_are_read_only_in_engine_environment():
+    """Every os.environ / os.getenv read of the package is in _engine/environment.py."""
+    import re
+
+    package = os.path.join(os.path.dirname(st.__file__))
+    readers = re.compile(r"os\.environ|os\.getenv|getenv\(")
+    found = []
+    for folder, _, names in os.walk(package):
+        for name in names:
+            path = os.path.join(folder, name)
+            if name.endswith(".py") and not path.endswith(os.path.join("_engine", "environment.py")):
+                with open(path, encoding="utf-8") as handle:
+                    found += [f"{path}:{n}" for n, line in enumerate(handle, 1)
+                              if readers.search(line)]
+    assert found == []

@@ -10,7 +10,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from sensitube._engine import codegen as _codegen
+from sensitube._engine import cache as engine_cache
+from sensitube._engine import errors, kernels
 from conftest import DT, msd_control, msd_dynamics, msd_integrator, sine_reference
 
 import sensitube as st
@@ -32,15 +33,15 @@ def cache(monkeypatch, tmp_path):
     monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(folder))
     monkeypatch.delenv("SENSITUBE_COMPILE", raising=False)
     monkeypatch.delenv("SENSITUBE_CACHE_MAX_MB", raising=False)
-    monkeypatch.setattr(_codegen, "_LOADED", {})
-    monkeypatch.setattr(_codegen, "_WARNED", set())
+    monkeypatch.setattr(engine_cache, "_LOADED", {})
+    monkeypatch.setattr(errors, "_WARNED", set())
     return folder
 
 
 def new_process(monkeypatch):
     """Forget what this process loaded and warned, as the next run would."""
-    monkeypatch.setattr(_codegen, "_LOADED", {})
-    monkeypatch.setattr(_codegen, "_WARNED", set())
+    monkeypatch.setattr(engine_cache, "_LOADED", {})
+    monkeypatch.setattr(errors, "_WARNED", set())
 
 
 def expected_q():
@@ -176,7 +177,7 @@ def test_a_cache_folder_writable_by_others_is_refused_for_a_private_one(cache, m
     assert not list(cache.iterdir())  # nothing was written into the shared folder
     capsys.readouterr()
     marker = tmp_path / "constructor-ran"
-    name = _codegen.kernel_cache()  # the private folder of this process
+    name = engine_cache.kernel_cache()  # the private folder of this process
     library = simulation_library(name)
     planted = cache / library.name
     shutil.copy(library, planted)
@@ -185,22 +186,22 @@ def test_a_cache_folder_writable_by_others_is_refused_for_a_private_one(cache, m
     (cache / (library.name + ".sha256")).write_text(
         hashlib.sha256(planted.read_bytes()).hexdigest())
     new_process(monkeypatch)
-    monkeypatch.setattr(_codegen, "_PRIVATE", [])
+    monkeypatch.setattr(engine_cache, "_PRIVATE", [])
     q = msd().simulate(Q0, P, sine_reference, DT, 30).q
     assert not marker.exists()
     np.testing.assert_allclose(q, expected_q(), rtol=0, atol=1e-12)
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 1 and "kernel cache not used" in lines[0]
     assert f"mode {mode:04o}" in lines[0]
-    assert _codegen.kernel_cache() != cache
+    assert engine_cache.kernel_cache() != cache
 
 
 def test_a_cache_path_that_is_a_file_falls_back(monkeypatch, tmp_path, capsys):
     target = tmp_path / "not-a-folder"
     target.write_text("user data")
     monkeypatch.setenv("SENSITUBE_CACHE_DIR", str(target / "cache"))
-    monkeypatch.setattr(_codegen, "_LOADED", {})
-    monkeypatch.setattr(_codegen, "_WARNED", set())
+    monkeypatch.setattr(engine_cache, "_LOADED", {})
+    monkeypatch.setattr(errors, "_WARNED", set())
     q = msd().simulate(Q0, P, sine_reference, DT, 30).q
     np.testing.assert_allclose(q, expected_q(), rtol=0, atol=1e-12)
     assert "kernel cache not used" in capsys.readouterr().err
@@ -211,16 +212,16 @@ def test_a_parent_writable_by_others_without_the_sticky_bit_is_refused(tmp_path)
     shared = tmp_path / "shared"
     (shared / "cache").mkdir(parents=True, mode=0o700)
     shared.chmod(0o777)
-    assert "without the sticky bit" in _codegen.cache_problem(shared / "cache")
+    assert "without the sticky bit" in engine_cache.cache_problem(shared / "cache")
     shared.chmod(0o1777)  # as /tmp: others cannot rename what is ours
-    assert _codegen.cache_problem(shared / "cache") is None
+    assert engine_cache.cache_problem(shared / "cache") is None
 
 
 # ----------------------------------------------------------------------- size cap
 def test_the_cache_evicts_the_least_recently_used_beyond_its_cap(cache, monkeypatch):
     msd().simulate(Q0, P, sine_reference, DT, 30)
     msd().propagate(Q0, P, sine_reference, DT, 30)
-    entries = _codegen.cache_entries(cache)
+    entries = engine_cache.cache_entries(cache)
     assert len(entries) == 2
     simulation = simulation_library(cache)
     os.utime(simulation, (1e9, 1e9))  # used long ago
@@ -232,10 +233,10 @@ def test_the_cache_evicts_the_least_recently_used_beyond_its_cap(cache, monkeypa
     st.ClosedLoopSystem(msd_dynamics, msd_control, n_q=2, n_u=1, n_p=3, n_r=3,
                         controller_dynamics=msd_integrator, n_xi=1).propagate(
         Q0, P, sine_reference, DT, 30, parameters=[0])  # a new library: a build, then eviction
-    names = {entry.path.name for entry in _codegen.cache_entries(cache)}
+    names = {entry.path.name for entry in engine_cache.cache_entries(cache)}
     assert simulation.name not in names and not (cache / (simulation.name + ".sha256")).exists()
     assert any(name.endswith(".so") and "_3_1-" in name for name in names)  # the new one
-    assert sum(entry.size for entry in _codegen.cache_entries(cache)) <= limit
+    assert sum(entry.size for entry in engine_cache.cache_entries(cache)) <= limit
     assert stranger.read_text() == "not sensitube's"
 
 
@@ -253,12 +254,12 @@ def test_scratch_files_of_dead_compilations_are_swept(cache):
     library = simulation_library(cache)
     dead = subprocess.Popen(["true"])
     dead.wait()
-    host = _codegen._host()
+    host = engine_cache._host()
     stale = cache / f".{library.name}.{host}.{dead.pid}.1.tmp"
     stale.write_bytes(b"half a library")
     alive = cache / f".{library.name}.{host}.{os.getpid()}.1.tmp"
     alive.write_bytes(b"being written")
-    _codegen.sweep_scratch(cache)
+    engine_cache.sweep_scratch(cache)
     assert not stale.exists() and alive.exists()
 
 
@@ -272,7 +273,7 @@ def test_cache_info_and_clear_touch_only_sensitubes_files(cache, capsys):
               "sensitube_notes.txt": "a user's file"}
     for name, text in others.items():
         (cache / name).write_text(text)
-    size = sum(entry.size for entry in _codegen.cache_entries(cache))
+    size = sum(entry.size for entry in engine_cache.cache_entries(cache))
     assert main(["cache", "info"]) == 0
     out = capsys.readouterr().out
     assert str(cache) in out and "2 libraries" in out and f"{size / 1e6:.1f} MB" in out
@@ -309,7 +310,7 @@ def test_compiled_casadi_functions_are_checked_and_cached_too(cache):
 
     x = ca.SX.sym("x", 2)
     function = ca.Function("twice_plus_sin", [x], [2 * x + ca.sin(x)])
-    fast = _codegen.compiled(function)
+    fast = kernels.compiled(function)
     np.testing.assert_allclose(np.array(fast([1.0, 2.0])), np.array(function([1.0, 2.0])),
                                rtol=0, atol=1e-15)
     (library,) = cache.glob("sensitube_casadi_twice_plus_sin-*.so")
@@ -325,8 +326,8 @@ def test_cache_json_reports_what_the_text_says(cache, capsys):
     assert main(["cache", "info", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["path"] == str(cache) and info["trusted"] and info["libraries"] == 1
-    assert info["bytes"] == sum(entry.size for entry in _codegen.cache_entries(cache))
-    assert info["limit_bytes"] == _codegen.CACHE_LIMIT_MB * 1e6
+    assert info["bytes"] == sum(entry.size for entry in engine_cache.cache_entries(cache))
+    assert info["limit_bytes"] == engine_cache.CACHE_LIMIT_MB * 1e6
     assert main(["cache", "clear", "--json"]) == 0
     cleared = json.loads(capsys.readouterr().out)
     assert cleared["files_removed"] == 2 and cleared["bytes_freed"] == info["bytes"]

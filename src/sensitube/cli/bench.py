@@ -79,7 +79,7 @@ def machine(system) -> dict:
     import casadi
 
     from .. import __version__
-    from .._engine import codegen as _codegen
+    from .._engine import toolchain
 
     info = {
         "cpu": _cpu(), "cores": os.cpu_count(), "platform": platform.platform(),
@@ -91,11 +91,11 @@ def machine(system) -> dict:
     if hasattr(os, "getloadavg"):  # other work on the machine: context for the timings
         info["load_average_1min"] = round(os.getloadavg()[0], 2)
     if system.uses_kernels:
-        compiler = _codegen.find_compiler()
+        compiler = toolchain.find_compiler()
         version = subprocess.run([*compiler, "--version"], capture_output=True, text=True)
         info.update(compiler=(version.stdout.splitlines() or [" ".join(compiler)])[0],
-                    flags=" ".join(_codegen._kernel_flags()), simd_lanes=_codegen.lanes(),
-                    simulation_threads=_codegen._threads(None))
+                    flags=" ".join(toolchain.kernel_flags()), simd_lanes=toolchain.lanes(),
+                    simulation_threads=toolchain.threads(None))
     return info
 
 

@@ -28,11 +28,11 @@ def _megabytes(size: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .._engine import codegen as _codegen
+    from .._engine import cache as _cache
 
-    folder = _codegen.cache_dir()
+    folder = _cache.cache_dir()
     if args.action == "clear":
-        files, freed = _codegen.clear_cache(folder) if folder.is_dir() else (0, 0)
+        files, freed = _cache.clear_cache(folder) if folder.is_dir() else (0, 0)
         if args.json:
             print(json.dumps({"path": str(folder), "files_removed": files,
                               "bytes_freed": freed}, indent=2))
@@ -41,10 +41,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"removed {files} files ({_megabytes(freed)}) from {folder}{where}")
         return 0
     exists = folder.is_dir()
-    problem = _codegen.cache_problem(folder) if exists else None
-    entries = _codegen.cache_entries(folder) if exists else []
+    problem = _cache.cache_problem(folder) if exists else None
+    entries = _cache.cache_entries(folder) if exists else []
     size = sum(entry.size for entry in entries)
-    limit = _codegen.cache_limit_bytes()
+    limit = _cache.cache_limit_bytes()
     if args.json:
         print(json.dumps({"path": str(folder), "exists": exists, "trusted": problem is None,
                           "problem": problem, "libraries": len(entries), "bytes": size,

@@ -8,6 +8,7 @@ import os
 import sys
 from collections.abc import Callable
 
+from .._engine import environment
 from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.model import DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE
 from .scenario import Field, ScenarioError, source_of
@@ -47,7 +48,7 @@ def add_campaign_options(parser: argparse.ArgumentParser,
     parser.add_argument("--samples", type=int, default=None, metavar="N", help=samples_help)
     parser.add_argument("--seed", type=int, default=None, metavar="S",
                         help="random seed (overrides the scenario)")
-    parser.add_argument("--scheduler", default=os.environ.get("SENSITUBE_SCHEDULER"),
+    parser.add_argument("--scheduler", default=environment.scheduler(),
                         metavar="ADDRESS",
                         help="dask.distributed scheduler for the simulations "
                              "(default: $SENSITUBE_SCHEDULER, else in-process)")

@@ -18,10 +18,11 @@ so a campaign reduced batch by batch holds O(window x batch) results, not all of
 
 from __future__ import annotations
 
-import os
 from contextlib import contextmanager
 
 import numpy as np
+
+from .._engine import environment
 
 __all__ = ["iterate_batches", "connect", "check_address"]
 
@@ -71,7 +72,7 @@ def connect(scheduler):
     check_address(scheduler)
     try:
         client = distributed.Client(scheduler, set_as_default=False,
-                                    timeout=os.environ.get("SENSITUBE_DASK_TIMEOUT", "30s"))
+                                    timeout=environment.dask_timeout())
     except (OSError, TimeoutError) as error:
         raise ValueError(f"cannot reach the dask scheduler at {scheduler!r}: {error}") from None
     try:

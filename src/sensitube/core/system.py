@@ -45,7 +45,7 @@ Evaluation
 ----------
 :meth:`ClosedLoopSystem.propagate` and :meth:`ClosedLoopSystem.simulate` run, by
 default, through C kernels generated from the traced closed loop and compiled once
-(cached by content hash, see :mod:`sensitube._engine.codegen`): one call per trajectory or
+(cached by content hash, see :mod:`sensitube._engine`): one call per trajectory or
 batch, parameter-only work hoisted out of the time loop, forward-mode sensitivities
 vectorised over the tracked columns, simulations vectorised over samples. They compute
 the same RK4 maps as the CasADi functions below (:attr:`step_function`,
@@ -66,7 +66,9 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from .._engine import codegen as _codegen
+from .._engine import environment, errors, toolchain
+from .._engine.kernels import Seeds, SensitivityKernel, SimulationKernel
+from .._engine.program import StageProgram
 from ._checks import (
     as_batch,
     as_count,
@@ -179,8 +181,8 @@ class ClosedLoopSystem:
     compile : bool, optional
         How :meth:`propagate` and :meth:`simulate` evaluate: ``True`` through generated
         C kernels, compiled once and cached by content hash (see
-        :mod:`sensitube._engine.codegen`; if that is impossible, a one-line
-        :class:`~sensitube._engine.codegen.KernelsRequired`, a ``ValueError``), ``False``
+        :mod:`sensitube._engine`; if that is impossible, a one-line
+        :class:`~sensitube._engine.errors.KernelsRequired`, a ``ValueError``), ``False``
         through CasADi's virtual machine. ``None`` (default) takes
         ``SENSITUBE_COMPILE`` (``1`` or ``0``) from the environment, else uses the
         kernels when a C compiler is found and the closed loop traces with ``SX``, and
@@ -227,7 +229,7 @@ class ClosedLoopSystem:
         self.input_names = check_names("input_names", input_names, self.n_u, "u")
         self.parameter_names = check_names("parameter_names", parameter_names, self.n_p, "p")
         if compile is None:
-            compile = _codegen.compile_setting()
+            compile = environment.compile_setting()
         #: ``True``, ``False`` or ``None`` (automatic), as requested (see above).
         self.compile = None if compile is None else bool(compile)
         try:
@@ -426,13 +428,13 @@ class ClosedLoopSystem:
         if self.compile is not False:
             try:
                 if self._kind is not ca.SX:
-                    raise _codegen.KernelUnavailable("the closed loop only traces with MX")
-                _codegen.find_compiler()  # raises when there is none
-                program = _codegen.StageProgram.from_closed_loop(
+                    raise errors.KernelUnavailable("the closed loop only traces with MX")
+                toolchain.find_compiler()  # raises when there is none
+                program = StageProgram.from_closed_loop(
                     self.closed_loop, self.control_law, self.n_x, self.n_r, self.n_p, self.n_u)
                 # Compile the simulation kernel now, so a failure falls back here.
-                self._simulation_kernel = _codegen.SimulationKernel(program)
-            except _codegen.KernelUnavailable as error:
+                self._simulation_kernel = SimulationKernel(program)
+            except errors.KernelUnavailable as error:
                 self._kernel_error = str(error)
                 self._without_kernels(error)
                 program = None
@@ -442,10 +444,10 @@ class ClosedLoopSystem:
         """Evaluate through CasADi instead of the kernels: an error when they were
         required (``compile=True``), else one warning line."""
         if self.compile:
-            raise _codegen.KernelsRequired(
+            raise errors.KernelsRequired(
                 f"compile=True (or SENSITUBE_COMPILE=1) needs the C kernels, but {error}"
             ) from None
-        _codegen.warn_once(f"evaluating through CasADi's virtual machine, much slower than "
+        errors.warn_once(f"evaluating through CasADi's virtual machine, much slower than "
                            f"the C kernels: {error}")
 
     def _sensitivity_kernel(self, columns: int, parameter_columns: int):
@@ -456,8 +458,8 @@ class ClosedLoopSystem:
             with _KERNEL_LOCK:
                 if key not in kernels:
                     try:
-                        kernels[key] = _codegen.SensitivityKernel(self._program, self.n_q, *key)
-                    except _codegen.KernelUnavailable as error:
+                        kernels[key] = SensitivityKernel(self._program, self.n_q, *key)
+                    except errors.KernelUnavailable as error:
                         self._without_kernels(error)
                         kernels[key] = None
         return kernels[key]
@@ -638,7 +640,7 @@ class ClosedLoopSystem:
         key = (columns_p.tobytes(), columns_q.tobytes())
         seeds = self.__dict__.setdefault("_seeds", {}).get(key)
         if seeds is None:
-            seeds = self._seeds[key] = _codegen.Seeds(columns_p, columns_q, n_x, n_p)
+            seeds = self._seeds[key] = Seeds(columns_p, columns_q, n_x, n_p)
         steps = n_steps + 1
         shapes = dict(q=(steps, n_x), u=(steps, n_u), Pi=(steps, n_q, n_p),
                       Psi=(steps, n_q, n_q), Pi_xi=(steps, n_xi, n_p), Psi_xi=(steps, n_xi, n_q),
@@ -777,7 +779,7 @@ class ClosedLoopSystem:
             return x, u
         simulation = self.simulation_function(n_steps)
         if batch > 1:
-            simulation = simulation.map(batch, "thread", _codegen._threads(None))
+            simulation = simulation.map(batch, "thread", toolchain.threads(None))
         X = np.array(simulation(x0.T, stages.T, P.T, P_c.T, dt))
         x = np.concatenate([x0[:, None, :],
                             X.reshape(self.n_x, batch, n_steps).transpose(1, 2, 0)], axis=1)

@@ -1,0 +1,149 @@
+"""The compiled kernels, as Python calls: :class:`SensitivityKernel` (``propagate``),
+:class:`SimulationKernel` (``simulate``), the thread pool they share, and
+:func:`compiled` (any ``casadi.Function`` through CasADi's own generated C).
+
+A kernel is written by :mod:`sensitube._engine.emitter`, compiled by
+:mod:`sensitube._engine.toolchain` and loaded from :mod:`sensitube._engine.cache`. The
+C functions release the GIL (``ctypes``), so calls on separate threads run in parallel.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import re
+import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from . import toolchain
+from .cache import load_library
+from .emitter import sensitivity_source, simulation_source
+from .program import StageProgram
+from .toolchain import CASADI_FLAGS, kernel_flags, lanes
+
+__all__ = ["Seeds", "SensitivityKernel", "SimulationKernel", "compiled", "pool"]
+
+
+def compiled(function: ca.Function) -> ca.Function:
+    """``function`` evaluated through CasADi's generated C, compiled and cached."""
+    name = function.name()
+    with tempfile.TemporaryDirectory() as scratch:
+        generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        generator.add(function)
+        generator.generate(scratch + os.sep)
+        source = Path(scratch, f"{name}.c").read_text()
+    label = "sensitube_casadi_" + re.sub(r"[^A-Za-z0-9_]", "_", name)
+    return load_library(label, source, CASADI_FLAGS, loader=lambda path: ca.external(name, path))
+
+
+
+_DOUBLES = np.ctypeslib.ndpointer(dtype=np.float64, flags="C_CONTIGUOUS")
+_INTS = np.ctypeslib.ndpointer(dtype=np.int32, flags="C_CONTIGUOUS")
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def pool() -> ThreadPoolExecutor:
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=max(os.cpu_count() or 1, 1),
+                                       thread_name_prefix="sensitube")
+        return _POOL
+
+
+def _checked(*arrays, dtype=np.float64) -> list[int]:
+    """The data pointers of C-contiguous arrays of ``dtype`` (a TypeError otherwise)."""
+    for array in arrays:
+        if array.dtype != dtype or not array.flags.c_contiguous:
+            raise TypeError(f"kernel arrays must be C-contiguous {np.dtype(dtype).name}")
+    return [array.ctypes.data for array in arrays]
+
+
+class Seeds:
+    """The tracked columns of one :class:`SensitivityKernel` call, built once per layout.
+
+    ``parameters`` and ``initial_states`` are the tracked indices; ``S0 (n_x, c)`` has a
+    1 in row ``initial_states[k]`` of column ``n + k`` and ``pseed (n_p, c)`` a 1 in row
+    ``parameters[k]`` of column ``k`` (``n`` parameter columns first).
+    """
+
+    def __init__(self, parameters: np.ndarray, initial_states: np.ndarray, n_x: int, n_p: int):
+        n, count = parameters.size, parameters.size + initial_states.size
+        self.parameter_columns, self.columns = n, count
+        self.S0 = np.zeros((n_x, count))
+        self.S0[initial_states, n + np.arange(initial_states.size)] = 1.0
+        self.pseed = np.zeros((n_p, count))
+        self.pseed[parameters, np.arange(n)] = 1.0
+        self.indices = np.concatenate([parameters, initial_states]).astype(np.int32)
+        self.pointers = _checked(self.S0, self.pseed) + _checked(self.indices, dtype=np.int32)
+
+
+class SensitivityKernel:
+    """``propagate`` in one C call: the nominal, ``columns`` tracked sensitivity
+    columns (the first ``parameter_columns`` of them parameters) and the inputs."""
+
+    def __init__(self, program: StageProgram, n_q: int, columns: int, parameter_columns: int):
+        self.program, self.n_q = program, n_q
+        self.columns, self.parameter_columns = columns, parameter_columns
+        name = f"sensitube_propagate_{program.digest()}_{columns}_{parameter_columns}"
+        source = sensitivity_source(program, n_q, columns, parameter_columns)
+        self._library = load_library(name, source, kernel_flags())
+        run = self._library.sensitube_propagate
+        run.restype = ctypes.c_int
+        run.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int, ctypes.c_void_p,
+                                                ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 8
+        self._run = run
+
+    def run(self, x0, stages, p, dt, n_steps, seeds: Seeds, block, offsets) -> int:
+        """Fill the float64 ``block`` with ``X, U, Pi, Psi, Pi_xi, Psi_xi, Theta, Phi``
+        (time-major, C order) starting at ``offsets`` (in doubles); untracked columns are
+        written as zeros. Returns the first grid step with a non-finite value, -1 if none,
+        -2 when the kernel could not allocate its work space."""
+        if seeds.columns != self.columns or seeds.parameter_columns != self.parameter_columns:
+            raise ValueError("these seeds are for another kernel")
+        x0, stages, p, base = _checked(x0, stages, p, block)
+        S0, pseed, indices = seeds.pointers
+        return self._run(x0, S0, stages, p, pseed, float(dt), int(n_steps), indices,
+                         seeds.parameter_columns, seeds.columns,
+                         *(base + 8 * int(offset) for offset in offsets))
+
+
+class SimulationKernel:
+    """``simulate`` for a batch in one C call per lane group range, over threads."""
+
+    def __init__(self, program: StageProgram):
+        self.program = program
+        name = f"sensitube_simulate_{program.digest()}"
+        #: Runs per SIMD vector (fixed when the kernel is written).
+        self.lanes = lanes()
+        self._library = load_library(name, simulation_source(program, self.lanes), kernel_flags())
+        run = self._library.sensitube_simulate
+        run.restype = None
+        run.argtypes = [_DOUBLES, _DOUBLES, _DOUBLES, _DOUBLES, ctypes.c_double, ctypes.c_int,
+                        ctypes.c_int, ctypes.c_int, ctypes.c_int, _DOUBLES, _DOUBLES, _INTS]
+        self._run = run
+
+    def run(self, x0, stages, P, P_c, dt, n_steps, threads=None):
+        """``(X (B, N+1, n_x), U (B, N+1, n_u), bad (B,))`` for runs ``x0 (B, n_x)``."""
+        batch = x0.shape[0]
+        X = np.empty((batch, n_steps + 1, self.program.n_x))
+        U = np.empty((batch, n_steps + 1, self.program.n_u))
+        bad = np.full(batch, -1, dtype=np.int32)
+        groups = -(-batch // self.lanes)
+        count = min(toolchain.threads(threads), groups)
+        args = (x0, stages, P, P_c, float(dt), int(n_steps), batch)
+        if count <= 1:
+            self._run(*args, 0, groups, X, U, bad)
+        else:
+            edges = np.linspace(0, groups, count + 1).round().astype(int)
+            futures = [pool().submit(self._run, *args, int(a), int(b), X, U, bad)
+                       for a, b in zip(edges[:-1], edges[1:]) if b > a]
+            for future in futures:
+                future.result()
+        return X, U, bad
