@@ -66,20 +66,28 @@ def _checked(*arrays, dtype=np.float64) -> list[int]:
 
 
 class Seeds:
-    """The tracked columns of one :class:`SensitivityKernel` call, built once per layout.
+    r"""The tracked columns of one :class:`SensitivityKernel` call, built once per layout.
 
-    ``parameters`` and ``initial_states`` are the tracked indices; ``S0 (n_x, c)`` has a
-    1 in row ``initial_states[k]`` of column ``n + k`` and ``pseed (n_p, c)`` a 1 in row
-    ``parameters[k]`` of column ``k`` (``n`` parameter columns first).
+    ``parameters`` and ``initial_states`` are the tracked indices; ``S0 (n_x, c)`` has
+    ``scales[n + k]`` (default 1) in row ``initial_states[k]`` of column ``n + k`` and
+    ``pseed (n_p, c)`` ``scales[k]`` in row ``parameters[k]`` of column ``k`` (``n``
+    parameter columns first). The tangents are linear in the seeds, so scaled seeds give
+    the sensitivity columns times their scales: with the semi-axes of an ellipsoid
+    :math:`a`, the rows of :math:`G\,\mathrm{diag}(a)` whose norms are the radii of eq. (17).
     """
 
-    def __init__(self, parameters: np.ndarray, initial_states: np.ndarray, n_x: int, n_p: int):
+    def __init__(self, parameters: np.ndarray, initial_states: np.ndarray, n_x: int, n_p: int,
+                 scales: np.ndarray | None = None):
         n, count = parameters.size, parameters.size + initial_states.size
         self.parameter_columns, self.columns = n, count
+        scales = np.ones(count) if scales is None else np.asarray(scales, dtype=float)
+        if scales.shape != (count,):
+            raise ValueError(f"scales must have shape ({count},), got {scales.shape}")
+        self.scales = scales
         self.S0 = np.zeros((n_x, count))
-        self.S0[initial_states, n + np.arange(initial_states.size)] = 1.0
+        self.S0[initial_states, n + np.arange(initial_states.size)] = scales[n:]
         self.pseed = np.zeros((n_p, count))
-        self.pseed[parameters, np.arange(n)] = 1.0
+        self.pseed[parameters, np.arange(n)] = scales[:n]
         self.indices = np.concatenate([parameters, initial_states]).astype(np.int32)
         self.pointers = _checked(self.S0, self.pseed) + _checked(self.indices, dtype=np.int32)
 
@@ -99,14 +107,47 @@ class SensitivityKernel:
         run.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int, ctypes.c_void_p,
                                                 ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 8
         self._run = run
+        tubes = self._library.sensitube_tubes
+        tubes.restype = ctypes.c_int
+        tubes.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int, ctypes.c_int,
+                                                  ctypes.c_int] + [ctypes.c_void_p] * 4
+        self._tubes = tubes
+
+    def _check_seeds(self, seeds: Seeds) -> None:
+        if seeds.columns != self.columns or seeds.parameter_columns != self.parameter_columns:
+            raise ValueError("these seeds are for another kernel")
+
+    def tubes(self, x0, stages, p, dt, n_steps, seeds: Seeds, norms, X, U, T) -> int:
+        r"""The nominal into ``X (N+1, n_x)``, ``U (N+1, n_u)`` and the tube sums into
+        ``T (N+1, n_q + n_u, 2)``, storing no sensitivity.
+
+        ``T[k, i, g]`` sums over the tracked columns of group ``g`` (0: parameters, 1:
+        initial states) of the seed-scaled row ``i`` (state rows, then input rows) its
+        squares when ``norms[g] == 2`` and its magnitudes when ``norms[g] == 1``: for
+        semi-axes as ``seeds.scales``, :math:`\sum_m G_{im}^2 a_m^2 = (G W G^T)_{ii}` (eq. 17
+        squared) and :math:`\sum_m |G_{im}| a_m` (a box's support function). Returns as
+        :meth:`run`."""
+        self._check_seeds(seeds)
+        norms = np.ascontiguousarray(norms, dtype=np.int32)
+        if norms.shape != (2,) or not np.all((norms == 1) | (norms == 2)):
+            raise ValueError(f"norms must be two of 1 or 2, got {norms.tolist()}")
+        steps, program = int(n_steps) + 1, self.program
+        for name, array, shape in (("X", X, (steps, program.n_x)), ("U", U, (steps, program.n_u)),
+                                   ("T", T, (steps, self.n_q + program.n_u, 2))):
+            if array.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+        x0, stages, p, X, U, T = _checked(x0, stages, p, X, U, T)
+        S0, pseed, _ = seeds.pointers
+        (norm,) = _checked(norms, dtype=np.int32)
+        return self._tubes(x0, S0, stages, p, pseed, float(dt), int(n_steps),
+                           seeds.parameter_columns, seeds.columns, norm, X, U, T)
 
     def run(self, x0, stages, p, dt, n_steps, seeds: Seeds, block, offsets) -> int:
         """Fill the float64 ``block`` with ``X, U, Pi, Psi, Pi_xi, Psi_xi, Theta, Phi``
         (time-major, C order) starting at ``offsets`` (in doubles); untracked columns are
         written as zeros. Returns the first grid step with a non-finite value, -1 if none,
         -2 when the kernel could not allocate its work space."""
-        if seeds.columns != self.columns or seeds.parameter_columns != self.parameter_columns:
-            raise ValueError("these seeds are for another kernel")
+        self._check_seeds(seeds)
         x0, stages, p, base = _checked(x0, stages, p, block)
         S0, pseed, indices = seeds.pointers
         return self._run(x0, S0, stages, p, pseed, float(dt), int(n_steps), indices,

@@ -61,25 +61,25 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import cached_property
 
 import casadi as ca
 import numpy as np
 
 from .._engine import environment, errors, toolchain
-from .._engine.kernels import Seeds, SensitivityKernel, SimulationKernel
+from .._engine.kernels import Seeds, SensitivityKernel, SimulationKernel, pool
 from .._engine.program import StageProgram
 from ._checks import (
     as_batch,
     as_count,
     as_finite_array,
     as_positive_float,
-    as_vector,
     check_names,
 )
 from .trajectory import Trajectory
 
-__all__ = ["ClosedLoopSystem", "DivergenceError", "stage_times"]
+__all__ = ["ClosedLoopSystem", "DivergenceError", "Tubes", "stage_times"]
 
 #: Serialises building and loading kernels (dask workers call from several threads).
 _KERNEL_LOCK = threading.RLock()
@@ -131,6 +131,53 @@ def _first_non_finite(fields: dict, dt: float, batched: bool) -> DivergenceError
         return None
     step, sample, quantity = first
     return DivergenceError(step, step * dt, sample if batched else None, quantity)
+
+
+@dataclass(frozen=True)
+class Tubes:
+    r"""The nominal closed loop and its tube radii, without sensitivities
+    (:meth:`ClosedLoopSystem.tubes`); a batch has a leading batch axis ``B``.
+
+    Attributes
+    ----------
+    t : array (N+1,)
+        Grid times in seconds.
+    q, xi, u : arrays (N+1, n_q), (N+1, n_xi), (N+1, n_u)
+        The nominal state, controller state and input.
+    state, input : arrays (N+1, n_q), (N+1, n_u)
+        State and input tube radii (eq. 18 for the ellipsoid): what
+        :meth:`Uncertainty.state_tubes` and :meth:`Uncertainty.input_tubes` give for
+        the propagated trajectory.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    xi: np.ndarray
+    u: np.ndarray
+    state: np.ndarray
+    input: np.ndarray
+
+
+#: How the tube kernel reduces a row for each set kind: sums of squares (2) or of
+#: magnitudes (1), and the radius of such a sum.
+_ROW_NORMS = {"ellipsoid": (2, np.sqrt), "box": (1, lambda total: total)}
+
+
+def _kernel_tube_plan(uncertainty):
+    r"""``(norms, combine)`` for the tube kernel, or ``None`` for a set it does not reduce.
+
+    ``combine(sums (..., rows, 2)) -> radii (..., rows)``: one set over all of
+    :math:`\gamma` takes the radius of the sum of both column groups (parameters,
+    initial states); a product set adds the radii of its parts (eq. 17 per part for
+    ellipsoids)."""
+    first = uncertainty.set
+    second = first if uncertainty.initial_state_set is None else uncertainty.initial_state_set
+    if first not in _ROW_NORMS or second not in _ROW_NORMS:
+        return None
+    (norm_p, radius_p), (norm_q, radius_q) = _ROW_NORMS[first], _ROW_NORMS[second]
+    if uncertainty.initial_state_set is None:
+        return (norm_p, norm_p), lambda sums: radius_p(sums[..., 0] + sums[..., 1])
+    return (norm_p, norm_q), lambda sums: radius_p(sums[..., 0]) + radius_q(sums[..., 1])
 
 
 def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -578,17 +625,18 @@ class ClosedLoopSystem:
         return indices
 
     def propagate(self, q0, p, reference, dt: float, n_steps: int, *, parameters=None,
-                  initial_states=None) -> Trajectory:
+                  initial_states=None, threads: int | None = None):
         """Integrate the nominal closed loop and all its sensitivities (eqs. 5, 8-12).
 
         Parameters
         ----------
-        q0 : array (n_q,)
+        q0 : array (n_q,) or (B, n_q)
             Nominal initial state; the controller state starts at zero.
-        p : array (n_p,)
+        p : array (n_p,) or (B, n_p)
             Nominal parameters, used by both the plant and the controller.
-        reference : callable, array (N+1, n_r) or stage array (N, 3 n_r)
-            The reference ``r(t)`` (see :meth:`reference_stages`).
+        reference : callable, array (N+1, n_r) or stage array (N, 3 n_r), or a batch
+            The reference ``r(t)`` (see :meth:`reference_stages`); a batch is an array
+            ``(B, N+1, n_r)`` or ``(B, N, 3 n_r)``, or a list of ``B`` references.
         dt : float
             RK4 step in seconds.
         n_steps : int
@@ -600,29 +648,215 @@ class ClosedLoopSystem:
             (including ``Psi(0)``). Tubes over bounds that are zero outside the tracked
             columns are unchanged, so ``parameters=bounds_p > 0`` and
             ``initial_states=bounds_q0 > 0`` make a tube computation cheaper.
+        threads : int, optional, keyword-only
+            Threads for a batch (default ``SENSITUBE_THREADS``, else the CPU count).
 
         Returns
         -------
-        Trajectory
+        Trajectory, or a list of B of them for a batch
             With ``Pi (N+1, n_q, n_p)``, ``Psi (N+1, n_q, n_q)``, ``Theta (N+1, n_u, n_p)``,
             ``Phi (N+1, n_u, n_q)``, ``Pi_xi``, ``Psi_xi``; ``Pi(0) = 0``, ``Psi(0) = I``.
+            A batch (any of ``q0``, ``p``, ``reference`` batched; the others shared) runs
+            its trajectories in one call over threads, each bitwise the trajectory of
+            the unbatched call.
 
         Raises
         ------
         DivergenceError
             When the state, the input or a tracked sensitivity becomes non-finite; it
-            names the step and which of them.
+            names the step and which of them (and, for a batch, the first such sample).
         """
         dt, n_steps = self._check_horizon(dt, n_steps)
-        q0 = as_vector("q0", q0, self.n_q)
-        p = as_vector("p", p, self.n_p)
+        Q0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps)
         columns_p = self._selection("parameters", parameters, self.n_p)
         columns_q = self._selection("initial_states", initial_states, self.n_q)
-        stages = self.reference_stages(reference, dt, n_steps)
+        kernel = self._kernel_for(columns_p, columns_q)
+
+        def one(b):
+            return self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                                       columns_p, columns_q)
+
+        results = self._over_batch(one, Q0.shape[0], threads if kernel is not None else 1,
+                                   batched)
+        return results if batched else results[0]
+
+    def tubes(self, q0, p, reference, dt: float, n_steps: int, uncertainty, *,
+              threads: int | None = None) -> "Tubes":
+        r"""The nominal closed loop and its state and input tubes, without storing a
+        sensitivity: ``Uncertainty.state_tubes`` and ``input_tubes`` of :meth:`propagate`.
+
+        The tubes are computed as the propagation runs. The tracked columns are seeded
+        with the semi-axes :math:`a` of the set (the tangents are linear in the seeds),
+        so the kernel's sensitivity rows are those of :math:`G\,\mathrm{diag}(a)`, and at
+        each grid time it reduces every state row of :math:`\Gamma = [\Pi\ \Psi]` and
+        every input row of :math:`[\Theta\ \Phi]` to a sum over its columns:
+        :math:`\sum_m G_{im}^2 a_m^2 = (G W G^T)_{ii}`, whose root is eq. (17) along row
+        ``i`` (the ellipsoid), or :math:`\sum_m |G_{im}|\,a_m` (the box's support
+        function; a :class:`~sensitube.ProductSet` adds the radii of its two parts).
+        Memory is :math:`O(n_q n_\gamma)` for the sensitivities, plus the
+        :math:`O(N)` nominal and radii, instead of :math:`O(N n_q n_\gamma)`.
+        Superquadric sets, and systems evaluated through CasADi, go through
+        :meth:`propagate` and the set's radius (the same numbers, more memory).
+
+        Parameters
+        ----------
+        q0, p, reference, dt, n_steps, threads
+            As in :meth:`propagate`, batches included.
+        uncertainty : Uncertainty
+            The bounds and the set of :math:`\gamma = (p, q_0)`; only the columns with
+            non-zero bounds are propagated.
+
+        Returns
+        -------
+        Tubes
+            ``t, q, xi, u`` and the radii ``state (N+1, n_q)``, ``input (N+1, n_u)``
+            (a leading batch axis for a batch), equal to ``uncertainty.state_tubes`` and
+            ``input_tubes`` of the propagated trajectory to round-off (about 1e-16
+            relative); a batch is bitwise the unbatched calls.
+
+        Raises
+        ------
+        DivergenceError
+            As :meth:`propagate`.
+        """
+        from .uncertainty import Uncertainty
+
+        if not isinstance(uncertainty, Uncertainty):
+            raise TypeError(f"uncertainty must be an Uncertainty, got {type(uncertainty).__name__}")
+        if (uncertainty.n_p, uncertainty.n_q) != (self.n_p, self.n_q):
+            raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and "
+                             f"{uncertainty.n_q} initial-state bounds, but the system has "
+                             f"n_p = {self.n_p} and n_q = {self.n_q}")
+        dt, n_steps = self._check_horizon(dt, n_steps)
+        Q0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps)
+        columns_p = np.flatnonzero(uncertainty.parameter_bounds > 0)
+        columns_q = (np.flatnonzero(uncertainty.initial_state_bounds > 0)
+                     if uncertainty.include_initial_state else np.arange(0))
+        plan = _kernel_tube_plan(uncertainty)
+        kernel = self._kernel_for(columns_p, columns_q) if plan is not None else None
+        batch, steps, n_q, n_u = Q0.shape[0], n_steps + 1, self.n_q, self.n_u
+        X = np.empty((batch, steps, self.n_x))
+        U = np.empty((batch, steps, n_u))
+        state, inputs = np.empty((batch, steps, n_q)), np.empty((batch, steps, n_u))
+
+        def through_propagate(b):
+            trajectory = self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                                             columns_p, columns_q)
+            X[b] = np.concatenate([trajectory.q, trajectory.xi], axis=1)
+            U[b] = trajectory.u
+            state[b] = uncertainty.state_tubes(trajectory)
+            inputs[b] = uncertainty.input_tubes(trajectory)
+
+        if kernel is None:
+            self._over_batch(through_propagate, batch, 1, batched)
+        else:
+            scales = np.concatenate([uncertainty.parameter_bounds[columns_p],
+                                     uncertainty.initial_state_bounds[columns_q]])
+            seeds = self._seeds_for(columns_p, columns_q, scales)
+            norms, combine = plan
+            sums = np.empty((batch, steps, n_q + n_u, 2))
+
+            def in_kernel(b):
+                x0 = np.concatenate([Q0[b], np.zeros(self.n_xi)])
+                bad = kernel.tubes(x0, stages[b], np.ascontiguousarray(P[b]), dt, n_steps,
+                                   seeds, norms, X[b], U[b], sums[b])
+                if bad == -2:
+                    raise MemoryError("tubes: the kernel could not allocate its work space")
+                if bad >= 0:  # the full propagation names what went wrong there
+                    self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps, columns_p,
+                                        columns_q)
+                    raise DivergenceError(bad, bad * dt)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    state[b] = combine(sums[b, :, :n_q])
+                    inputs[b] = combine(sums[b, :, n_q:])
+                if not (np.isfinite(state[b]).all() and np.isfinite(inputs[b]).all()):
+                    through_propagate(b)  # a sum overflowed: the radius rescales its rows
+
+            self._over_batch(in_kernel, batch, threads, batched)
+        result = dict(q=X[..., :n_q], xi=X[..., n_q:], u=U, state=state, input=inputs)
+        if not batched:
+            result = {key: value[0] for key, value in result.items()}
+        return Tubes(t=dt * np.arange(steps), **result)
+
+    # ------------------------------------------------------------------ batches
+    def _batch(self, q0, p, reference, dt, n_steps):
+        """``(q0 (B, n_q), p (B, n_p), stages, batched)``: ``stages[b]`` the stage
+        references of run ``b`` (one shared array when the reference is not batched)."""
+        Q0, batched_q = as_batch("q0", q0, self.n_q)
+        P, batched_p = as_batch("p", p, self.n_p)
+        references = None
+        if isinstance(reference, (list, tuple)) and reference and all(map(callable, reference)):
+            references = list(reference)
+        elif not callable(reference) and not isinstance(reference, (list, tuple)) \
+                and np.ndim(reference) == 3:
+            references = list(np.asarray(reference))
+        sizes = {a.shape[0] for a in (Q0, P) if a.shape[0] > 1}
+        if references is not None and len(references) > 1:
+            sizes.add(len(references))
+        if len(sizes) > 1:
+            raise ValueError(f"batch sizes of q0, p and reference disagree: {sorted(sizes)}")
+        batch = sizes.pop() if sizes else 1
+        if references is None:
+            shared = self.reference_stages(reference, dt, n_steps)
+            stages = [shared] * batch
+        else:
+            stages = [self.reference_stages(r, dt, n_steps) for r in references]
+            stages = stages * batch if len(stages) == 1 else stages
+        Q0 = np.ascontiguousarray(np.broadcast_to(Q0, (batch, self.n_q)))
+        P = np.ascontiguousarray(np.broadcast_to(P, (batch, self.n_p)))
+        return Q0, P, stages, batched_q or batched_p or references is not None
+
+    @staticmethod
+    def _over_batch(function, batch: int, threads: int | None, batched: bool) -> list:
+        """``[function(b) for b in range(batch)]``, in contiguous chunks over ``threads``
+        threads (the kernels release the GIL). The :class:`DivergenceError` of the
+        first diverging sample is raised, naming it."""
+        count = min(toolchain.threads(threads), batch)
+
+        def chunk(first, last):
+            results = []
+            for b in range(first, last):
+                try:
+                    results.append(function(b))
+                except DivergenceError as error:
+                    return results, (b, error)
+            return results, None
+
+        edges = np.linspace(0, batch, count + 1).round().astype(int)
+        if count <= 1:
+            parts = [chunk(0, batch)]
+        else:
+            futures = [pool().submit(chunk, int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+            parts = [future.result() for future in futures]
+        results = []
+        for part, failure in parts:
+            if failure is not None:
+                b, error = failure
+                if not batched:
+                    raise error
+                raise DivergenceError(error.step, error.time, b, error.quantity) from None
+            results.extend(part)
+        return results
+
+    def _kernel_for(self, columns_p, columns_q):
+        """The sensitivity kernel of these tracked columns (built here, before any
+        threads), or ``None`` when CasADi evaluates."""
+        if self._kernel_program() is None:
+            return None
+        return self._sensitivity_kernel(columns_p.size + columns_q.size, columns_p.size)
+
+    def _seeds_for(self, columns_p, columns_q, scales=None) -> Seeds:
+        key = (columns_p.tobytes(), columns_q.tobytes(),
+               None if scales is None else np.asarray(scales, dtype=float).tobytes())
+        seeds = self.__dict__.setdefault("_seeds", {}).get(key)
+        if seeds is None:
+            seeds = self._seeds[key] = Seeds(columns_p, columns_q, self.n_x, self.n_p, scales)
+        return seeds
+
+    def _propagate_one(self, kernel, q0, p, stages, dt, n_steps, columns_p,
+                       columns_q) -> Trajectory:
         x0 = np.concatenate([q0, np.zeros(self.n_xi)])
-        kernel = None
-        if self._kernel_program() is not None:
-            kernel = self._sensitivity_kernel(columns_p.size + columns_q.size, columns_p.size)
+        p = np.ascontiguousarray(p)
         if kernel is not None:
             fields = self._propagate_kernel(kernel, x0, p, stages, dt, n_steps, columns_p,
                                             columns_q)
@@ -637,10 +871,7 @@ class ClosedLoopSystem:
     def _propagate_kernel(self, kernel, x0, p, stages, dt, n_steps, columns_p,
                           columns_q) -> dict:
         n_q, n_p, n_xi, n_u, n_x = self.n_q, self.n_p, self.n_xi, self.n_u, self.n_x
-        key = (columns_p.tobytes(), columns_q.tobytes())
-        seeds = self.__dict__.setdefault("_seeds", {}).get(key)
-        if seeds is None:
-            seeds = self._seeds[key] = Seeds(columns_p, columns_q, n_x, n_p)
+        seeds = self._seeds_for(columns_p, columns_q)
         steps = n_steps + 1
         shapes = dict(q=(steps, n_x), u=(steps, n_u), Pi=(steps, n_q, n_p),
                       Psi=(steps, n_q, n_q), Pi_xi=(steps, n_xi, n_p), Psi_xi=(steps, n_xi, n_q),
