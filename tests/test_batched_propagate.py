@@ -155,3 +155,15 @@ def test_tubes_of_a_long_horizon_store_no_sensitivities(kernels):
     nominal_bytes = 8 * steps * (rows + 2 * (system.n_q + system.n_u) + system.n_q + system.n_u)
     assert tubes_peak < 1.5 * nominal_bytes + 100_000
     assert propagate_peak > 8 * steps * rows * 5  # the sensitivities: n_gamma = 5 columns
+
+
+def test_tubes_whose_squares_overflow_come_from_the_rescaled_radius(kernels):
+    """Bounds of 1e160: the kernel's sums of squares overflow, and the run goes through
+    tube_radius's rescaled rows instead of returning inf."""
+    system, q0, p, reference = kernels
+    huge = st.Uncertainty([1e160, 1e160, 1e160], [1e160, 1e160])
+    tubes = system.tubes(q0, p, reference, DT, 20, huge)
+    trajectory = system.propagate(q0, p, reference, DT, 20)
+    assert np.isfinite(tubes.state).all() and tubes.state.max() > 1e159
+    np.testing.assert_allclose(tubes.state, huge.state_tubes(trajectory), rtol=1e-12)
+    np.testing.assert_allclose(tubes.input, huge.input_tubes(trajectory), rtol=1e-12)

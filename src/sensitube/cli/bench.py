@@ -5,11 +5,27 @@ the first rest-to-rest case of ``sensitube validate``, ``T = 3 s``, ``dt = 0.01 
 RK4. It reports (``--json`` prints exactly these keys):
 
 ``propagate_tubes_ms``
-    Median over ``--runs`` (>= 30, after one warm-up) of :meth:`ClosedLoopSystem.propagate`
-    of the 25 uncertain columns plus the state and input tubes
-    (:meth:`Uncertainty.state_tubes`, :meth:`Uncertainty.input_tubes`). The reference is
-    evaluated at the RK4 stage times once, before the clock, as a planner or an MPC
-    holds it (:meth:`ClosedLoopSystem.reference_stages`).
+    Median over ``--runs`` (>= 30, after one warm-up) of :meth:`ClosedLoopSystem.tubes`:
+    the propagation of the 25 uncertain columns with the state and input tubes reduced
+    inside the kernel. The reference is evaluated at the RK4 stage times once, before the
+    clock, as a planner or an MPC holds it (:meth:`ClosedLoopSystem.reference_stages`).
+``propagate_then_tubes_ms``
+    The same figure the two-step way: :meth:`ClosedLoopSystem.propagate` (all
+    sensitivities stored), then :meth:`Uncertainty.state_tubes` and
+    :meth:`Uncertainty.input_tubes` (``propagate_tubes_ms`` before the tube kernel).
+``propagate_batch_per_s``
+    Trajectories with state and input tubes per second: B = 256 parameter points
+    sampled in the uncertainty set, one batched :meth:`ClosedLoopSystem.tubes` call over
+    all cores; B over the median of 5 calls (after a warm-up).
+``peak_memory_mb``
+    Peak traced memory (``tracemalloc``: numpy's arrays; the kernels' work space is a few
+    kB) of one run at N = 300 and N = 10 000 steps, ``{"tubes": {N: MB},
+    "propagate_then_tubes": {N: MB}}``.
+``casadi_vm_propagate_tubes_ms``, ``casadi_c_propagate_ms``
+    Baselines, with ``--baselines`` (else ``null``), in the same run: propagate + tubes
+    through CasADi's virtual machine (median of 5), and the straightforward formulation,
+    :meth:`ClosedLoopSystem.propagation_function` of all 40 columns as CasADi-generated C
+    at ``-O3`` (median of 20 calls; its first build compiles for about half a minute).
 ``build_s``
     The one-time cost left out above: building the system and its first propagation
     and simulation (compiling the kernels, or loading them from the cache).
@@ -40,7 +56,11 @@ import time
 import numpy as np
 
 #: The keys of ``--json``, in order.
-KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s", "machine")
+KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s",
+        "propagate_then_tubes_ms", "propagate_batch_per_s", "peak_memory_mb",
+        "casadi_vm_propagate_tubes_ms", "casadi_c_propagate_ms", "machine")
+#: Parameter points of ``propagate_batch_per_s``; horizons of ``peak_memory_mb``.
+BATCH, MEMORY_HORIZONS = 256, (300, 10_000)
 DURATION, DT, SAMPLES, SEED = 3.0, 0.01, 1500, 2024
 
 
@@ -50,6 +70,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="timed propagations for the median (>= 30, default 100)")
     parser.add_argument("--no-plan", action="store_true",
                         help="skip the robust trajectory optimisation (tens of seconds)")
+    parser.add_argument("--baselines", action="store_true",
+                        help="also time CasADi's virtual machine and CasADi-generated C -O3 "
+                             "(the first build of the latter compiles for ~30 s)")
 
 
 def median(function, runs: int) -> float:
@@ -115,7 +138,53 @@ def _plan_solve_s(skip: bool) -> tuple[float | None, str]:
                                            f"setup {result.get('setup_s', float('nan')):.2f} s")
 
 
-def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
+def peak_memory_mb(function) -> float:
+    """Peak memory traced by ``tracemalloc`` during ``function()``, in MB."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        function()
+        return tracemalloc.get_traced_memory()[1] / 1e6
+    finally:
+        tracemalloc.stop()
+
+
+def _memory(system, uncertainty, q0, p, reference, columns) -> dict:
+    figures = {"tubes": {}, "propagate_then_tubes": {}}
+    for n_steps in MEMORY_HORIZONS:
+        dt = DURATION / n_steps  # the same manoeuvre on a finer grid
+        stages = system.reference_stages(reference, dt, n_steps)
+        figures["tubes"][n_steps] = peak_memory_mb(
+            lambda: system.tubes(q0, p, stages, dt, n_steps, uncertainty))
+        figures["propagate_then_tubes"][n_steps] = peak_memory_mb(lambda: (
+            lambda nominal: (uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal))
+        )(system.propagate(q0, p, stages, dt, n_steps, **columns)))
+    return figures
+
+
+def _baselines(uncertainty, q0, p, stages, n_steps, columns) -> tuple[float, float]:
+    """CasADi's virtual machine (propagate + tubes) and CasADi-generated C -O3 (the
+    propagation function of all columns), in ms."""
+    from .._engine import kernels
+    from ..robots.tilthex import model as tilthex
+
+    slow = tilthex.make_system(compile=False)
+
+    def vm():
+        nominal = slow.propagate(q0, p, stages, DT, n_steps, **columns)
+        return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
+
+    vm_ms = 1e3 * median(vm, 5)
+    function = kernels.compiled(slow.propagation_function(n_steps))
+    x0 = np.concatenate([q0, np.zeros(slow.n_xi)])
+    S0 = np.zeros((slow.n_x, slow.n_gamma))
+    S0[: slow.n_q, slow.n_p:] = np.eye(slow.n_q)
+    c_ms = 1e3 * median(lambda: function(x0, S0, stages.T, p, DT), 20)
+    return vm_ms, c_ms
+
+
+def measure(runs: int = 100, plan: bool = True, baselines: bool = False) -> tuple[dict, dict]:
     """``(figures, notes)``: the figures with exactly :data:`KEYS`, and remarks on them."""
     from ..core.campaign import Perturbations, simulate_batches
     from ..robots.tilthex.reference import rest_to_rest
@@ -137,11 +206,19 @@ def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
     system.simulate(q0, p, stages, DT, n_steps)
     build_s = time.perf_counter() - began
 
-    def propagate_and_tubes():
+    def propagate_then_tubes():
         nominal = system.propagate(q0, p, stages, DT, n_steps, **columns)
         return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
 
-    propagate_tubes_ms = 1e3 * median(propagate_and_tubes, runs)
+    propagate_tubes_ms = 1e3 * median(
+        lambda: system.tubes(q0, p, stages, DT, n_steps, uncertainty), runs)
+    propagate_then_tubes_ms = 1e3 * median(propagate_then_tubes, runs)
+    points = p + uncertainty.sample(np.random.default_rng(SEED), BATCH)[0]
+    batch_s = median(lambda: system.tubes(q0, points, stages, DT, n_steps, uncertainty), 5)
+    memory = _memory(system, uncertainty, q0, p, reference, columns)
+    vm_ms = c_ms = None
+    if baselines:
+        vm_ms, c_ms = _baselines(uncertainty, q0, p, stages, n_steps, columns)
     d_p, d_q0 = uncertainty.sample(np.random.default_rng(SEED), SAMPLES)
     perturbations = Perturbations.around(q0, p, d_q0, d_p)
     monte_carlo_s = median(lambda: simulate_batches(system, perturbations, stages, DT, n_steps),
@@ -149,8 +226,15 @@ def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
     plan_solve_s, plan_note = _plan_solve_s(not plan)
     figures = dict(propagate_tubes_ms=propagate_tubes_ms, build_s=build_s,
                    monte_carlo_1500_s=monte_carlo_s, plan_solve_s=plan_solve_s,
+                   propagate_then_tubes_ms=propagate_then_tubes_ms,
+                   propagate_batch_per_s=BATCH / batch_s, peak_memory_mb=memory,
+                   casadi_vm_propagate_tubes_ms=vm_ms, casadi_c_propagate_ms=c_ms,
                    machine=machine(system))
-    notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns",
+    notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns, tubes in the kernel",
+             "propagate_then_tubes_ms": f"median of {runs} runs: propagate, then numpy tubes",
+             "propagate_batch_per_s": f"B = {BATCH} parameter points, median of 5 calls",
+             "casadi_vm_propagate_tubes_ms": "median of 5" if baselines else "--baselines",
+             "casadi_c_propagate_ms": "all 40 columns, median of 20" if baselines else "--baselines",
              "monte_carlo_1500_s": "median of 3 campaigns", "plan_solve_s": plan_note}
     return {key: figures[key] for key in KEYS}, notes
 
@@ -158,14 +242,15 @@ def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
 def run(args: argparse.Namespace) -> int:
     if args.runs < 30:
         raise ValueError(f"--runs must be >= 30 (a median of at least 30 runs), got {args.runs}")
-    figures, notes = measure(args.runs, plan=not args.no_plan)
+    figures, notes = measure(args.runs, plan=not args.no_plan, baselines=args.baselines)
     if args.json:
         json.dump(figures, sys.stdout, indent=2)
         print()
         return 0
     for key in KEYS[:-1]:
         value = figures[key]
-        text = "null" if value is None else f"{value:.4g}"
+        text = ("null" if value is None else json.dumps(value) if isinstance(value, dict)
+                else f"{value:.4g}")
         note = notes.get(key, "")
         print(f"{key:20s} {text:>10s}   {note}")
     for key, value in figures["machine"].items():

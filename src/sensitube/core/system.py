@@ -75,6 +75,7 @@ from ._checks import (
     as_count,
     as_finite_array,
     as_positive_float,
+    as_vector,
     check_names,
 )
 from .trajectory import Trajectory
@@ -131,6 +132,14 @@ def _first_non_finite(fields: dict, dt: float, batched: bool) -> DivergenceError
         return None
     step, sample, quantity = first
     return DivergenceError(step, step * dt, sample if batched else None, quantity)
+
+
+def _vector_or_batch(name: str, value, size: int) -> tuple[np.ndarray, bool]:
+    """``(B, size)`` and whether batched: a ``(B, size)`` array with ``B > 1`` is a batch;
+    anything else must be one vector of ``size`` entries (a row or column too)."""
+    if np.ndim(value) == 2 and np.shape(value)[0] > 1 and np.shape(value)[1] == size:
+        return as_batch(name, value, size)
+    return as_vector(name, value, size)[None, :], False
 
 
 @dataclass(frozen=True)
@@ -758,21 +767,22 @@ class ClosedLoopSystem:
 
             def in_kernel(b):
                 x0 = np.concatenate([Q0[b], np.zeros(self.n_xi)])
-                bad = kernel.tubes(x0, stages[b], np.ascontiguousarray(P[b]), dt, n_steps,
-                                   seeds, norms, X[b], U[b], sums[b])
+                bad = kernel.tubes(x0, stages[b], P[b], dt, n_steps, seeds, norms, X[b], U[b],
+                                   sums[b])
                 if bad == -2:
                     raise MemoryError("tubes: the kernel could not allocate its work space")
                 if bad >= 0:  # the full propagation names what went wrong there
-                    self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps, columns_p,
-                                        columns_q)
+                    self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                                        columns_p, columns_q)
                     raise DivergenceError(bad, bad * dt)
-                with np.errstate(over="ignore", invalid="ignore"):
-                    state[b] = combine(sums[b, :, :n_q])
-                    inputs[b] = combine(sums[b, :, n_q:])
-                if not (np.isfinite(state[b]).all() and np.isfinite(inputs[b]).all()):
-                    through_propagate(b)  # a sum overflowed: the radius rescales its rows
 
             self._over_batch(in_kernel, batch, threads, batched)
+            with np.errstate(over="ignore", invalid="ignore"):
+                state[...] = combine(sums[:, :, :n_q])
+                inputs[...] = combine(sums[:, :, n_q:])
+            finite = np.isfinite(state).all(axis=(1, 2)) & np.isfinite(inputs).all(axis=(1, 2))
+            for b in np.flatnonzero(~finite):  # a sum overflowed: the set's radius rescales
+                through_propagate(b)
         result = dict(q=X[..., :n_q], xi=X[..., n_q:], u=U, state=state, input=inputs)
         if not batched:
             result = {key: value[0] for key, value in result.items()}
@@ -782,8 +792,8 @@ class ClosedLoopSystem:
     def _batch(self, q0, p, reference, dt, n_steps):
         """``(q0 (B, n_q), p (B, n_p), stages, batched)``: ``stages[b]`` the stage
         references of run ``b`` (one shared array when the reference is not batched)."""
-        Q0, batched_q = as_batch("q0", q0, self.n_q)
-        P, batched_p = as_batch("p", p, self.n_p)
+        Q0, batched_q = _vector_or_batch("q0", q0, self.n_q)
+        P, batched_p = _vector_or_batch("p", p, self.n_p)
         references = None
         if isinstance(reference, (list, tuple)) and reference and all(map(callable, reference)):
             references = list(reference)
