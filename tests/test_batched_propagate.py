@@ -158,12 +158,15 @@ def test_tubes_of_a_long_horizon_store_no_sensitivities(kernels):
 
 
 def test_tubes_whose_squares_overflow_come_from_the_rescaled_radius(kernels):
-    """Bounds of 1e160: the kernel's sums of squares overflow, and the run goes through
+    """Bounds of 1e154 (W = 1e308): the kernel's sums of squares overflow, and the run goes through
     tube_radius's rescaled rows instead of returning inf."""
     system, q0, p, reference = kernels
-    huge = st.Uncertainty([1e160, 1e160, 1e160], [1e160, 1e160])
+    huge = st.Uncertainty([1e154] * 3, [1e154] * 2)
     tubes = system.tubes(q0, p, reference, DT, 20, huge)
     trajectory = system.propagate(q0, p, reference, DT, 20)
-    assert np.isfinite(tubes.state).all() and tubes.state.max() > 1e159
+    with np.errstate(over="ignore"):  # what the kernel's sums of squares do
+        squares = ((np.concatenate([trajectory.Pi, trajectory.Psi], axis=-1) * 1e154) ** 2)
+    assert not np.isfinite(squares.sum(axis=-1)).all()
+    assert np.isfinite(tubes.state).all() and tubes.state.max() > 1e154
     np.testing.assert_allclose(tubes.state, huge.state_tubes(trajectory), rtol=1e-12)
     np.testing.assert_allclose(tubes.input, huge.input_tubes(trajectory), rtol=1e-12)
