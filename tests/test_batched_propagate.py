@@ -166,7 +166,7 @@ def test_tubes_whose_squares_overflow_come_from_the_rescaled_radius(kernels):
     trajectory = system.propagate(q0, p, reference, DT, 20)
     with np.errstate(over="ignore"):  # what the kernel's sums of squares do
         squares = ((np.concatenate([trajectory.Pi, trajectory.Psi], axis=-1) * 1e154) ** 2)
-    assert not np.isfinite(squares.sum(axis=-1)).all()
+        assert not np.isfinite(squares.sum(axis=-1)).all()
     assert np.isfinite(tubes.state).all() and tubes.state.max() > 1e154
     np.testing.assert_allclose(tubes.state, huge.state_tubes(trajectory), rtol=1e-12)
     np.testing.assert_allclose(tubes.input, huge.input_tubes(trajectory), rtol=1e-12)

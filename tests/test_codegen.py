@@ -451,10 +451,17 @@ def test_bench_prints_exactly_its_keys(capsys):
     assert main(["bench", "--json", "--no-plan", "--runs", "30"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert list(figures) == ["propagate_tubes_ms", "build_s", "monte_carlo_1500_s",
-                             "plan_solve_s", "machine"]
+                             "plan_solve_s", "propagate_then_tubes_ms", "propagate_batch_per_s",
+                             "peak_memory_mb", "casadi_vm_propagate_tubes_ms",
+                             "casadi_c_propagate_ms", "machine"]
     assert figures["plan_solve_s"] is None  # --no-plan
-    for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s"):
+    assert figures["casadi_vm_propagate_tubes_ms"] is None  # no --baselines
+    for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "propagate_then_tubes_ms",
+                "propagate_batch_per_s"):
         assert figures[key] > 0  # figures, not pass/fail criteria
+    memory = figures["peak_memory_mb"]
+    # the tube kernel stores no sensitivity: far less memory at a long horizon
+    assert memory["tubes"]["10000"] < 0.2 * memory["propagate_then_tubes"]["10000"]
     assert {"cpu", "cores", "casadi", "evaluation", "date"} <= set(figures["machine"])
 
 
