@@ -79,6 +79,7 @@ from ._checks import (
     check_names,
 )
 from .trajectory import Trajectory
+from .uncertainty import Uncertainty
 
 __all__ = ["ClosedLoopSystem", "DivergenceError", "Tubes", "stage_times"]
 
@@ -728,8 +729,6 @@ class ClosedLoopSystem:
         DivergenceError
             As :meth:`propagate`.
         """
-        from .uncertainty import Uncertainty
-
         if not isinstance(uncertainty, Uncertainty):
             raise TypeError(f"uncertainty must be an Uncertainty, got {type(uncertainty).__name__}")
         if (uncertainty.n_p, uncertainty.n_q) != (self.n_p, self.n_q):
@@ -812,16 +811,18 @@ class ClosedLoopSystem:
         else:
             stages = [self.reference_stages(r, dt, n_steps) for r in references]
             stages = stages * batch if len(stages) == 1 else stages
-        Q0 = np.ascontiguousarray(np.broadcast_to(Q0, (batch, self.n_q)))
-        P = np.ascontiguousarray(np.broadcast_to(P, (batch, self.n_p)))
-        return Q0, P, stages, batched_q or batched_p or references is not None
+        if Q0.shape[0] != batch:
+            Q0 = np.broadcast_to(Q0, (batch, self.n_q))
+        if P.shape[0] != batch:
+            P = np.broadcast_to(P, (batch, self.n_p))
+        return np.ascontiguousarray(Q0), np.ascontiguousarray(P), stages, batched_q or batched_p or references is not None
 
     @staticmethod
     def _over_batch(function, batch: int, threads: int | None, batched: bool) -> list:
         """``[function(b) for b in range(batch)]``, in contiguous chunks over ``threads``
         threads (the kernels release the GIL). The :class:`DivergenceError` of the
         first diverging sample is raised, naming it."""
-        count = min(toolchain.threads(threads), batch)
+        count = 1 if batch == 1 else min(toolchain.threads(threads), batch)
 
         def chunk(first, last):
             results = []
@@ -832,10 +833,10 @@ class ClosedLoopSystem:
                     return results, (b, error)
             return results, None
 
-        edges = np.linspace(0, batch, count + 1).round().astype(int)
         if count <= 1:
             parts = [chunk(0, batch)]
         else:
+            edges = np.linspace(0, batch, count + 1).round().astype(int)
             futures = [pool().submit(chunk, int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
             parts = [future.result() for future in futures]
         results = []
