@@ -12,7 +12,7 @@ from .planning.problem import Plan, RobustTrajectoryProblem
 from .core.sampling import WorstCase, linear_worst_case, sample_ellipsoid
 from .core.sets import Box, Ellipsoid, ProductSet, Superquadric, UncertaintySet
 from .core.signals import BoundedSignal
-from .core.system import ClosedLoopSystem, DivergenceError, stage_times
+from .core.system import ClosedLoopSystem, DivergenceError, Tubes, stage_times
 from .core.trajectory import OutputSensitivity, Trajectory, output_sensitivity
 from .core.tubes import legacy_tube_radius, tube_radius
 from .core.uncertainty import Uncertainty
@@ -36,6 +36,7 @@ __all__ = [
     "PolynomialReference",
     "RobustTrajectoryProblem",
     "Trajectory",
+    "Tubes",
     "Uncertainty",
     "UncertaintySet",
     "WorstCase",
