@@ -741,7 +741,7 @@ class ClosedLoopSystem:
         columns_q = (np.flatnonzero(uncertainty.initial_state_bounds > 0)
                      if uncertainty.include_initial_state else np.arange(0))
         plan = _kernel_tube_plan(uncertainty)
-        kernel = self._kernel_for(columns_p, columns_q) if plan is not None else None
+        kernel = self._kernel_for(columns_p, columns_q)
         batch, steps, n_q, n_u = Q0.shape[0], n_steps + 1, self.n_q, self.n_u
         X = np.empty((batch, steps, self.n_x))
         U = np.empty((batch, steps, n_u))
@@ -755,8 +755,9 @@ class ClosedLoopSystem:
             state[b] = uncertainty.state_tubes(trajectory)
             inputs[b] = uncertainty.input_tubes(trajectory)
 
-        if kernel is None:
-            self._over_batch(through_propagate, batch, 1, batched)
+        if kernel is None or plan is None:
+            self._over_batch(through_propagate, batch, threads if kernel is not None else 1,
+                             batched)
         else:
             scales = np.concatenate([uncertainty.parameter_bounds[columns_p],
                                      uncertainty.initial_state_bounds[columns_q]])
