@@ -9,7 +9,8 @@ horizon (issue 15, item 4), on the Tilthex (and the UR5's horizon with ``--ur5``
 * Horizon N: 100 to 10 000 steps of 0.01 s of the same rest-to-rest move (the move takes
   the first 3 s, the robot then holds the goal), the 25 columns of ``sensitube bench``.
 
-Each point is the median of ``--runs`` calls (after a warm-up) of
+Each point is the median of ``--runs`` calls (fewer at long horizons; after a warm-up,
+the calls of all the points of a curve interleaved round by round) of
 ``ClosedLoopSystem.tubes`` (the tubes inside the kernel) and of ``propagate`` followed by
 ``Uncertainty.state_tubes`` / ``input_tubes`` (the two-step path). The fitted exponent
 is the slope of log(time) against log(size) by least squares over the points with
@@ -43,14 +44,20 @@ HORIZONS = (100, 300, 1000, 3000, 10_000)
 START, GOAL = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0), (1.5, 0.8, 1.6, 0.3, -0.2, 0.6)
 
 
-def median_ms(function, runs: int) -> float:
-    function()
-    times = []
-    for _ in range(runs):
-        began = time.perf_counter()
+def interleaved_medians(functions: dict, runs: dict) -> dict:
+    """Median wall time (ms) of each function: ``runs[name]`` calls each after one warm-up,
+    the calls of all the functions interleaved round by round, so that the load of a
+    shared machine spreads over every point of a curve instead of bending it."""
+    times = {name: [] for name in functions}
+    for function in functions.values():
         function()
-        times.append(time.perf_counter() - began)
-    return 1e3 * float(np.median(times))
+    for round_ in range(max(runs.values())):
+        for name, function in functions.items():
+            if round_ < runs[name]:
+                began = time.perf_counter()
+                function()
+                times[name].append(time.perf_counter() - began)
+    return {name: 1e3 * float(np.median(values)) for name, values in times.items()}
 
 
 def exponent(sizes, times, smallest) -> float:
@@ -59,7 +66,8 @@ def exponent(sizes, times, smallest) -> float:
     return float(np.polyfit(np.log(sizes[keep]), np.log(times[keep]), 1)[0])
 
 
-def timings(system, uncertainty, q0, p, stages, n_steps, runs) -> dict:
+def calls(system, uncertainty, q0, p, stages, n_steps) -> dict:
+    """The two ways to the tubes, as functions of no argument."""
     columns = dict(parameters=uncertainty.parameter_bounds > 0,
                    initial_states=uncertainty.initial_state_bounds > 0)
 
@@ -67,9 +75,19 @@ def timings(system, uncertainty, q0, p, stages, n_steps, runs) -> dict:
         nominal = system.propagate(q0, p, stages, DT, n_steps, **columns)
         return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
 
-    return dict(tubes_ms=median_ms(lambda: system.tubes(q0, p, stages, DT, n_steps, uncertainty),
-                                   runs),
-                propagate_then_tubes_ms=median_ms(two_step, runs))
+    return dict(tubes_ms=lambda: system.tubes(q0, p, stages, DT, n_steps, uncertainty),
+                propagate_then_tubes_ms=two_step)
+
+
+def curve(points: list[tuple[dict, dict, int]]) -> list[dict]:
+    """``[(label, calls, runs)]`` measured interleaved: one dict per point."""
+    functions, runs = {}, {}
+    for index, (_, named, count) in enumerate(points):
+        for key, function in named.items():
+            functions[(index, key)], runs[(index, key)] = function, count
+    medians = interleaved_medians(functions, runs)
+    return [dict(label, **{key: medians[(index, key)] for key in named})
+            for index, (label, named, _) in enumerate(points)]
 
 
 def tilthex(runs: int) -> dict:
@@ -79,29 +97,27 @@ def tilthex(runs: int) -> dict:
     system, p = model.make_system(), model.nominal_parameters()
     q0 = model.hover_state(START[:3], START[3:])
     physical = model.physical_uncertainty()
-    bounds_p = np.where(physical.parameter_bounds > 0, physical.parameter_bounds,
-                        0.05 * np.abs(p))
     # positions 1 cm, rotation-matrix entries 0.01 (about 10 mrad), velocities 1 cm/s and
     # 10 mrad/s: the scaling does not depend on the values, only on the tracked columns
-    bounds_q = np.full(system.n_q, 0.01)
-    all_bounds = np.concatenate([bounds_p, bounds_q])
+    all_bounds = np.concatenate([physical.parameter_bounds, np.full(system.n_q, 0.01)])
     assert all_bounds.size == system.n_gamma and np.all(all_bounds > 0)
     n_steps = int(round(DURATION / DT))
     stages = system.reference_stages(rest_to_rest(START, GOAL, DURATION), DT, n_steps)
-    by_quantities = []
+    points = []
     for count in QUANTITIES:
         kept = np.where(np.arange(all_bounds.size) < count, all_bounds, 0.0)
         uncertainty = st.Uncertainty(kept[: system.n_p], kept[system.n_p:])
-        by_quantities.append(dict(n_gamma=count, **timings(system, uncertainty, q0, p, stages,
-                                                           n_steps, runs)))
-        print(json.dumps(by_quantities[-1]), flush=True)
-    by_horizon = []
+        points.append((dict(n_gamma=count),
+                       calls(system, uncertainty, q0, p, stages, n_steps), runs))
+    by_quantities = curve(points)
+    points = []
     for n_steps in HORIZONS:
         stages = system.reference_stages(rest_to_rest(START, GOAL, DURATION), DT, n_steps)
-        count = max(3, int(runs * 300 / n_steps))
-        by_horizon.append(dict(n_steps=n_steps, **timings(system, physical, q0, p, stages,
-                                                          n_steps, count)))
-        print(json.dumps(by_horizon[-1]), flush=True)
+        points.append((dict(n_steps=n_steps), calls(system, physical, q0, p, stages, n_steps),
+                       max(5, int(runs * 300 / n_steps))))
+    by_horizon = curve(points)
+    for point in by_quantities + by_horizon:
+        print(json.dumps(point), flush=True)
     return dict(robot="tilthex", by_quantities=by_quantities, by_horizon=by_horizon,
                 horizon_quantities=int(np.count_nonzero(physical.semi_axes)))
 
@@ -117,13 +133,14 @@ def ur5(runs: int) -> dict:
     began = time.perf_counter()
     system.tubes(q0, p, reference, DT, 10, uncertainty)
     build_s = time.perf_counter() - began
-    by_horizon = []
+    points = []
     for n_steps in HORIZONS:
         stages = system.reference_stages(reference, DT, n_steps)
-        count = max(3, int(runs * 300 / n_steps) // 3)
-        by_horizon.append(dict(n_steps=n_steps, **timings(system, uncertainty, q0, p, stages,
-                                                          n_steps, count)))
-        print(json.dumps(by_horizon[-1]), flush=True)
+        points.append((dict(n_steps=n_steps), calls(system, uncertainty, q0, p, stages, n_steps),
+                       max(3, int(runs * 100 / n_steps))))
+    by_horizon = curve(points)
+    for point in by_horizon:
+        print(json.dumps(point), flush=True)
     return dict(robot="ur5", by_horizon=by_horizon, build_s=build_s,
                 horizon_quantities=int(np.count_nonzero(uncertainty.semi_axes)))
 
@@ -140,7 +157,6 @@ def plot(results: list[dict], path: Path, load: float) -> None:
             if not series:
                 continue
             sizes = [point[size] for point in series]
-            axis.set_xticks(sizes)
             for key, (label, style) in styles.items():
                 times = [point[key] for point in series]
                 slope = exponent(sizes, times, smallest)
@@ -154,6 +170,8 @@ def plot(results: list[dict], path: Path, load: float) -> None:
     right.set_ylabel("propagate + state and input tubes, ms (median)")
     quantities = ", ".join(f"{r['robot']} {r['horizon_quantities']}" for r in results)
     right.set_title(f"uncertain quantities: {quantities}")
+    left.set_xticks(QUANTITIES)
+    right.set_xticks(HORIZONS)
     for axis in (left, right):
         for ticks in (axis.xaxis, axis.yaxis):
             ticks.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
