@@ -9,8 +9,8 @@ horizon (issue 15, item 4), on the Tilthex (and the UR5's horizon with ``--ur5``
 * Horizon N: 100 to 10 000 steps of 0.01 s of the same rest-to-rest move (the move takes
   the first 3 s, the robot then holds the goal), the 25 columns of ``sensitube bench``.
 
-Each point is the median of ``--runs`` calls (fewer at long horizons; after a warm-up,
-the calls of all the points of a curve interleaved round by round) of
+Each point is the median of ``--runs`` calls (fewer at long horizons; the points of a
+curve take turns, 5 calls at a time of which the first is a warm-up) of
 ``ClosedLoopSystem.tubes`` (the tubes inside the kernel) and of ``propagate`` followed by
 ``Uncertainty.state_tubes`` / ``input_tubes`` (the two-step path). The fitted exponent
 is the slope of log(time) against log(size) by least squares over the points with
@@ -44,16 +44,19 @@ HORIZONS = (100, 300, 1000, 3000, 10_000)
 START, GOAL = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0), (1.5, 0.8, 1.6, 0.3, -0.2, 0.6)
 
 
-def interleaved_medians(functions: dict, runs: dict) -> dict:
-    """Median wall time (ms) of each function: ``runs[name]`` calls each after one warm-up,
-    the calls of all the functions interleaved round by round, so that the load of a
-    shared machine spreads over every point of a curve instead of bending it."""
+def interleaved_medians(functions: dict, runs: dict, block: int = 5) -> dict:
+    """Median wall time (ms) of each function over ``runs[name]`` calls.
+
+    The points of a curve take turns, ``block`` calls at a time of which the first is a
+    warm-up left out (caches and pages warm, as in a planner's loop), so that the load of
+    a shared machine spreads over the whole curve instead of bending it."""
     times = {name: [] for name in functions}
-    for function in functions.values():
-        function()
-    for round_ in range(max(runs.values())):
+    while any(len(times[name]) < runs[name] for name in functions):
         for name, function in functions.items():
-            if round_ < runs[name]:
+            if len(times[name]) >= runs[name]:
+                continue
+            function()
+            for _ in range(block - 1):
                 began = time.perf_counter()
                 function()
                 times[name].append(time.perf_counter() - began)
@@ -146,51 +149,68 @@ def ur5(runs: int) -> dict:
 
 
 def plot(results: list[dict], path: Path, load: float) -> None:
-    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4.3))
+    """Left: time against n_gamma (linear axes, with the affine fit); right: against N
+    (log-log, slope = fitted exponent)."""
+    figure, (left, right) = plt.subplots(1, 2, figsize=(11.5, 4.5))
     styles = {"tubes_ms": ("tubes in the kernel (ClosedLoopSystem.tubes)", "-o"),
               "propagate_then_tubes_ms": ("propagate, then numpy tubes", "--s")}
     colours = {"tilthex": "C0", "ur5": "C3"}
     for result in results:
         colour = colours[result["robot"]]
-        for axis, series, size, smallest in ((left, result.get("by_quantities"), "n_gamma", 10),
-                                             (right, result["by_horizon"], "n_steps", 300)):
-            if not series:
-                continue
-            sizes = [point[size] for point in series]
-            for key, (label, style) in styles.items():
+        for key, (label, style) in styles.items():
+            alpha = 1.0 if key == "tubes_ms" else 0.55
+            series = result.get("by_quantities")
+            if series:
+                sizes = np.array([point["n_gamma"] for point in series])
                 times = [point[key] for point in series]
-                slope = exponent(sizes, times, smallest)
-                axis.loglog(sizes, times, style, color=colour,
-                            alpha=1.0 if key == "tubes_ms" else 0.55,
-                            label=f"{result['robot']}: {label}, slope {slope:.2f}")
+                fit = result["by_quantities_affine_ms"][key]
+                left.plot(sizes, times, style, color=colour, alpha=alpha,
+                          label=f"{result['robot']}: {label}; fit {fit['fixed']:.2f} ms + "
+                                f"{1e3 * fit['per_unit']:.0f} us x n_gamma")
+                left.plot(sizes, fit["fixed"] + fit["per_unit"] * sizes, ":", color=colour,
+                          alpha=alpha, linewidth=1)
+            series = result["by_horizon"]
+            sizes = [point["n_steps"] for point in series]
+            times = [point[key] for point in series]
+            right.loglog(sizes, times, style, color=colour, alpha=alpha,
+                         label=f"{result['robot']}: {label}, slope "
+                               f"{result['by_horizon_exponent'][key]:.2f}")
     left.set_xlabel("uncertain quantities $n_\\gamma$ (tracked columns)")
     left.set_ylabel("propagate + state and input tubes, ms (median)")
-    left.set_title("Tilthex, N = 300 steps of 0.01 s")
+    left.set_title("Tilthex, N = 300 steps of 0.01 s (steps: 8 columns per AVX-512 vector)",
+                   fontsize=10)
+    left.set_xticks(QUANTITIES)
+    left.set_ylim(0.0, 1.35 * max(line.get_ydata().max() for line in left.get_lines()))
     right.set_xlabel("horizon N (RK4 steps of 0.01 s)")
     right.set_ylabel("propagate + state and input tubes, ms (median)")
     quantities = ", ".join(f"{r['robot']} {r['horizon_quantities']}" for r in results)
-    right.set_title(f"uncertain quantities: {quantities}")
-    left.set_xticks(QUANTITIES)
+    right.set_title(f"uncertain quantities: {quantities}", fontsize=10)
     right.set_xticks(HORIZONS)
+    for ticks in (right.xaxis, right.yaxis):
+        ticks.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        ticks.set_minor_formatter(matplotlib.ticker.NullFormatter())
     for axis in (left, right):
-        for ticks in (axis.xaxis, axis.yaxis):
-            ticks.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
-            ticks.set_minor_formatter(matplotlib.ticker.NullFormatter())
         axis.grid(True, which="both", alpha=0.3)
         axis.legend(fontsize=7.5, loc="upper left")
-    figure.suptitle(f"Cost of propagate + tubes, 2-core shared machine (load "
-                    f"{load:.1f} at the start); slope = fitted power-law exponent", fontsize=11)
+    figure.suptitle(f"Cost of propagate + tubes, 2-core shared machine (load {load:.1f} at "
+                    f"the start); slope = fitted power-law exponent", fontsize=11)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--replot", action="store_true",
+                        help="redraw scaling.png from OUT_DIR/scaling.json, measuring nothing")
     parser.add_argument("out_dir", type=Path)
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--ur5", action="store_true",
                         help="also the UR5's horizon curve (its first build compiles for minutes)")
     args = parser.parse_args()
+    if args.replot:
+        summary = json.loads((args.out_dir / "scaling.json").read_text())
+        plot(summary["results"], args.out_dir / "scaling.png", summary["load_average_1min_start"])
+        return 0
     load = os.getloadavg()[0]
     results = [tilthex(args.runs)]
     if args.ur5:
