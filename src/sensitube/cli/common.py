@@ -8,6 +8,7 @@ import os
 import sys
 from collections.abc import Callable
 
+from .._engine import environment
 from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.model import DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE
 from .scenario import Field, ScenarioError, source_of
@@ -52,7 +53,7 @@ def add_campaign_options(parser: argparse.ArgumentParser,
 
 def add_scheduler_option(parser: argparse.ArgumentParser) -> None:
     """``--scheduler``: a dask.distributed address (default: $SENSITUBE_SCHEDULER)."""
-    parser.add_argument("--scheduler", default=os.environ.get("SENSITUBE_SCHEDULER"),
+    parser.add_argument("--scheduler", default=environment.scheduler(),
                         metavar="ADDRESS",
                         help="dask.distributed scheduler for the simulations "
                              "(default: $SENSITUBE_SCHEDULER, else in-process)")
