@@ -10,6 +10,7 @@ import pytest
 from sensitube.studies import plan as pl
 from sensitube.cli import main
 from sensitube.robots.tilthex import model as th
+import sensitube as st
 
 RESIDUAL = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1]
 
@@ -34,16 +35,14 @@ def system():
 @pytest.fixture(scope="module")
 def solved(system):
     """Both plans of the small problem, the robust one with its sensitivities on a grid
-    twice as coarse as the constraints (so the fine-grid repair is exercised)."""
+    twice as coarse as the constraints (so the fine-grid repair is exercised), warm
+    from the nominal plan as in ``sensitube plan``."""
     problem = small_problem(sensitivity_dt=0.1)
-    nominal_to = pl.TrajectoryOptimisation(problem, pl.NominalConstraints(), system=system)
-    nominal = nominal_to.solve()
-    robust_to = pl.TrajectoryOptimisation(problem, pl.TubeConstraints(experiment_set()),
-                                          system=system, warm_start=True)
+    planner = pl.trajectory_problem(problem, experiment_set(), system)
+    nominal = planner.solve(robust=False)
     calls = []
-    robust = robust_to.solve(nominal, advance=lambda: calls.append(1))
-    robust_to.advance_calls = len(calls)  # for test_the_progress_bar_ends_at_the_iterations_used
-    return problem, (nominal_to, nominal), (robust_to, robust)
+    robust = planner.solve(robust=True, start=nominal, advance=lambda: calls.append(1))
+    return problem, planner, nominal, robust, len(calls)
 
 
 def test_the_progress_bar_ends_at_the_iterations_used(solved, capsys):
@@ -51,8 +50,8 @@ def test_the_progress_bar_ends_at_the_iterations_used(solved, capsys):
     all repair rounds, and an ``at_most`` bar ends at that count, not at max_iter."""
     from sensitube.studies.progress import progress
 
-    _, _, (robust_to, robust) = solved
-    assert robust_to.advance_calls == robust.iterations > 0
+    _, _, _, robust, advance_calls = solved
+    assert advance_calls == robust.iterations > 0
     with progress("plan: robust TO, IPOPT iterations", 200, at_most=True) as advance:
         for _ in range(robust.iterations):
             advance()
@@ -72,22 +71,31 @@ def central_differences(function, z, h=1e-6):
 
 @pytest.mark.parametrize("dt, sensitivity_dt", [(0.05, None), (0.025, 0.05)])
 def test_constraint_and_objective_gradients_match_finite_differences(system, dt, sensitivity_dt):
+    """The exact Jacobian of the NLP's rows (tubes on the interpolated coarse grid
+    included) against central differences, and the threaded Jacobian IPOPT gets (the
+    rows scaled, the repair offsets a parameter) against it."""
     problem = small_problem(dt=dt, sensitivity_dt=sensitivity_dt)
-    optimisation = pl.TrajectoryOptimisation(problem, pl.TubeConstraints(experiment_set()),
-                                             system=system, threads=2)
-    z = np.random.default_rng(3).uniform(-0.05, 0.05, pl.N_FREE)
-    g = optimisation.constraint_function
+    planner = pl.trajectory_problem(problem, experiment_set(), system, threads=2)
+    z = np.random.default_rng(3).uniform(-0.05, 0.05, 12)
+    g = planner.constraint_function(True)
     exact = np.array(g.jacobian()(z, 0))
     numeric = central_differences(g, z)
-    assert exact.shape == (18 * problem.n_steps, pl.N_FREE)
-    scale = np.abs(exact).max()
-    np.testing.assert_allclose(exact, numeric, rtol=1e-4, atol=1e-6 * scale)
-    # the rows that hold the tubes are not trivially zero
-    assert np.abs(exact[12::18]).max() > 1e-2
-    # the threaded Jacobian IPOPT gets is the same Jacobian
-    _, threaded = optimisation._parallel_jacobian(2)(z, np.zeros(12 * problem.n_steps))
-    np.testing.assert_allclose(np.array(threaded), exact, rtol=1e-12, atol=1e-12 * scale)
-    f = optimisation.objective_function
+    assert exact.shape == (18 * problem.n_steps, 12)
+    distance = np.abs(exact[0::18]).max()
+    # the distance rows (m) and the input rows (rad^2/s^2) each to their own scale
+    for rows, scale in ((slice(0, 6), distance), (slice(6, 18), np.abs(exact).max())):
+        np.testing.assert_allclose(exact.reshape(-1, 18, 12)[:, rows],
+                                   numeric.reshape(-1, 18, 12)[:, rows], rtol=1e-4,
+                                   atol=1e-6 * scale)
+    assert distance > 1e-3  # the rows that hold the tubes are not trivially zero
+    graph = planner._nlp(True)
+    jacobian = planner._threaded_jacobian(graph["z"], graph["offsets"], graph["g"], 2)
+    offsets = np.zeros(graph["offsets"].numel())
+    value, threaded = jacobian(z, offsets)
+    np.testing.assert_allclose(np.array(threaded), exact, rtol=1e-12,
+                               atol=1e-12 * np.abs(exact).max())
+    np.testing.assert_allclose(np.array(value).ravel(), np.array(g(z)).ravel(), rtol=1e-14)
+    f = planner.objective_function()
     gradient = np.array(f.jacobian()(z, 0)).ravel()
     np.testing.assert_allclose(gradient, central_differences(f, z).ravel(), rtol=1e-4,
                                atol=1e-7 * np.abs(gradient).max())
@@ -103,13 +111,13 @@ def test_tube_rows_match_the_engine_tubes(system, dt, sensitivity_dt, early, lat
     distance tube; the fine-grid repair of ``solve`` removes what is left."""
     problem = small_problem(dt=dt, sensitivity_dt=sensitivity_dt)
     uncertainty = experiment_set()
-    strategy = pl.TubeConstraints(uncertainty, epsilon_distance=1e-12, epsilon_input=1e-9)
-    optimisation = pl.TrajectoryOptimisation(problem, strategy, system=system)
+    planner = pl.trajectory_problem(problem, uncertainty, system, epsilon_distance=1e-12,
+                                    epsilon_input=1e-9)
     free = np.random.default_rng(1).uniform(-0.05, 0.05, (6, 2))
-    g = np.array(optimisation.constraint_function(free.reshape(-1, order="F"))).reshape(-1, 18)
+    g = np.array(planner.constraint_function(True)(free.reshape(-1))).reshape(-1, 18)
     evaluation = pl.evaluate_plan(problem, problem.reference(free), uncertainty, problem.dt,
                                   system=system)
-    error = (np.abs(0.1 * g[:, 12:] - evaluation.margins[1:]).max(axis=1)
+    error = (np.abs(g[:, :6] - evaluation.margins[1:]).max(axis=1)
              / evaluation.distance_tubes.max())
     later = evaluation.trajectory.t[1:] > 0.5
     assert error.max() < early and error[later].max() < late
@@ -117,36 +125,80 @@ def test_tube_rows_match_the_engine_tubes(system, dt, sensitivity_dt, early, lat
         assert error.max() > 1e-9
     u_min, u_max = th.input_bounds()
     lower = evaluation.trajectory.u - evaluation.input_tubes - u_min
-    relative = (np.abs(u_max[0] * g[:, :6] - lower[1:]) / evaluation.input_tubes[1:]).max(axis=1)
+    relative = (np.abs(g[:, 6:12] - lower[1:]) / evaluation.input_tubes[1:]).max(axis=1)
     assert relative.max() < (0.1 if sensitivity_dt else 1e-9)
     assert relative[later].max() < (1e-2 if sensitivity_dt else 1e-9)
 
 
+def test_the_study_plans_with_a_robust_trajectory_problem(system):
+    """Issue 11, item 3: the Tilthex plan is an instance of the generic planner. Built
+    by hand from the public pieces (PolynomialReference with the pose output, the
+    propeller distances of the robot's body points, the power model), the NLP's rows
+    and objective equal those of ``trajectory_problem``; its reference is the
+    ``rest_to_rest`` reference of the first release, and its cost the trapezoidal
+    energy of k_tau u^(3/2) along the propagated inputs."""
+    from sensitube.robots.tilthex.reference import rest_to_rest
+
+    problem = small_problem(sensitivity_dt=0.1)
+    uncertainty = experiment_set()
+    planner = pl.trajectory_problem(problem, uncertainty, system)
+    assert isinstance(planner, st.RobustTrajectoryProblem)
+    p = th.nominal_parameters(True)
+    reference = st.PolynomialReference(problem.start, problem.goal, problem.duration, order=7,
+                                       n_free=2, output=pl.pose_reference)
+    by_hand = st.RobustTrajectoryProblem(system, reference, p, problem.initial_state,
+                                         uncertainty, dt=problem.dt, n_steps=problem.n_steps,
+                                         sensitivity_stride=2)
+    by_hand.minimise(pl.propeller_power)
+    by_hand.output_constraint(lambda q, _: pl.propeller_distances(q, problem.obstacle),
+                              lower=problem.safe_distance, scale=0.1, name="d")
+    u_min, u_max = th.input_bounds()
+    by_hand.input_constraint(lower=u_min, upper=u_max, epsilon=1.0)
+    free = np.random.default_rng(5).uniform(-0.1, 0.1, (6, 2))
+    c = free.reshape(-1)
+    for robust in (False, True):
+        np.testing.assert_array_equal(np.array(planner.constraint_function(robust)(c)),
+                                      np.array(by_hand.constraint_function(robust)(c)))
+    assert planner.row_names == by_hand.row_names
+    assert planner.row_names[0] == f"d[0] >= {problem.safe_distance:g}"
+    # the reference of the first release, to rounding
+    t = np.linspace(-0.1, problem.duration + 0.1, 57)
+    np.testing.assert_allclose(problem.reference(free).sample(t),
+                               rest_to_rest(problem.start, problem.goal, problem.duration,
+                                            free)(t), rtol=0, atol=1e-12)
+    # the objective: the trapezoidal integral of the power model along the loop
+    u = system.propagate(problem.initial_state, p, problem.reference(free), problem.dt,
+                         problem.n_steps).u
+    power = np.maximum(u, 0.0) ** 1.5 @ p[th.PARAMETER_SLICES["drag_coefficients"]]
+    energy = problem.dt * (power.sum() - 0.5 * (power[0] + power[-1]))
+    assert float(planner.objective_function()(c)) == pytest.approx(energy, rel=1e-10)
+    assert energy > 0.9 * problem.duration * 6 * th.NOMINAL_MODEL.drag_coefficient \
+        * th.NOMINAL_MODEL.hover_speed**3  # about the hover power times T
+
+
 def test_both_plans_converge_and_meet_the_boundary_conditions(solved):
-    problem, (_, nominal), (_, robust) = solved
+    problem, _, nominal, robust, _ = solved
     for plan in (nominal, robust):
         assert plan.converged, plan.status
-        reference = plan.reference
-        np.testing.assert_allclose(reference.derivative(0.0, 0), problem.start, atol=1e-12)
-        np.testing.assert_allclose(reference.derivative(problem.duration, 0), problem.goal,
-                                   atol=1e-9)
-        for order in (1, 2):
-            np.testing.assert_allclose(reference.derivative(0.0, order), 0.0, atol=1e-12)
-            np.testing.assert_allclose(reference.derivative(problem.duration, order), 0.0,
-                                       atol=1e-9)
-        assert np.abs(plan.free).max() > 1e-3  # the solver moved away from the straight line
+        r = plan.reference.sample(np.array([0.0, problem.duration]))
+        pose = r[:, list(range(3)) + list(range(9, 12))]
+        np.testing.assert_allclose(pose[0], problem.start, atol=1e-12)
+        np.testing.assert_allclose(pose[1], problem.goal, atol=1e-9)
+        rates = r[:, list(range(3, 9)) + list(range(12, 18))]  # velocities, accelerations
+        np.testing.assert_allclose(rates, 0.0, atol=1e-9)
+        assert np.abs(plan.coefficients).max() > 1e-3  # the solver moved from the straight line
 
 
 def test_nominal_grazes_and_robust_keeps_the_tube_clear(solved, system):
-    problem, (nominal_to, nominal), (robust_to, robust) = solved
-    straight = np.array(nominal_to.constraint_function(np.zeros(12))).reshape(-1, 18)
-    assert straight[:, 12:].min() < -0.1  # the straight line hits the obstacle
-    g_nominal = np.array(nominal_to.constraint_function(nominal.free.reshape(-1, order="F")))
-    g_robust = np.array(robust_to.tightened_constraint_function(
-        robust.free.reshape(-1, order="F"), robust.tube_offsets.reshape(-1)))
-    assert g_nominal.min() > -1e-6 and g_robust.min() > -1e-6
-    assert abs(g_nominal.reshape(-1, 18)[:, 12:].min()) < 1e-4  # active: it grazes
-    assert abs(g_robust.reshape(-1, 18)[:, 12:].min()) < 1e-4  # active: the tube touches
+    problem, planner, nominal, robust, _ = solved
+    straight = np.array(planner.constraint_function(False)(np.zeros(12))).reshape(-1, 18)
+    assert straight[:, :6].min() < -0.01  # the straight line hits the obstacle (m)
+    g_nominal = np.array(planner.constraint_function(False)(nominal.coefficients.reshape(-1)))
+    g_robust = np.array(planner.constraint_function(True, offsets=True)(
+        robust.coefficients.reshape(-1), robust.tube_offsets.reshape(-1)))
+    for g in (g_nominal.reshape(-1, 18), g_robust.reshape(-1, 18)):
+        assert g[:, :6].min() > -1e-7 and g[:, 6:].min() > 0.0
+        assert abs(g[:, :6].min()) < 1e-5  # active: it grazes / the tube touches
     uncertainty = experiment_set()
     on_grid = {name: pl.evaluate_plan(problem, plan.reference, uncertainty, problem.dt,
                                       system=system).summary
@@ -165,16 +217,16 @@ def test_fine_grid_repair_removes_the_interpolation_shortfall(solved, system):
     """With the sensitivities on a coarser grid, the interpolated radii fall short of the
     fine-grid radii somewhere (the defect the repair fixes): without the offsets the
     solution would show it, with them its fine-grid margin is >= 0 up to 1e-7 m."""
-    problem, _, (robust_to, robust) = solved
-    c = robust.free.reshape(-1, order="F")
-    shortfall = robust_to._interpolation_shortfall(c)
-    assert shortfall[:, 6:].max() > 1e-6  # the interpolation alone would under-tighten
+    problem, planner, _, robust, _ = solved
+    shortfall, _ = planner._check_grid(robust.coefficients.reshape(-1))
+    shortfall = shortfall.T  # (N, rows): distance rows first
+    assert shortfall[:, :6].max() > 1e-6  # the interpolation alone would under-tighten
     assert np.all(robust.tube_offsets >= 0)
     evaluation = pl.evaluate_plan(problem, robust.reference, experiment_set(), problem.dt,
                                   system=system)
     assert evaluation.margins.min() >= -1e-7
     # the offsets cover the shortfall at the solution wherever the constraint binds
-    assert np.all(robust.tube_offsets[:, 6:] >= shortfall[:, 6:] - 1e-7
+    assert np.all(robust.tube_offsets[:, :6] >= shortfall[:, :6] - 1e-7
                   + np.minimum(evaluation.margins[1:], 0.0))
 
 
@@ -225,7 +277,7 @@ def test_robust_plan_holds_against_independently_computed_clearances(solved, sys
     With the tube removed from the planner's constraints these fail: the nominal plan
     grazes the line, so its worst case violates by about one tube radius.
     """
-    problem, _, (_, robust) = solved
+    problem, _, _, robust, _ = solved
     uncertainty = experiment_set()
     p = th.nominal_parameters(True)
     q0 = problem.initial_state
@@ -266,9 +318,10 @@ def test_a_too_large_initial_position_bound_is_reported(system):
     # Phi(0) gives about 876 rad^2/s^2 of input tube per mm (the same on each axis) at
     # hover, where the margin to u_min is 1.18e5 rad^2/s^2: 0.2 m cannot be planned for
     far = small_problem(obstacle=pl.Obstacle([0.6, 3.0, 1.0], 0.45))
-    with pytest.raises(ValueError, match="initial_position"):
-        pl.TrajectoryOptimisation(far, pl.TubeConstraints(experiment_set(0.2)), system=system)
-    pl.TrajectoryOptimisation(far, pl.TubeConstraints(experiment_set(0.1)), system=system)
+    violated = r"'omega_p\d\^2 >= 10000' is violated at t = 0.*initial-state uncertainty"
+    with pytest.raises(ValueError, match=violated):
+        pl.trajectory_problem(far, experiment_set(0.2), system)._check_start(True)
+    pl.trajectory_problem(far, experiment_set(0.1), system)._check_start(True)
 
 
 def test_problem_and_strategies_check_their_arguments():
@@ -281,7 +334,7 @@ def test_problem_and_strategies_check_their_arguments():
     with pytest.raises(ValueError, match="obstacle radius"):
         pl.Obstacle([0.0, 0.0, 0.0], -1.0)
     with pytest.raises(ValueError, match="residual_wrench"):
-        pl.TubeConstraints(th.physical_uncertainty()).columns(46)
+        pl.trajectory_problem(small_problem(), th.physical_uncertainty())
 
 
 def test_count_violations():

@@ -140,10 +140,12 @@ def test_output_tube_matches_the_monte_carlo_envelope_to_first_order(system, pla
 
 def test_warm_start_from_a_plan_and_from_coefficients(system, plans):
     problem, nominal, robust = plans
-    again = problem.solve(robust=True, start=robust)
+    again = problem.solve(robust=True, start=robust)  # its point and multipliers, warm IPOPT
     assert again.converged and again.iterations <= robust.iterations
     np.testing.assert_allclose(again.coefficients, robust.coefficients, atol=1e-4)
-    assert again.setup_s == 0.0  # the solver is reused
+    once_more = problem.solve(robust=True, start=again)
+    assert once_more.setup_s == 0.0  # the warm-start solver is reused
+    np.testing.assert_allclose(once_more.coefficients, robust.coefficients, atol=1e-4)
     from_array = problem.solve(robust=True, start=nominal.coefficients.reshape(-1))
     np.testing.assert_allclose(from_array.coefficients, robust.coefficients, atol=1e-3)
 

@@ -66,6 +66,7 @@ tightened slacks on every grid time, ``t_0`` included.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -80,7 +81,8 @@ from ..core.system import ClosedLoopSystem, stage_times
 from ..core.trajectory import Trajectory, output_function, output_sensitivity
 from ..core.uncertainty import Uncertainty
 
-__all__ = ["DEFAULT_OPTIONS", "Plan", "RobustTrajectoryProblem", "smooth_tube_radius"]
+__all__ = ["DEFAULT_OPTIONS", "WARM_START_OPTIONS", "Plan", "RobustTrajectoryProblem",
+           "smooth_tube_radius"]
 
 #: IPOPT options used unless ``solve(options=...)`` overrides them.
 DEFAULT_OPTIONS = {
@@ -93,6 +95,15 @@ DEFAULT_OPTIONS = {
     "max_iter": 300,
     "print_level": 0,
     "sb": "yes",
+}
+
+#: IPOPT options added when a solve starts from a :class:`Plan` (its point and
+#: multipliers): start at the given point with a small barrier parameter.
+WARM_START_OPTIONS = {
+    "warm_start_init_point": "yes",
+    "mu_init": 1e-5,
+    "warm_start_bound_push": 1e-6,
+    "warm_start_mult_bound_push": 1e-6,
 }
 
 
@@ -203,7 +214,12 @@ class Plan:
         Slacks of every constraint row (``row_names``), tightened by the tubes and
         without them, at every grid time (``t_0`` included); >= 0 means satisfied.
     multipliers : array
-        IPOPT's constraint multipliers.
+        IPOPT's constraint multipliers (a warm start from this plan uses them).
+    tube_offsets : array ``(N, rows)``
+        The fine-grid repair offsets the plan was solved with (per ``t_1..t_N`` and
+        row, in the row's unit; zeros without repair, see the module docstring).
+    repair_rounds : int
+        Re-solves of the fine-grid repair.
     """
 
     robust: bool
@@ -222,6 +238,8 @@ class Plan:
     nominal_margins: np.ndarray
     row_names: tuple
     multipliers: np.ndarray = field(repr=False, default=None)
+    tube_offsets: np.ndarray = field(repr=False, default=None)
+    repair_rounds: int = 0
 
     @property
     def coefficients(self) -> np.ndarray:
@@ -255,7 +273,7 @@ class Plan:
             "nominal_margin": self.nominal_margin, "binding_row": row, "binding_time_s": time_s,
             "max_output_tubes": [float(a.max()) for a in self.output_tubes],
             "max_input_tubes": self.input_tubes.max(axis=0).tolist(),
-            "coefficients": self.coefficients.tolist(),
+            "coefficients": self.coefficients.tolist(), "repair_rounds": self.repair_rounds,
         }
 
 
@@ -281,6 +299,16 @@ class RobustTrajectoryProblem:
     n_steps : int
         Number of steps ``N``; the horizon ``N dt`` may exceed the reference's duration
         (the reference then holds at ``goal``).
+    sensitivity_stride : int, keyword-only
+        The sensitivities behind the tubes are propagated with the step
+        ``sensitivity_stride * dt`` (a divisor of ``n_steps``; default 1, the grid
+        itself) and interpolated onto the grid, with the fine-grid repair of the module
+        docstring.
+    threads : int, keyword-only
+        Threads for the constraint Jacobian (the largest divisor of the number of free
+        coefficients not above it; default: the cores, at most 4). 1 uses CasADi's own.
+    max_repair_rounds : int, keyword-only
+        Most re-solves of the fine-grid repair (default 4).
 
     Notes
     -----
@@ -289,7 +317,9 @@ class RobustTrajectoryProblem:
     """
 
     def __init__(self, system: ClosedLoopSystem, reference: PolynomialReference, p_nominal, q0,
-                 uncertainty: Uncertainty, dt: float = 0.01, n_steps: int = 200):
+                 uncertainty: Uncertainty, dt: float = 0.01, n_steps: int = 200, *,
+                 sensitivity_stride: int = 1, threads: int | None = None,
+                 max_repair_rounds: int = 4):
         if not isinstance(system, ClosedLoopSystem):
             raise TypeError(f"system must be a ClosedLoopSystem, got {type(system).__name__}")
         if not isinstance(reference, PolynomialReference):
@@ -318,6 +348,12 @@ class RobustTrajectoryProblem:
         self.q0 = as_vector("q0", q0, system.n_q)
         self.dt = as_positive_float("dt", dt)
         self.n_steps = as_count("n_steps", n_steps)
+        self.sensitivity_stride = as_count("sensitivity_stride", sensitivity_stride)
+        if self.n_steps % self.sensitivity_stride:
+            raise ValueError(f"sensitivity_stride = {self.sensitivity_stride} must divide "
+                             f"n_steps = {self.n_steps}")
+        self.threads = None if threads is None else as_count("threads", threads)
+        self.max_repair_rounds = as_count("max_repair_rounds", max_repair_rounds, minimum=0)
         weights = uncertainty.semi_axes**2
         if not uncertainty.include_initial_state:
             weights[system.n_p:] = 0.0
@@ -328,6 +364,8 @@ class RobustTrajectoryProblem:
         self._outputs: list[_OutputConstraint] = []
         self._inputs: _Bounds | None = None
         self._solvers: dict = {}
+        self._graphs: dict = {}
+        self._counters: dict = {}
 
     # ------------------------------------------------------------------ building
     def minimise(self, running_cost: Callable) -> "RobustTrajectoryProblem":
@@ -344,6 +382,7 @@ class RobustTrajectoryProblem:
             raise TypeError("running_cost must return a CasADi scalar")
         self._running_cost = ca.Function("running_cost", [q, u, p], [ca.SX(value)])
         self._solvers.clear()
+        self._graphs.clear()
         return self
 
     def output_constraint(self, f_y: Callable, lower=None, upper=None, *, epsilon: float = 1e-6,
@@ -366,6 +405,7 @@ class RobustTrajectoryProblem:
                          [f"{label}[{i}]" for i in range(n_y)], scale)
         self._outputs.append(_OutputConstraint(f_y, derivatives, bounds))
         self._solvers.clear()
+        self._graphs.clear()
         return self
 
     def input_constraint(self, lower=None, upper=None, *,
@@ -377,6 +417,7 @@ class RobustTrajectoryProblem:
         self._inputs = _bounds("input_constraint", lower, upper, self.system.n_u, epsilon,
                                self.system.input_names, scale)
         self._solvers.clear()
+        self._graphs.clear()
         return self
 
     @property
@@ -406,17 +447,19 @@ class RobustTrajectoryProblem:
     # ------------------------------------------------------------------ the NLP
     @cached_property
     def _kept_functions(self):
-        """``step(x, S, rr) -> (x+, S+)`` and ``inputs(x, S, r) -> (u, dU)`` on the kept
-        columns of ``S`` (the others structural zeros), at ``p_nominal`` and ``dt``."""
+        """``step(x, S, rr) -> (x+, S+)`` (RK4 step ``stride * dt``) and ``inputs(x, S, r)
+        -> (u, dU)`` on the kept columns of ``S`` (the others structural zeros), at
+        ``p_nominal``."""
         system, m = self.system, self.columns.size
         embed = ca.DM.eye(system.n_gamma)[self.columns.tolist(), :]  # sparse (m, n_gamma)
+        step_dt = self.sensitivity_stride * self.dt
         for kind in (ca.SX, ca.MX):
             x, S = kind.sym("x", system.n_x), kind.sym("S", system.n_x, m)
             rr, r = kind.sym("rr", 3 * system.n_r), kind.sym("r", system.n_r)
             full = ca.mtimes(S, embed)
             try:
                 x_next, S_next = system.sensitivity_step_function(x, full, rr, self.p_nominal,
-                                                                  self.dt)
+                                                                  step_dt)
                 u, dU = system.input_function(x, full, r, self.p_nominal)
             except (NotImplementedError, RuntimeError, TypeError):
                 if kind is ca.MX:
@@ -427,130 +470,297 @@ class RobustTrajectoryProblem:
                     ca.Function("kept_inputs", [x, S, r], [u, dU[:, kept]]))
         raise AssertionError("unreachable")
 
-    def _rows_function(self, robust: bool) -> ca.Function:
-        """``(x, S, r) -> slacks`` at one grid time: every constraint row, tightened by
-        the smoothed tubes when ``robust`` (``S`` the kept columns, or empty)."""
-        system, m = self.system, self.columns.size if robust else 0
+    def _groups(self) -> list[_Bounds]:
+        return [c.bounds for c in self._outputs] + ([self._inputs] if self._inputs else [])
+
+    def _row_matrices(self):
+        """``(A, b, E)``: at one time the slacks without tubes are ``A s + b`` and the
+        tube of each row is ``E alpha``, ``s`` the stacked signals (every output, then
+        ``u``) and ``alpha`` their radii (``E = |A|``)."""
+        groups, offset, blocks, constants = self._groups(), 0, [], []
+        size = sum(b.lower.size for b in groups)
+        for bounds in groups:
+            for sign, values in ((1.0, bounds.lower), (-1.0, bounds.upper)):
+                for i in np.flatnonzero(np.isfinite(values)):
+                    row = np.zeros(size)
+                    row[offset + i] = sign
+                    blocks.append(row)
+                    constants.append(-sign * values[i])
+            offset += bounds.lower.size
+        A = np.array(blocks).reshape(-1, size)
+        return A, np.array(constants), np.abs(A)
+
+    def _signal_function(self) -> ca.Function:
+        """``signals(x, r) -> s``: every output, then ``u``, at one time (nominal)."""
+        system = self.system
         kind = ca.SX if system._kind is ca.SX else ca.MX  # the closed loop's own symbols
+        x, r = kind.sym("x", system.n_x), kind.sym("r", system.n_r)
+        q, p = x[: system.n_q], ca.DM(self.p_nominal)
+        values = [constraint.derivatives(q, p)[0] for constraint in self._outputs]
+        if self._inputs is not None:
+            values.append(system.control_law(x, r, p))
+        return ca.Function("signals", [x, r], [ca.vertcat(*values)])
+
+    def _tube_functions(self) -> tuple[ca.Function, ca.Function]:
+        """``sensitivities(x, S, r) -> G``, the output sensitivities at one time (``vec``
+        of :math:`[\\Pi_y\\ \\Psi_y]` per output, eqs. 6, 27, then of
+        :math:`[\\Theta\\ \\Phi]`, eqs. 5, 10; ``S`` the kept columns), and ``radii(G)
+        -> alpha``, :func:`smooth_tube_radius` of each signal."""
+        system, m = self.system, self.columns.size
+        kind = ca.SX if system._kind is ca.SX else ca.MX
         x, S, r = kind.sym("x", system.n_x), kind.sym("S", system.n_x, m), kind.sym("r", system.n_r)
         q, p = x[: system.n_q], ca.DM(self.p_nominal)
-        n_kept_p = int(np.sum(self.columns < system.n_p)) if robust else 0
-        rows = []
+        n_kept_p = int(np.sum(self.columns < system.n_p))
+        sensitivities, sizes = [], []
         for constraint in self._outputs:
             y, dy_dq, dy_dp = constraint.derivatives(q, p)
-            if robust:
-                direct = ca.horzcat(dy_dp[:, self.columns[:n_kept_p].tolist()],
-                                    kind.zeros(y.numel(), m - n_kept_p))
-                G = ca.mtimes(dy_dq, S[: system.n_q, :]) + direct  # eqs. (6, 27)
-                alpha = smooth_tube_radius(G, self._weights, constraint.bounds.epsilon)
-            else:
-                alpha = ca.DM.zeros(y.numel(), 1)
-            rows += constraint.bounds.slacks(y, alpha)
+            direct = ca.horzcat(dy_dp[:, self.columns[:n_kept_p].tolist()],
+                                kind.zeros(y.numel(), m - n_kept_p))
+            sensitivities.append(ca.vec(ca.mtimes(dy_dq, S[: system.n_q, :]) + direct))
+            sizes.append((y.numel(), constraint.bounds.epsilon))
         if self._inputs is not None:
-            if robust:
-                _, inputs = self._kept_functions
-                u, dU = inputs(x, S, r)                          # [Theta Phi], eqs. (5, 10)
-                alpha = smooth_tube_radius(dU, self._weights, self._inputs.epsilon)
-            else:
-                u, alpha = system.control_law(x, r, p), ca.DM.zeros(system.n_u, 1)
-            rows += self._inputs.slacks(u, alpha)
-        return ca.Function("constraint_rows", [x, S, r], [ca.vertcat(*rows)])
+            _, inputs = self._kept_functions
+            sensitivities.append(ca.vec(inputs(x, S, r)[1]))
+            sizes.append((system.n_u, self._inputs.epsilon))
+        G = ca.SX.sym("G", sum(n * m for n, _ in sizes))
+        radii, offset = [], 0
+        for n, epsilon in sizes:
+            radii.append(smooth_tube_radius(ca.reshape(G[offset: offset + n * m], n, m),
+                                            self._weights, epsilon))
+            offset += n * m
+        return (ca.Function("output_sensitivities", [x, S, r], [ca.vertcat(*sensitivities)]),
+                ca.Function("tube_radii", [G], [ca.vertcat(*radii)]))
 
-    def _graph(self, robust: bool):
-        """``(z, cost, g, rows at t_0)``: the NLP as CasADi graphs of ``z = vec c``."""
+    def _graph(self, robust: bool) -> dict:
+        """The NLP as CasADi graphs of ``z = vec c`` and the repair offsets: ``z``,
+        ``offsets`` (rows x N), ``cost``, ``g`` (slacks minus offsets at ``t_1..t_N``),
+        ``initial`` (the slacks at ``t_0``) and ``radii`` (each row's tube at ``t_1..t_N``)."""
         system, N, dt, ref = self.system, self.n_steps, self.dt, self.reference
         t, c = ca.SX.sym("t"), ca.SX.sym("c", ref.n * ref.n_free)
         reference = ca.Function("reference", [t, c], [ref.with_coefficients(c)(t)])
         z = ca.MX.sym("c", ref.n * ref.n_free)
-        grid, mid = stage_times(dt, N)
-        r_grid = reference.map(N + 1)(ca.DM(grid).T, z)
-        RR = ca.vertcat(r_grid[:, :N], reference.map(N)(ca.DM(mid).T, z), r_grid[:, 1:])
+
+        def stages(step: float, n: int):
+            grid, mid = stage_times(step, n)
+            on_grid = reference.map(n + 1)(ca.DM(grid).T, z)
+            return on_grid, ca.vertcat(on_grid[:, :n], reference.map(n)(ca.DM(mid).T, z),
+                                       on_grid[:, 1:])
+
         x0 = np.concatenate([self.q0, np.zeros(system.n_xi)])
+        r_grid, RR = stages(dt, N)
+        stride, (A, b, E) = self.sensitivity_stride, self._row_matrices()
+        X = None
+        alpha = ca.DM.zeros(E.shape[1], N + 1)
         if robust:
             step, _ = self._kept_functions
+            sensitivities, radius = self._tube_functions()
             S0 = np.zeros((system.n_x, system.n_gamma))
             S0[: system.n_q, system.n_p:] = np.eye(system.n_q)
             S0 = ca.DM(S0[:, self.columns])
-            X, S = step.mapaccum("propagate_kept", N, 2)(x0, S0, RR)
-            S = ca.horzcat(S0, S)
-        else:
-            X = system.step_function.mapaccum("simulate", N)(x0, RR, self.p_nominal,
-                                                             self.p_nominal, dt)
-            S = ca.DM.zeros(system.n_x, 0)
-        X = ca.horzcat(x0, X)
-        rows = self._rows_function(robust).map(N + 1)(X, S, r_grid)
+            n_s = N // stride
+            r_s, RR_s = (r_grid, RR) if stride == 1 else stages(stride * dt, n_s)
+            X_s, S = step.mapaccum("propagate_kept", n_s, 2)(x0, S0, RR_s)
+            X_s, S = ca.horzcat(x0, X_s), ca.horzcat(S0, S)
+            G = sensitivities.map(n_s + 1)(X_s, S, r_s)
+            if stride == 1:
+                X = X_s
+            else:  # onto the constraint grid (the module docstring)
+                G = ca.mtimes(G, ca.DM(_interpolation(n_s, N)))
+            alpha = radius.map(N + 1)(G)
+        if X is None:
+            X = ca.horzcat(x0, system.step_function.mapaccum("simulate", N)(
+                x0, RR, self.p_nominal, self.p_nominal, dt))
+        values = self._signal_function().map(N + 1)(X, r_grid)
+        slacks = ca.mtimes(ca.DM(A), values) + ca.repmat(ca.DM(b), 1, N + 1)
+        radii = ca.mtimes(ca.DM(E), alpha)
+        offsets = ca.MX.sym("tube_offsets", A.shape[0] * N)  # (rows, N), column-major
         if self._running_cost is None:
             cost = ca.MX(0.0)
         else:
             u = system.control_law.map(N + 1)(X, r_grid, self.p_nominal)
             ell = self._running_cost.map(N + 1)(X[: system.n_q, :], u, self.p_nominal)
             cost = dt * (ca.sum2(ell) - 0.5 * (ell[0] + ell[N]))
-        return z, cost, ca.vec(rows[:, 1:]), rows[:, 0]
+        tight = slacks - radii
+        return dict(z=z, offsets=offsets, cost=cost,
+                    g=ca.vec(tight[:, 1:] - ca.reshape(offsets, A.shape[0], N)),
+                    initial=tight[:, 0], radii=radii[:, 1:])
 
-    def constraint_function(self, robust: bool = True) -> ca.Function:
-        """``c -> g``: the NLP's constraint slacks ``g >= 0``, grid-major over
+    def _nlp(self, robust: bool) -> dict:
+        """:meth:`_graph`, built once per ``robust`` (until the problem changes)."""
+        if robust not in self._graphs:
+            if not self.row_names:
+                raise ValueError("the problem has no constraints: add output_constraint(...) "
+                                 "or input_constraint(...)")
+            graph = self._graph(robust)
+            graph["radii_function"] = ca.Function("nlp_radii", [graph["z"]], [graph["radii"]])
+            self._graphs[robust] = graph
+        return self._graphs[robust]
+
+    def _check_start(self, robust: bool) -> None:
+        """The rows at ``t_0``, which no plan can change: a ``ValueError`` naming the
+        first violated one."""
+        graph = self._nlp(robust)
+        at_start = np.array(ca.Function("initial_rows", [graph["z"]], [graph["initial"]])(
+            self._coefficient_vector(None))).reshape(-1)
+        if np.any(at_start < 0):
+            i = int(np.argmin(at_start))
+            raise ValueError(f"constraint {self.row_names[i]!r} is violated at t = 0 (slack "
+                             f"{at_start[i]:.4g}{' with the tube' if robust else ''}), where "
+                             "no plan can change it: move q0 or the bound, or reduce the "
+                             "initial-state uncertainty")
+
+    def constraint_function(self, robust: bool = True, *, offsets: bool = False) -> ca.Function:
+        """``c -> g``: the NLP's constraint slacks ``g >= 0`` (unscaled), grid-major over
         ``t_1 .. t_N`` (at each time the rows of :attr:`row_names`), ``c`` the free
-        coefficients flattened coordinate-major. Differentiable (exact RK4 derivatives)."""
-        z, _, g, _ = self._graph(bool(robust))
-        return ca.Function("constraints", [z], [g], ["c"], ["g"])
+        coefficients flattened coordinate-major. Differentiable (exact RK4 derivatives).
+        With ``offsets=True``: ``(c, offsets (rows, N)) -> g`` with the fine-grid repair
+        offsets subtracted (see the module docstring)."""
+        graph = self._nlp(bool(robust))
+        tightened = ca.Function("tightened_constraints", [graph["z"], graph["offsets"]],
+                                [graph["g"]], ["c", "tube_offsets"], ["g"])
+        if offsets:
+            return tightened
+        z = graph["z"]
+        return ca.Function("constraints", [z], [tightened(z, 0.0)], ["c"], ["g"])
 
     def objective_function(self) -> ca.Function:
         """``c -> cost``: the integrated running cost (unscaled)."""
-        z, cost, _, _ = self._graph(False)
-        return ca.Function("objective", [z], [cost], ["c"], ["cost"])
+        graph = self._nlp(False)
+        return ca.Function("objective", [graph["z"]], [graph["cost"]], ["c"], ["cost"])
+
+    def _jacobian_threads(self) -> int:
+        n_z = self.reference.n * self.reference.n_free
+        cores = min(os.cpu_count() or 1, 4) if self.threads is None else self.threads
+        return max(n for n in range(1, cores + 1) if n_z % n == 0)
+
+    def _threaded_jacobian(self, z, p, g, threads: int) -> ca.Function:
+        """``(x, p) -> (g, dg/dx)`` with the forward directions split over ``threads``
+        threads (CasADi ``map`` in ``thread`` mode): the numbers of CasADi's own Jacobian,
+        about ``threads`` times faster on as many cores."""
+        n_z = z.numel()
+        seeds = ca.MX.sym("seeds", n_z, n_z // threads)
+        directions = ca.Function("constraint_directions", [z, p, seeds], [ca.jtimes(g, z, seeds)])
+        jacobian = directions.map(threads, "thread", threads)(z, p, ca.DM.eye(n_z))
+        return ca.Function("nlp_jac_g", [z, p], [g, jacobian], ["x", "p"], ["g", "jac_g_x"])
 
     def _solver(self, robust: bool, options: dict):
         key = (robust, repr(sorted(options.items())))
         if key not in self._solvers:
             began = time.perf_counter()
-            z, cost, g, initial = self._graph(robust)
-            if not self.row_names:
-                raise ValueError("the problem has no constraints: add output_constraint(...) "
-                                 "or input_constraint(...)")
+            graph = self._nlp(robust)
+            z, offsets = graph["z"], graph["offsets"]
+            self._check_start(robust)
             guess = self._coefficient_vector(None)
-            at_start = np.array(ca.Function("initial_rows", [z], [initial])(guess)).reshape(-1)
-            if np.any(at_start < 0):
-                i = int(np.argmin(at_start))
-                raise ValueError(f"constraint {self.row_names[i]!r} is violated at t = 0 (slack "
-                                 f"{at_start[i]:.4g}{' with the tube' if robust else ''}), where "
-                                 "no plan can change it: move q0 or the bound, or reduce the "
-                                 "initial-state uncertainty")
-            scale = abs(float(ca.Function("cost", [z], [cost])(guess)))
-            objective = cost / scale if scale > 0 else cost
-            row_scales = np.tile(1.0 / self._row_scales(), self.n_steps)
+            scale = abs(float(ca.Function("cost", [z], [graph["cost"]])(guess)))
+            objective = graph["cost"] / scale if scale > 0 else graph["cost"]
+            row_scales = ca.DM(np.tile(1.0 / self._row_scales(), self.n_steps))
+            g = graph["g"] * row_scales
+            settings = {"ipopt": options, "print_time": False,
+                        "iteration_callback": self._iterations(z.numel(), g.numel(),
+                                                               offsets.numel())}
+            threads = self._jacobian_threads()
+            if threads > 1:
+                settings["jac_g"] = self._threaded_jacobian(z, offsets, g, threads)
             solver = ca.nlpsol(f"robust_plan_{'robust' if robust else 'nominal'}", "ipopt",
-                               {"x": z, "f": objective, "g": g * ca.DM(row_scales)},
-                               {"ipopt": options, "print_time": False})
+                               {"x": z, "f": objective, "g": g, "p": offsets}, settings)
             self._solvers[key] = (solver, time.perf_counter() - began)
         return self._solvers[key]
 
+    def _built(self, robust: bool, options: dict):
+        """``(solver, setup_s)``; ``setup_s`` is 0 when the solver was built before."""
+        fresh = (robust, repr(sorted(options.items()))) not in self._solvers
+        solver, setup_s = self._solver(robust, options)
+        return solver, setup_s if fresh else 0.0
+
+    def _iterations(self, n_x: int, n_g: int, n_p: int) -> "_IterationCounter":
+        key = (n_x, n_g, n_p)
+        if key not in self._counters:
+            self._counters[key] = _IterationCounter(n_x, n_g, n_p)
+        return self._counters[key]
+
     # ------------------------------------------------------------------ solving
-    def solve(self, robust: bool = True, start=None, options: dict | None = None) -> Plan:
+    def solve(self, robust: bool = True, start=None, options: dict | None = None, *,
+              advance: Callable[[], None] | None = None) -> Plan:
         """Solve the robust (``robust=True``) or the nominal TO with IPOPT.
 
         ``start``: a :class:`Plan` or free coefficients (``(n, n_free)`` or flat) as the
-        initial guess (default: the reference's coefficients). ``options``: IPOPT
-        options merged over :data:`DEFAULT_OPTIONS`. The solver is built on the first
-        call for each ``robust`` and options and reused (``Plan.setup_s`` is 0 then).
+        initial guess (default: the reference's coefficients). A Plan also hands over
+        its constraint multipliers, and IPOPT then starts warm (:data:`WARM_START_OPTIONS`).
+        ``options``: IPOPT options merged over :data:`DEFAULT_OPTIONS`. The solver is
+        built on the first call for each ``robust``, warm or cold start and options, and
+        reused (``Plan.setup_s`` is 0 then). ``advance()`` is called once per IPOPT
+        iteration (a progress bar ends at :attr:`Plan.iterations`).
+
+        With ``sensitivity_stride > 1`` and ``robust``, the solution is checked on the
+        grid with the tubes of the full propagation and repaired where the interpolated
+        tubes fell short (the module docstring): ``Plan.repair_rounds`` re-solves, each
+        warm; ``iterations`` and ``solve_time_s`` count all of them.
         """
         if not isinstance(robust, (bool, np.bool_)):
             raise TypeError(f"robust must be True or False, got {robust!r}")
         if options is not None and not isinstance(options, dict):
             raise TypeError(f"options must be a dict of IPOPT options, got {type(options).__name__}")
+        robust = bool(robust)
         guess = self._coefficient_vector(start)
-        merged = dict(DEFAULT_OPTIONS, **(options or {}))
-        fresh = (bool(robust), repr(sorted(merged.items()))) not in self._solvers
-        solver, setup_s = self._solver(bool(robust), merged)
+        rows = len(self.row_names)
+        multipliers = None
+        if isinstance(start, Plan) and start.multipliers is not None \
+                and start.multipliers.size == rows * self.n_steps:
+            multipliers = start.multipliers
+        cold = dict(DEFAULT_OPTIONS, **(options or {}))
+        warm = dict(cold, **WARM_START_OPTIONS, **(options or {}))
+        solver, setup_s = self._built(robust, warm if multipliers is not None else cold)
         began = time.perf_counter()
-        result = solver(x0=guess, lbg=0.0, ubg=np.inf)
+        repairing = robust and self.sensitivity_stride > 1
+        offsets = (self._check_grid(guess)[0] if repairing
+                   else np.zeros((rows, self.n_steps)))
+        counter = self._iterations(guess.size, rows * self.n_steps, rows * self.n_steps)
+        counter.advance = advance or (lambda: None)
+        result, stats = self._run(solver, guess, multipliers, offsets, counter)
+        iterations, rounds, building = int(stats["iter_count"]), 0, 0.0
+        while repairing and rounds < self.max_repair_rounds:
+            c = np.array(result["x"]).reshape(-1)
+            shortfall, short = self._check_grid(c)
+            if not short:
+                break
+            offsets = np.maximum(offsets, shortfall)
+            solver, extra = self._built(robust, warm)
+            building += extra
+            result, stats = self._run(solver, c, np.array(result["lam_g"]).reshape(-1), offsets,
+                                      counter)
+            iterations, rounds = iterations + int(stats["iter_count"]), rounds + 1
         elapsed = time.perf_counter() - began
-        stats = solver.stats()
         reference = self.reference.with_coefficients(np.array(result["x"]).reshape(-1))
         evaluation = self.evaluate(reference)
-        return Plan(robust=bool(robust), reference=reference, converged=bool(stats["success"]),
-                    status=str(stats["return_status"]), iterations=int(stats["iter_count"]),
-                    solve_time_s=elapsed, setup_s=setup_s if fresh else 0.0,
-                    multipliers=np.array(result["lam_g"]).reshape(-1), **evaluation)
+        return Plan(robust=robust, reference=reference, converged=bool(stats["success"]),
+                    status=str(stats["return_status"]), iterations=iterations,
+                    solve_time_s=elapsed - building, setup_s=setup_s + building,
+                    multipliers=np.array(result["lam_g"]).reshape(-1),
+                    tube_offsets=offsets.T.copy(), repair_rounds=rounds, **evaluation)
+
+    @staticmethod
+    def _run(solver, start, multipliers, offsets, counter):
+        arguments = dict(x0=start, lbg=0.0, ubg=np.inf, p=offsets.reshape(-1, order="F"))
+        if multipliers is not None:
+            arguments["lam_g0"] = multipliers
+        counter.started = False
+        result = solver(**arguments)
+        return result, solver.stats()
+
+    def _check_grid(self, c) -> tuple[np.ndarray, bool]:
+        """``(shortfall, short)`` at ``c``: how much the NLP's (interpolated) radii fall
+        short of each row's tube from the full propagation on the grid (``(rows, N)`` at
+        ``t_1..t_N``, >= 0; 0 where the interpolation over-estimates; with the NLP's
+        epsilon), and whether a slack with the grid's tubes falls below zero by more
+        than a tenth of its row's epsilon."""
+        evaluation = self.evaluate(c)
+        loose, tight = evaluation["nominal_margins"][1:].T, evaluation["margins"][1:].T
+        epsilon = np.concatenate([np.full(b.row_count(), b.epsilon)
+                                  for b in self._groups()])[:, None]
+        fine = np.hypot(loose - tight, epsilon)
+        radii = self._nlp(True)["radii_function"]
+        return (np.maximum(fine - np.array(radii(c)), 0.0),
+                bool(np.any(loose - fine < -0.1 * epsilon)))
 
     def evaluate(self, reference) -> dict:
         """Propagate ``reference`` (a PolynomialReference or free coefficients) and evaluate
@@ -582,3 +792,53 @@ class RobustTrajectoryProblem:
         return dict(cost=cost, trajectory=trajectory, outputs=tuple(outputs),
                     output_tubes=tuple(tubes), input_tubes=input_tubes, margins=stack(tight),
                     nominal_margins=stack(loose), row_names=self.row_names)
+
+
+def _interpolation(n_coarse: int, n_fine: int) -> np.ndarray:
+    """``(n_coarse+1, n_fine+1)`` weights of linear interpolation from a coarse uniform grid
+    to a fine one with the same ends (``n_fine`` a multiple of ``n_coarse``)."""
+    ratio = n_fine // n_coarse
+    weights = np.zeros((n_coarse + 1, n_fine + 1))
+    fine = np.arange(n_fine + 1)
+    below, fraction = np.minimum(fine // ratio, n_coarse - 1), (fine % ratio) / ratio
+    fraction[-1] = 1.0
+    weights[below, fine] = 1.0 - fraction
+    weights[below + 1, fine] += fraction
+    return weights
+
+
+class _IterationCounter(ca.Callback):
+    """IPOPT's ``iteration_callback``: calls :attr:`advance` once per iteration after the
+    starting point, so a solve advances by ``iter_count`` (a progress bar); it never
+    stops the solver."""
+
+    def __init__(self, n_x: int, n_g: int, n_p: int):
+        ca.Callback.__init__(self)
+        self.n_x, self.n_g, self.n_p = n_x, n_g, n_p
+        self.advance = lambda: None
+        self.started = False
+        self.construct("ipopt_iterations", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        sizes = {"f": 1, "x": self.n_x, "lam_x": self.n_x, "g": self.n_g, "lam_g": self.n_g,
+                 "lam_p": self.n_p}
+        size = sizes.get(ca.nlpsol_out(i), 0)
+        return ca.Sparsity.dense(size, 1) if size else ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        if self.started:  # IPOPT calls it for the starting point (iteration 0) too
+            self.advance()
+        self.started = True
+        return [0]

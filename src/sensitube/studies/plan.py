@@ -1,20 +1,24 @@
-r"""Robust trajectory optimisation with sensitivity tubes (paper Sect. VI, eqs. 25-27).
+r"""The Tilthex plan of ``sensitube plan`` (paper Sect. VI, eqs. 25-27, Fig. 5).
 
 The problem
 -----------
 The Tilthex flies a rest-to-rest full-pose reference from ``start`` to ``goal`` in
-``T`` seconds, each DoF (x, y, z, roll, pitch, yaw) a 7th-order polynomial. The six
-boundary conditions per DoF of problem (25) (pose, zero velocity and zero acceleration
-at both ends) are eliminated exactly by :func:`sensitube.robots.tilthex.reference.rest_to_rest`, so
-the decision variables are its 12 free coefficients ``c`` (two per DoF, in m or rad)
-and every iterate meets the boundary conditions. Along the nominal closed loop
-:math:`(q, u)(t_k)` of that reference (controller and plant at the nominal parameters),
+``T`` seconds, each DoF (x, y, z, roll, pitch, yaw) a 7th-order polynomial: a
+:class:`~sensitube.PolynomialReference` (``order=7, n_free=2``, the basis of
+:func:`sensitube.robots.tilthex.reference.rest_to_rest`) whose ``output=``
+(:func:`pose_reference`) turns roll-pitch-yaw into the controller's 18-entry
+reference. The boundary conditions of problem (25) are met by every iterate; the 12
+free coefficients (two per DoF, in m or rad) are the decision variables.
+
+The plan is one instance of :class:`~sensitube.RobustTrajectoryProblem`
+(:func:`trajectory_problem`), along the nominal closed loop :math:`(q, u)(t_k)`
+(controller and plant at the nominal parameters):
 
 .. math::
 
-    \min_c\ E(c) = \sum_{k=0}^{N} w_k\, \Delta t \sum_{i=1}^{6} k_{\tau,i}\,
-    \omega_{p_i}^3(t_k) \qquad (\omega_{p_i}^3 = u_i^{3/2},\ w_0 = w_N = \tfrac12,\
-    w_k = 1 \text{ otherwise})
+    \min_c\ E(c) = \sum_{k=0}^{N} w_k\, \Delta t\, P(u_k), \qquad
+    P(u) = \sum_{i=1}^{6} k_{\tau,i}\, \omega_{p_i}^3 = \sum_i k_{\tau,i}\, u_i^{3/2}
+    \quad (:func:`propeller_power`)
 
     \text{s.t.}\quad u_{\min} \le u_i(t_k) - \alpha_{u_i}(t_k), \qquad
     u_i(t_k) + \alpha_{u_i}(t_k) \le u_{\max},
@@ -22,152 +26,69 @@ and every iterate meets the boundary conditions. Along the nominal closed loop
     d_{p_i}(t_k) - \alpha_{d_{p_i}}(t_k) \ge r_{obs} + r_{props}
     \quad (\text{eqs. 26-27}), \qquad k = 1, \dots, N,\ i = 1, \dots, 6,
 
-with :math:`d_{p_i} = \|p + R\, p_i - p_{obs}\|` the distance of propeller ``i`` to the
-obstacle centre. :math:`E` is the paper's power sum integrated in time (trapezoidal
-rule), an energy in joules that does not depend on the grid. At :math:`t_0` the
-state, the reference and the sensitivities are fixed by the boundary conditions, so
-those constraints do not depend on ``c``; :class:`TrajectoryOptimisation` checks them
-once and leaves them out of the NLP.
+with :math:`d_{p_i} = \|p + R\, p_i - p_{obs}\|` the distance of the robot's body point
+``i`` (:func:`sensitube.robots.tilthex.propeller_positions`) to the obstacle centre
+(:func:`propeller_distances`); :math:`E` is the paper's power sum integrated in time
+(trapezoidal rule), an energy in joules. The nominal TO (Fig. 5b) is the same problem
+solved with ``robust=False``.
 
-Tubes (eqs. 17, 27)
--------------------
-:math:`\Gamma_{d_i} = (\partial d_{p_i}/\partial q)\,\Gamma` (eq. 27); the propeller
-positions depend on ``q`` only (the arm geometry is not among the uncertain
-parameters), so there is no :math:`\partial d/\partial p` term. The input sensitivity
-is :math:`[\Theta\ \Phi]` of :meth:`ClosedLoopSystem.input_function`. Radii are eq. (17),
-made differentiable where the sensitivity vanishes:
-
-.. math::
-
-    \alpha = \sqrt{G W G^T + \varepsilon^2}, \qquad 0 \le \alpha - \alpha_{(17)} \le \varepsilon,
-
-with :math:`\varepsilon` = 1 µm for distances and 1 rad²/s² for inputs
-(:class:`TubeConstraints`), so the tightening is never smaller than eq. (17).
-
-Only the uncertain quantities with a non-zero bound matter (:math:`W_{jj} = 0`
-otherwise). The planner keeps those columns of :math:`S = \partial x/\partial\gamma`
-alone: it evaluates the engine's ``sensitivity_step_function`` and ``input_function``
-symbolically (``casadi.SX``) with the other columns set to structural zeros, which
-CasADi prunes, giving the exact RK4 sensitivities of the kept columns at a fraction of
-the cost (10 of 46 columns for the experiment set). When the engine functions cannot
-be called with ``SX`` (e.g. compiled), it falls back to the full ``MX`` evaluation.
-
-Two grids and the fine-grid repair
-----------------------------------
-The nominal closed loop and all constraints live on the grid ``dt`` (default 0.01 s,
-the grid of the verification and of the Monte Carlo runs): between grid points a
-grazing distance dips by up to :math:`\tfrac{h^2}{8}\max|\ddot d|`, about 0.3 mm for
-h = 0.03 s at this speed, so the constraints must be on the fine grid. The
-sensitivities, the expensive part (a ``24 x 10`` matrix per step against the state's
-24), are propagated with the coarser step ``sensitivity_dt`` (default 0.03 s); the
-output sensitivities :math:`[\Theta\ \Phi]` and :math:`\Gamma_d` (smooth in time,
-unlike the radii, which have a kink wherever a sensitivity crosses zero) are
-interpolated linearly onto the ``dt`` grid and the radii computed there.
-
-Linear interpolation of a smooth :math:`\Gamma_d` errs by up to
-:math:`\tfrac{h^2}{8}\max|\ddot\Gamma_d|` between nodes, so the interpolated radius
-:math:`\hat\alpha` can fall short of the fine-grid radius :math:`\alpha` of the full
-propagation (by about 30 µm against a 2.9 cm tube for the default problem), and a
-plan that meets :math:`d - \hat\alpha \ge r_{obs} + r_{props}` with equality would
-violate the fine-grid constraint by that much. :meth:`TrajectoryOptimisation.solve`
-removes this defect with constant offsets :math:`\delta \ge 0` per grid point and
-constraint (a parameter of the NLP, so no rebuild):
-
-.. math::
-
-    d_{p_i}(t_k) - \hat\alpha_{d_{p_i}}(t_k) - \delta_{d,ik} \ge r_{obs} + r_{props},
-    \qquad \delta \leftarrow \max\bigl(\delta,\ \alpha(c) - \hat\alpha(c)\bigr),
-
-(the same for the input rows). The offsets start at the shortfall at the initial
-guess; after each solve, the fine-grid tubes at the solution :math:`c` are computed
-from the full propagation, and where the fine-grid margin is below
-:math:`-10^{-7}` m (or :math:`-0.1` rad²/s²) the offsets are raised to the shortfall at
-``c`` and the problem is re-solved from ``c`` with a warm start. Since the shortfall is
-a smooth function of ``c`` and the re-solve moves ``c`` little, the fine-grid margin
-after a round is the change of the shortfall, second order; ``max_repair_rounds``
-(default 4) bounds the rounds, and from the nominal plan the default problem needs
-none after the initial offsets. The offsets never loosen a constraint (where the
-interpolation over-estimates they stay 0). :func:`evaluate_plan` recomputes every tube
-on the fine grid from the full propagation, and ``sensitube plan`` reports both margins
-and the rounds (``fine_grid_repair_rounds``, ``max_fine_grid_offset_m``).
-
-Derivatives and solver
-----------------------
-IPOPT (bundled with CasADi). First derivatives are exact: CasADi differentiates the
-objective and the constraints, tubes included, through the RK4 recursion of the
-closed loop and of its sensitivities (``mapaccum``; forward mode, one direction per
-free coefficient, the 12 directions split over the cores). The Hessian of the
-Lagrangian is IPOPT's limited-memory BFGS approximation
-(``hessian_approximation = limited-memory``) with a history of 30 pairs, more than the
-12 variables, so it is a full quasi-Newton Hessian. An exact Hessian needs second
-derivatives of the tubes, i.e. third derivatives of the closed loop through the whole
-propagation: tried on the 0.03 s grid it took 11 s to build and 3.9 s per evaluation
-(23 iterations, 104 s) against 0.3-0.5 s per Jacobian. Scaling: the objective is
-:math:`E/E_{hover}` (the energy of hovering for ``T``), input constraints are in units
-of :math:`u_{\max}` and distance constraints in units of 0.1 m, so everything IPOPT
-sees is O(1).
+Tubes, grids and solver
+-----------------------
+See :mod:`sensitube.planning.problem`: :math:`\Gamma_d = (\partial d/\partial q)\,\Gamma`
+(eq. 27; the arm geometry is not uncertain, so no :math:`\partial d/\partial p`),
+:math:`[\Theta\ \Phi]` for the inputs, radii of eq. (17) smoothed by
+:math:`\varepsilon` = 1 µm (distances) and 1 rad²/s² (inputs), only the columns of
+:math:`S` with a non-zero bound propagated (10 of 46 for the experiment set).
+The constraints live on the grid ``dt`` (0.01 s, that of the verification): between
+grid points a grazing distance dips by up to :math:`\tfrac{h^2}{8}\max|\ddot d|`, about
+0.3 mm for h = 0.03 s here. The sensitivities are propagated on the coarser
+``sensitivity_dt`` (0.03 s, ``sensitivity_stride = 3``), interpolated onto ``dt``,
+and the fine-grid repair leaves a fine-grid margin of at least :math:`-10^{-7}` m.
+IPOPT sees the energy divided by that of the straight line, the inputs in units of
+:math:`u_{\max}` and the distances in units of 0.1 m.
 """
 
 from __future__ import annotations
 
 import copy
-import os
 import time
-from dataclasses import dataclass, field
-from typing import ClassVar
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from ..core._checks import as_count, as_finite_array, as_positive_float, as_vector
-from ..robots.tilthex.reference import PoseReference, rest_to_rest
-from ..robots.tilthex import model as tilthex
-from ..core.system import ClosedLoopSystem, stage_times
-from ..core.trajectory import Trajectory, output_sensitivity
+from ..core._checks import as_positive_float, as_vector
+from ..core.system import ClosedLoopSystem
+from ..core.trajectory import Trajectory
 from ..core.uncertainty import Uncertainty
+from ..planning.polynomial import PolynomialReference
+from ..planning.problem import Plan, RobustTrajectoryProblem
+from ..robots.tilthex import model as tilthex
+from ..robots.tilthex.reference import body_rates_from_rpy
 
 __all__ = [
-    "DEFAULT_SOLVER_OPTIONS",
-    "N_FREE",
-    "NominalConstraints",
     "Obstacle",
-    "Plan",
     "PlanEvaluation",
     "PlanningProblem",
-    "TrajectoryOptimisation",
-    "TubeConstraints",
     "benchmark_solve",
-    "plan_views",
     "count_violations",
     "evaluate_plan",
     "perturbed_distances",
+    "plan_views",
+    "pose_reference",
     "problem_from",
     "propeller_distances",
+    "propeller_power",
     "run_plan",
     "steps_of",
+    "trajectory_problem",
     "uncertainty_from",
 ]
 
-#: Number of free coefficients of :func:`rest_to_rest` (2 per DoF).
-N_FREE = 12
 #: Units of the scaled distance constraints (m).
 _DISTANCE_SCALE = 0.1
 #: How far (m) a run may leave a distance tube before it counts as outside.
 _TUBE_TOLERANCE_M = 1e-5
-#: Fine-grid shortfalls the repair of :meth:`TrajectoryOptimisation.solve` leaves
-#: (m, rad^2/s^2): a tenth of the 1 µm and 1 rad^2/s^2 of the tube epsilons.
-_REPAIR_TOLERANCE_M = 1e-7
-_REPAIR_TOLERANCE_INPUT = 0.1
-
-#: IPOPT options used unless overridden (see the module docstring).
-DEFAULT_SOLVER_OPTIONS = {
-    "hessian_approximation": "limited-memory",
-    "limited_memory_max_history": 30,
-    "tol": 1e-5,
-    "acceptable_tol": 1e-4,
-    "constr_viol_tol": 1e-6,
-    "max_iter": 200,
-}
 
 
 # --------------------------------------------------------------------------- problem data
@@ -250,10 +171,12 @@ class PlanningProblem:
         """The robot at rest at ``start`` (18,)."""
         return tilthex.hover_state(self.start[:3], self.start[3:])
 
-    def reference(self, free=None) -> PoseReference:
-        """The rest-to-rest reference with free coefficients ``free`` (6, 2) (default 0:
-        the straight-line minimum-jerk profile)."""
-        return rest_to_rest(self.start, self.goal, self.duration, free)
+    def reference(self, free=None) -> PolynomialReference:
+        """The rest-to-rest reference (order 7, two free coefficients per DoF) with free
+        coefficients ``free`` (6, 2) (default 0: the straight-line minimum-jerk profile),
+        mapped to the controller's 18 entries by :func:`pose_reference`."""
+        return PolynomialReference(self.start, self.goal, self.duration, order=7, n_free=2,
+                                   coefficients=free, output=pose_reference)
 
 
 def steps_of(duration: float, dt: float, name: str = "dt") -> int:
@@ -283,491 +206,89 @@ def _distance_batch(states: np.ndarray, obstacle: Obstacle) -> np.ndarray:
     return values.reshape(lead + (6,))
 
 
-# --------------------------------------------------------------------------- strategies
-@dataclass(frozen=True)
-class NominalConstraints:
-    """The non-robust TO (Fig. 5b): the constraints of (25) on the nominal closed loop,
-    without tubes."""
-
-    name: ClassVar[str] = "nominal"
-
-    @property
-    def tubes(self) -> bool:
-        return False
-
-    def columns(self, n_gamma: int) -> np.ndarray:
-        """Columns of ``S`` the constraints need: none."""
-        return np.zeros(0, dtype=int)
+def steps_of(duration: float, dt: float, name: str = "dt") -> int:
+    """``duration / dt`` as a whole number of steps, or ``ValueError`` naming ``name``."""
+    n_steps = int(round(duration / dt))
+    if n_steps < 1 or abs(n_steps * dt - duration) > 1e-9 * duration:
+        raise ValueError(f"duration {duration} s must be a whole number of steps "
+                         f"{name} = {dt} s")
+    return n_steps
 
 
-@dataclass(frozen=True)
-class TubeConstraints:
-    r"""The robust TO (Fig. 5a): constraints tightened by the tubes of ``uncertainty``
-    (eqs. 17, 26, 27), in the layout of ``tilthex.make_system(residual_wrench=True)``
-    (28 parameters, 18 initial states).
-
-    ``epsilon_distance`` (m) and ``epsilon_input`` (rad²/s²) are the :math:`\varepsilon`
-    of :math:`\alpha = \sqrt{G W G^T + \varepsilon^2}`.
-    """
-
-    uncertainty: Uncertainty
-    epsilon_distance: float = 1e-6
-    epsilon_input: float = 1.0
-    name: ClassVar[str] = "robust"
-
-    def __post_init__(self):
-        if not isinstance(self.uncertainty, Uncertainty):
-            raise TypeError(f"uncertainty must be an Uncertainty, got "
-                            f"{type(self.uncertainty).__name__}")
-        for name in ("epsilon_distance", "epsilon_input"):
-            as_positive_float(name, getattr(self, name))
-
-    @property
-    def tubes(self) -> bool:
-        return True
-
-    def columns(self, n_gamma: int) -> np.ndarray:
-        """Columns of ``S`` with a non-zero bound (the only ones that reach a tube)."""
-        semi_axes = self.uncertainty.semi_axes
-        if semi_axes.size != n_gamma:
-            raise ValueError(f"uncertainty has {semi_axes.size} bounds (parameters + initial "
-                             f"states), the system needs {n_gamma}: build it with "
-                             "tilthex.uncertainty(..., residual_wrench=...)")
-        return np.flatnonzero(semi_axes > 0)
+def pose_reference(pos, vel, acc):
+    r"""The Tilthex's 18-entry reference :math:`[p_r, \dot p_r, \ddot p_r, \phi_r,
+    \omega_r, \dot\omega_r]` from the six coordinates ``(x, y, z, roll, pitch, yaw)``,
+    their rates and accelerations (CasADi columns), with :math:`\omega_r, \dot\omega_r`
+    from :func:`sensitube.robots.tilthex.reference.body_rates_from_rpy`: the ``output=``
+    of the plan's :class:`~sensitube.PolynomialReference`."""
+    omega, domega = body_rates_from_rpy(pos[3:6], vel[3:6], acc[3:6])
+    return ca.vertcat(pos[0:3], vel[0:3], acc[0:3], pos[3:6], omega, domega)
 
 
-# --------------------------------------------------------------------------- symbolic pieces
-def _embed(S_kept, columns: np.ndarray, n_gamma: int):
-    """The ``n_x x n_gamma`` matrix with ``S_kept`` in ``columns`` and zeros elsewhere."""
-    kind = ca.SX if isinstance(S_kept, ca.SX) else ca.MX
-    blocks, previous = [], 0
-    for j, column in enumerate(columns):
-        if column > previous:
-            blocks.append(kind.zeros(S_kept.shape[0], int(column) - previous))
-        blocks.append(S_kept[:, j])
-        previous = int(column) + 1
-    if previous < n_gamma:
-        blocks.append(kind.zeros(S_kept.shape[0], n_gamma - previous))
-    return ca.horzcat(*blocks)
+def propeller_power(q, u, p):
+    r"""The Tilthex's power model :math:`\sum_i k_{\tau,i}\, \omega_{p_i}^3 =
+    \sum_i k_{\tau,i}\, u_i^{3/2}` (W), ``k_tau`` the drag coefficients of ``p``."""
+    k_tau = p[tilthex.PARAMETER_SLICES["drag_coefficients"]]
+    return ca.dot(k_tau, ca.fmax(u, 0.0) ** 1.5)
 
 
-def _kept_column_functions(system: ClosedLoopSystem, columns: np.ndarray):
-    """``step(x, S, rr, p, dt) -> (x+, S+)`` and ``inputs(x, S, r, p) -> (u, dU)`` for the
-    kept ``columns`` of ``S``, from the engine's functions (see the module docstring)."""
-    n_x, n_gamma, m = system.n_x, system.n_gamma, len(columns)
-    kept = [int(c) for c in columns]
-    for kind in (ca.SX, ca.MX):
-        x, S = kind.sym("x", n_x), kind.sym("S", n_x, m)
-        rr, r = kind.sym("rr", 3 * system.n_r), kind.sym("r", system.n_r)
-        p, dt = kind.sym("p", system.n_p), kind.sym("dt")
-        try:
-            x_next, S_next = system.sensitivity_step_function(x, _embed(S, columns, n_gamma),
-                                                              rr, p, dt)
-            u, dU = system.input_function(x, _embed(S, columns, n_gamma), r, p)
-        except (NotImplementedError, RuntimeError, TypeError):
-            if kind is ca.MX:
-                raise
-            continue
-        step = ca.Function("kept_sensitivity_step", [x, S, rr, p, dt],
-                           [x_next, S_next[:, kept]])
-        inputs = ca.Function("kept_input_sensitivity", [x, S, r, p], [u, dU[:, kept]])
-        return step, inputs
-    raise AssertionError("unreachable")
+def propeller_distances(q, obstacle: Obstacle):
+    """Distances ``d_{p_i} = ||p_{p_i}(q) - p_obs||`` (m) of the 6 propeller centres (the
+    robot's body points, :func:`sensitube.robots.tilthex.propeller_positions`) to the
+    obstacle centre (eq. 26); CasADi column (6) for a CasADi state ``q`` (18 entries)."""
+    centres = tilthex.propeller_positions(q)
+    offsets = centres - ca.repmat(ca.DM(obstacle.centre), 1, 6)
+    return ca.sqrt(ca.sum1(offsets**2)).T
 
 
-def _interpolation(n_coarse: int, n_fine: int) -> np.ndarray:
-    """``(n_coarse+1, n_fine+1)`` weights of linear interpolation from a coarse uniform grid
-    to a fine one with the same ends (``n_fine`` a multiple of ``n_coarse``)."""
-    ratio = n_fine // n_coarse
-    weights = np.zeros((n_coarse + 1, n_fine + 1))
-    fine = np.arange(n_fine + 1)
-    below, fraction = np.minimum(fine // ratio, n_coarse - 1), (fine % ratio) / ratio
-    fraction[-1] = 1.0
-    weights[below, fine] = 1.0 - fraction
-    weights[below + 1, fine] += fraction
-    return weights
+def _distance_batch(states: np.ndarray, obstacle: Obstacle) -> np.ndarray:
+    """Distances ``(..., 6)`` for states ``(..., >= 18)`` (only the first 18 are used)."""
+    q = ca.SX.sym("q", tilthex.N_STATES)
+    lead = states.shape[:-1]
+    flat = np.asarray(states[..., : tilthex.N_STATES]).reshape(-1, tilthex.N_STATES)
+    function = ca.Function("distances", [q], [propeller_distances(q, obstacle)])
+    values = np.array(function.map(flat.shape[0])(flat.T)).T
+    return values.reshape(lead + (6,))
 
 
-def _jacobian_threads() -> int:
-    cores = min(os.cpu_count() or 1, 4)
-    return max(n for n in (1, 2, 3, 4) if n <= cores and N_FREE % n == 0)
+def trajectory_problem(problem: PlanningProblem, uncertainty: Uncertainty,
+                       system: ClosedLoopSystem | None = None, *, dt: float | None = None,
+                       threads: int | None = None, epsilon_distance: float = 1e-6,
+                       epsilon_input: float = 1.0) -> RobustTrajectoryProblem:
+    """Problem (25) for the Tilthex as a :class:`~sensitube.RobustTrajectoryProblem`:
+    the energy of :func:`propeller_power`, the propeller-obstacle distances >=
+    ``r_obs + r_props`` and the input limits, each tightened by its tube.
 
-
-def _tube(G, weights, epsilon: float):
-    """Rows of ``sqrt(G W G^T + eps^2)`` for a diagonal ``W`` (CasADi)."""
-    if G.shape[1] == 0:
-        return ca.DM.zeros(G.shape[0], 1) + epsilon
-    return ca.sqrt(ca.mtimes(G**2, ca.DM(weights)) + epsilon**2)
-
-
-# --------------------------------------------------------------------------- results
-@dataclass(frozen=True)
-class Plan:
-    """A solved problem (25): the free coefficients and how the solve went.
-
-    ``objective`` is the scaled objective :math:`E/E_{hover}` on the constraint grid;
-    ``multipliers`` are IPOPT's constraint multipliers (for warm starts);
-    ``tube_offsets (N, 12)`` the fine-grid repair offsets the plan was solved with (6
-    input offsets in rad^2/s^2, 6 distance offsets in m per grid time ``t_1..t_N``,
-    zeros without tubes) and ``repair_rounds`` the re-solves they took.
-    """
-
-    strategy: str
-    free: np.ndarray
-    reference: PoseReference
-    converged: bool
-    status: str
-    iterations: int
-    setup_s: float
-    solve_time_s: float
-    objective: float
-    initial_guess: str
-    multipliers: np.ndarray = field(repr=False, default=None)
-    tube_offsets: np.ndarray = field(repr=False, default=None)
-    repair_rounds: int = 0
-
-
-class TrajectoryOptimisation:
-    """Problem (25) for one constraint strategy, built once (the setup) and solved on demand.
-
-    Parameters
-    ----------
-    problem : PlanningProblem
-    constraints : NominalConstraints or TubeConstraints
-    solver_options : dict, optional
-        IPOPT options on top of :data:`DEFAULT_SOLVER_OPTIONS`.
-    warm_start : bool
-        Configure IPOPT to start from a previous plan's point and multipliers
-        (``warm_start_init_point``, small initial barrier parameter).
-    system : ClosedLoopSystem, optional
-        ``tilthex.make_system(residual_wrench=True)`` by default.
-    threads : int, optional
-        Threads for the constraint Jacobian (a divisor of 12; default: the largest one
-        not above the number of cores, at most 4). 1 uses CasADi's own Jacobian.
-    max_repair_rounds : int
-        Most re-solves of the fine-grid repair (see the module docstring); 0 keeps
-        only the offsets from the initial guess.
-
-    Attributes
-    ----------
-    setup_s : float
-        Wall time of building the symbolic problem and the solver (s).
-    objective_function, constraint_function : casadi.Function
-        ``c (12) -> E/E_hover`` and ``c (12) -> g (18 N)``, the scaled constraints
-        ``g >= 0``, grid-major: at each ``t_k`` (k = 1..N) the 6 lower input margins,
-        the 6 upper input margins (units of ``u_max``) and the 6 obstacle margins
-        (units of 0.1 m), without repair offsets. ``c`` is ``free`` flattened
-        column-major (``free[:, 0]`` first).
-    tightened_constraint_function : casadi.Function
-        ``(c, offsets (12 N)) -> g``, the same with the fine-grid repair offsets
-        (``Plan.tube_offsets (N, 12)`` flattened: per ``t_k`` 6 input offsets in
-        rad^2/s^2, then 6 distance offsets in m) subtracted from the margins.
-
-    Raises
-    ------
-    ValueError
-        When the constraints at ``t = 0``, which no plan can change, are violated (e.g.
-        an initial-position bound so large that the input tube leaves the input bounds).
-    """
-
-    def __init__(self, problem: PlanningProblem, constraints, *, solver_options=None,
-                 warm_start: bool = False, system: ClosedLoopSystem | None = None,
-                 threads: int | None = None, max_repair_rounds: int = 4):
-        started = time.perf_counter()
-        if not isinstance(problem, PlanningProblem):
-            raise TypeError(f"problem must be a PlanningProblem, got {type(problem).__name__}")
-        if not isinstance(constraints, (NominalConstraints, TubeConstraints)):
-            raise TypeError("constraints must be NominalConstraints() or TubeConstraints(...), "
-                            f"got {type(constraints).__name__}")
-        self.problem, self.constraints = problem, constraints
-        self.system = system or tilthex.make_system(residual_wrench=True)
-        self.nominal_parameters = tilthex.nominal_parameters(self.system.n_p > tilthex.N_PARAMETERS)
-        self.warm_start = bool(warm_start)
-        self.max_repair_rounds = as_count("max_repair_rounds", max_repair_rounds, minimum=0)
-        self._build()
-        self._options = dict(DEFAULT_SOLVER_OPTIONS, **(solver_options or {}))
-        self._options.setdefault("print_level", 0)
-        self._options.setdefault("sb", "yes")
-        self._iterations = _IterationCounter(self._nlp["x"].numel(), self._nlp["g"].numel(),
-                                             self._nlp["p"].numel())
-        self.threads = _jacobian_threads() if threads is None else as_count("threads", threads)
-        self._jacobian = self._parallel_jacobian(self.threads) if self.threads > 1 else None
-        self._solvers = {}
-        self._solver_for(self.warm_start)
-        self.setup_s = time.perf_counter() - started
-
-    def _solver_for(self, warm: bool):
-        """The IPOPT instance, cold or configured for warm starts (built once each)."""
-        if warm not in self._solvers:
-            options = dict(self._options)
-            if warm:
-                options.update(warm_start_init_point="yes", mu_init=1e-5,
-                               warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
-            solver = {"ipopt": options, "print_time": False,
-                      "iteration_callback": self._iterations}
-            if self._jacobian is not None:
-                solver["jac_g"] = self._jacobian
-            self._solvers[warm] = ca.nlpsol(f"plan_{self.constraints.name}", "ipopt", self._nlp,
-                                            solver)
-        return self._solvers[warm]
-
-    # ---------------------------------------------------------------- building
-    def _build(self):
-        problem, system = self.problem, self.system
-        N, dt, T = problem.n_steps, problem.dt, problem.duration
-        p = self.nominal_parameters
-        self.columns = columns = self.constraints.columns(system.n_gamma)
-
-        # Reference stages as functions of the free coefficients.
-        t_sym, free_sym = ca.SX.sym("t"), ca.SX.sym("free", 6, 2)
-        reference = ca.Function("reference", [t_sym, free_sym],
-                                [problem.reference(free_sym)(t_sym)])
-        z = ca.MX.sym("c", N_FREE)
-        free = ca.reshape(z, 6, 2)
-
-        def stages(step: float, n: int):
-            grid, mid = stage_times(step, n)
-            on_grid = reference.map(n + 1)(ca.DM(grid).T, free)
-            at_mid = reference.map(n)(ca.DM(mid).T, free)
-            return on_grid, ca.vertcat(on_grid[:, :n], at_mid, on_grid[:, 1:])
-
-        x0 = np.concatenate([problem.initial_state, np.zeros(system.n_xi)])
-        r0 = np.array(reference(0.0, np.zeros((6, 2))))  # fixed by the boundary conditions
-
-        # The nominal closed loop on the constraint grid: inputs, distances (eq. 26).
-        r_grid, RR = stages(dt, N)
-        X = ca.horzcat(x0, system.step_function.mapaccum("simulate", N)(x0, RR, p, p, dt))
-        u = system.control_law.map(N + 1)(X, r_grid, p)
-        q = ca.SX.sym("q", tilthex.N_STATES)
-        distances = ca.Function("distances", [q], [propeller_distances(q, problem.obstacle)])
-        d = distances.map(N + 1)(X[: tilthex.N_STATES, :])
-
-        # Tube radii from the kept sensitivity columns (eqs. 5, 8-12, 17, 27).
-        alpha_u = alpha_d = 0.0
-        alpha0 = np.zeros(12)
-        if self.constraints.tubes:
-            step, inputs = _kept_column_functions(system, columns)
-            sensitivities, alpha = self._tube_functions(inputs, columns)
-            S0 = np.zeros((system.n_x, system.n_gamma))
-            S0[: system.n_q, system.n_p:] = np.eye(system.n_q)
-            S0 = S0[:, columns]
-            alpha0 = np.array(alpha(sensitivities(x0, S0, r0))).reshape(-1)
-            n_s, dt_s = problem.n_sensitivity_steps, problem.sensitivity_dt
-            r_coarse, RR_coarse = stages(dt_s, n_s)
-            X_s, S = step.mapaccum("propagate_kept", n_s, 2)(x0, S0, RR_coarse, p, dt_s)
-            rows = sensitivities.map(n_s + 1)(ca.horzcat(x0, X_s), ca.horzcat(ca.DM(S0), S),
-                                              r_coarse)
-            rows = ca.mtimes(rows, ca.DM(_interpolation(n_s, N)))  # onto the constraint grid
-            radii = alpha.map(N + 1)(rows)
-            alpha_u, alpha_d = radii[:6, :], radii[6:, :]
-
-        # Fine-grid repair offsets (12 per grid time k = 1..N, see solve()).
-        offsets = ca.MX.sym("tube_offsets", 12 * N)
-        delta = ca.horzcat(ca.MX.zeros(12, 1), ca.reshape(offsets, 12, N))
-        delta_u, delta_d = delta[:6, :], delta[6:, :]
-        u_min, u_max = (ca.DM(b) for b in tilthex.input_bounds())
-        scale = float(u_max[0])
-        stacked = ca.vertcat((u - alpha_u - delta_u - ca.repmat(u_min, 1, N + 1)) / scale,
-                             (ca.repmat(u_max, 1, N + 1) - u - alpha_u - delta_u) / scale,
-                             (d - alpha_d - delta_d - problem.safe_distance) / _DISTANCE_SCALE)
-        initial = ca.Function("initial_constraints", [z, offsets], [stacked[:, 0]])
-        self._check_initial_constraints(
-            np.array(initial(np.zeros(N_FREE), np.zeros(12 * N))).reshape(-1), alpha0)
-        g = ca.vec(stacked[:, 1:])
-        self._radii_function = ca.Function("tube_radii_on_grid", [z], [ca.vertcat(
-            alpha_u + ca.DM.zeros(6, N + 1), alpha_d + ca.DM.zeros(6, N + 1))])
-
-        # Objective: energy on the nominal closed loop (trapezoidal rule).
-        k_tau = ca.DM(p[tilthex.PARAMETER_SLICES["drag_coefficients"]])
-        power = ca.sum1(ca.fmax(u, 0.0) ** 1.5 * ca.repmat(k_tau, 1, N + 1))  # 1 x (N+1), W
-        energy = dt * (ca.sum2(power) - 0.5 * (power[0] + power[N]))
-        self.hover_energy = float(T * np.sum(p[tilthex.PARAMETER_SLICES["drag_coefficients"]])
-                                  * tilthex.NOMINAL_MODEL.hover_speed**3)
-        objective = energy / self.hover_energy
-
-        self.objective_function = ca.Function("objective", [z], [objective], ["c"], ["E_rel"])
-        self.tightened_constraint_function = ca.Function(
-            "tightened_constraints", [z, offsets], [g], ["c", "tube_offsets"], ["g"])
-        self.constraint_function = ca.Function(
-            "constraints", [z], [self.tightened_constraint_function(z, ca.DM.zeros(12 * N))],
-            ["c"], ["g"])
-        self._nlp = {"x": z, "f": objective, "g": g, "p": offsets}
-
-    def _tube_functions(self, inputs: ca.Function, columns) -> tuple[ca.Function, ca.Function]:
-        """``(x, S, r) -> G = [vec [Theta Phi]; vec Gamma_d]`` (the output sensitivities at
-        one time, ``S`` the kept columns) and ``G -> [alpha_u (6); alpha_d (6)]``."""
-        system, strategy = self.system, self.constraints
-        m = len(columns)
-        x, S = ca.SX.sym("x", system.n_x), ca.SX.sym("S", system.n_x, m)
-        r = ca.SX.sym("r", system.n_r)
-        _, dU = inputs(x, S, r, self.nominal_parameters)  # [Theta Phi], eqs. (5, 10)
-        q = ca.SX.sym("q", tilthex.N_STATES)
-        dd_dq = ca.Function("dd_dq", [q], [ca.jacobian(
-            propeller_distances(q, self.problem.obstacle), q)])
-        G_d = ca.mtimes(dd_dq(x[: tilthex.N_STATES]), S[: tilthex.N_STATES, :])  # eq. (27)
-        sensitivities = ca.Function("output_sensitivities", [x, S, r],
-                                    [ca.vertcat(ca.vec(dU), ca.vec(G_d))])
-        G = ca.SX.sym("G", 12 * m)
-        weights = strategy.uncertainty.semi_axes[columns] ** 2
-        radii = ca.Function("tube_radii", [G], [ca.vertcat(
-            _tube(ca.reshape(G[: 6 * m], 6, m), weights, strategy.epsilon_input),
-            _tube(ca.reshape(G[6 * m:], 6, m), weights, strategy.epsilon_distance))])
-        return sensitivities, radii
-
-    def _parallel_jacobian(self, threads: int) -> ca.Function:
-        """``(x, p) -> (g, dg/dx)`` with the 12 forward directions split over ``threads``
-        threads (CasADi ``map`` in ``thread`` mode): the same numbers as CasADi's own
-        Jacobian, about ``threads`` times faster on as many cores."""
-        z, g, offsets = self._nlp["x"], self._nlp["g"], self._nlp["p"]
-        seeds = ca.MX.sym("seeds", N_FREE, N_FREE // threads)
-        directions = ca.Function("constraint_directions", [z, offsets, seeds],
-                                 [ca.jtimes(g, z, seeds)])
-        jacobian = directions.map(threads, "thread", threads)(z, offsets, ca.DM.eye(N_FREE))
-        return ca.Function("nlp_jac_g", [z, offsets], [g, jacobian], ["x", "p"],
-                           ["g", "jac_g_x"])
-
-    def _check_initial_constraints(self, values: np.ndarray, alpha0: np.ndarray):
-        """The constraints at ``t = 0`` (scaled, 18), which no plan can change."""
-        if np.all(values >= 0):
-            return
-        worst = int(np.argmin(values))
-        if worst < 12:
-            raise ValueError(
-                f"the input constraint of propeller {worst % 6 + 1} is violated at t = 0 "
-                f"(margin {values[worst] * tilthex.input_bounds()[1][0]:.4g} rad^2/s^2, input "
-                f"tube {alpha0[worst % 6]:.4g} rad^2/s^2), where no plan can change it: the "
-                "input tube there comes from the initial-state bound alone (Phi(0)); reduce "
-                "uncertainty.initial_position")
-        raise ValueError(
-            f"propeller {worst - 11} is within r_obs + r_props (+ tube) of the obstacle at t = 0 "
-            f"(margin {values[worst] * _DISTANCE_SCALE:.4g} m): move start or the obstacle")
-
-    # ---------------------------------------------------------------- solving
-    def solve(self, initial=None, advance=lambda: None) -> Plan:
-        """Solve from ``initial``: ``None`` (the straight-line minimum-jerk reference,
-        ``free = 0``), an array ``(6, 2)`` of free coefficients, or a :class:`Plan`
-        (its point, and its multipliers when it has the same constraints).
-        ``advance()`` is called after each IPOPT iteration.
-
-        With tubes on a coarser sensitivity grid, the solution is then checked on the
-        constraint grid with the tubes of the full propagation there and repaired where
-        the interpolated tubes fell short (the fine-grid repair of the module docstring):
-        ``Plan.repair_rounds`` re-solves, ``Plan.iterations`` and ``Plan.solve_time_s``
-        over all of them.
-        """
-        self._iterations.advance = advance
-        multipliers, guess = None, "straight line (free = 0)"
-        if initial is None:
-            start = np.zeros(N_FREE)
-        elif isinstance(initial, Plan):
-            start = initial.free.reshape(-1, order="F")
-            guess = f"{initial.strategy} plan"
-            if initial.multipliers is not None and initial.multipliers.size == self._nlp["g"].numel():
-                multipliers = initial.multipliers
-        else:
-            start = as_finite_array("initial", initial)
-            if start.shape != (6, 2):
-                raise ValueError(f"initial must have shape (6, 2), got {start.shape}")
-            start = start.reshape(-1, order="F")
-            guess = "given free coefficients"
-        began = time.perf_counter()
-        repairing = self.constraints.tubes and self.problem.sensitivity_dt != self.problem.dt
-        offsets = (self._interpolation_shortfall(start) if repairing
-                   else np.zeros((self.problem.n_steps, 12)))
-        solver = self._solver_for(self.warm_start)
-        result, stats = self._run(solver, start, multipliers, offsets)
-        iterations, rounds = int(stats["iter_count"]), 0
-        while repairing and rounds < self.max_repair_rounds:
-            shortfall = self._interpolation_shortfall(result["x"])
-            if not self._needs_repair(result["x"], offsets, shortfall):
-                break
-            offsets = np.maximum(offsets, shortfall)
-            result, stats = self._run(self._solver_for(True), np.array(result["x"]).reshape(-1),
-                                      np.array(result["lam_g"]).reshape(-1), offsets)
-            iterations, rounds = iterations + int(stats["iter_count"]), rounds + 1
-        elapsed = time.perf_counter() - began
-        free = np.array(result["x"]).reshape(6, 2, order="F")
-        return Plan(
-            strategy=self.constraints.name, free=free, reference=self.problem.reference(free),
-            converged=bool(stats["success"]), status=str(stats["return_status"]),
-            iterations=iterations, setup_s=self.setup_s, solve_time_s=elapsed,
-            objective=float(result["f"]), initial_guess=guess,
-            multipliers=np.array(result["lam_g"]).reshape(-1),
-            tube_offsets=offsets, repair_rounds=rounds,
-        )
-
-    def _run(self, solver, start, multipliers, offsets):
-        arguments = dict(x0=start, lbg=0.0, ubg=np.inf, p=offsets.reshape(-1))
-        if multipliers is not None:
-            arguments["lam_g0"] = multipliers
-        self._iterations.started = False
-        result = solver(**arguments)
-        return result, solver.stats()
-
-    def _fine_grid_tubes(self, c) -> np.ndarray:
-        """``(N, 12)``: at ``t_1..t_N``, the input and distance tubes of the full
-        propagation on the constraint grid, with the epsilon of the NLP's radii."""
-        problem, strategy = self.problem, self.constraints
-        free = np.array(c).reshape(6, 2, order="F")
-        evaluation = evaluate_plan(problem, problem.reference(free), strategy.uncertainty,
-                                   problem.dt, system=self.system)
-        return np.hstack([np.hypot(evaluation.input_tubes, strategy.epsilon_input),
-                          np.hypot(evaluation.distance_tubes, strategy.epsilon_distance)])[1:]
-
-    def _interpolation_shortfall(self, c) -> np.ndarray:
-        """``(N, 12)``: how much the NLP's (interpolated) radii fall short of the fine-grid
-        radii at ``c`` (>= 0; 0 where the interpolation over-estimates)."""
-        nlp = np.array(self._radii_function(c)).T[1:]
-        return np.maximum(self._fine_grid_tubes(c) - nlp, 0.0)
-
-    def _needs_repair(self, c, offsets: np.ndarray, shortfall: np.ndarray) -> bool:
-        """Whether the constraints at ``c`` with the fine-grid radii (the NLP's radii plus
-        ``shortfall``, instead of plus ``offsets``) fall below zero by more than the
-        repair tolerances."""
-        shortfall = shortfall - offsets
-        g = np.array(self.tightened_constraint_function(c, offsets.reshape(-1))).reshape(-1, 18)
-        scale = tilthex.input_bounds()[1][0]
-        fine_input = np.minimum(g[:, :6], g[:, 6:12]) * scale - shortfall[:, :6]
-        fine_distance = g[:, 12:] * _DISTANCE_SCALE - shortfall[:, 6:]
-        return bool(fine_input.min() < -_REPAIR_TOLERANCE_INPUT
-                    or fine_distance.min() < -_REPAIR_TOLERANCE_M)
-
-
-class _IterationCounter(ca.Callback):
-    """IPOPT's ``iteration_callback``: calls :attr:`advance` once per iteration after the
-    starting point, so a solve advances by ``iter_count`` (for the progress bar of
-    :func:`run_plan`); it never stops the solver."""
-
-    def __init__(self, n_x: int, n_g: int, n_p: int):
-        ca.Callback.__init__(self)
-        self.n_x, self.n_g, self.n_p = n_x, n_g, n_p
-        self.advance = lambda: None
-        self.started = False
-        self.construct("ipopt_iterations", {})
-
-    def get_n_in(self):
-        return ca.nlpsol_n_out()
-
-    def get_n_out(self):
-        return 1
-
-    def get_name_in(self, i):
-        return ca.nlpsol_out(i)
-
-    def get_name_out(self, i):
-        return "ret"
-
-    def get_sparsity_in(self, i):
-        sizes = {"f": 1, "x": self.n_x, "lam_x": self.n_x, "g": self.n_g, "lam_g": self.n_g,
-                 "lam_p": self.n_p}
-        size = sizes.get(ca.nlpsol_out(i), 0)
-        return ca.Sparsity.dense(size, 1) if size else ca.Sparsity(0, 0)
-
-    def eval(self, arg):
-        if self.started:  # IPOPT calls it for the starting point (iteration 0) too
-            self.advance()
-        self.started = True
-        return [0]
+    ``system`` defaults to ``tilthex.make_system(residual_wrench=True)`` (``uncertainty``
+    in its 28 + 18 layout). ``dt`` (default ``problem.dt``, with the sensitivities on
+    ``problem.sensitivity_dt``) gives the grid; another ``dt`` (the verification grid)
+    propagates the sensitivities on it. ``epsilon_distance`` (m) and ``epsilon_input``
+    (rad²/s²) smooth the tubes (:func:`sensitube.planning.problem.smooth_tube_radius`)."""
+    system = system or tilthex.make_system(residual_wrench=True)
+    if not isinstance(problem, PlanningProblem):
+        raise TypeError(f"problem must be a PlanningProblem, got {type(problem).__name__}")
+    if not isinstance(uncertainty, Uncertainty):
+        raise TypeError(f"uncertainty must be an Uncertainty, got {type(uncertainty).__name__}")
+    if uncertainty.n_p != system.n_p:
+        raise ValueError(f"uncertainty has {uncertainty.n_p} parameter bounds, the system needs "
+                         f"{system.n_p}: build it with tilthex.uncertainty(..., residual_wrench=...)")
+    if dt is None:
+        dt, stride = problem.dt, problem.n_steps // problem.n_sensitivity_steps
+    else:
+        stride = 1
+    p = tilthex.nominal_parameters(system.n_p > tilthex.N_PARAMETERS)
+    trajectory = RobustTrajectoryProblem(
+        system, problem.reference(), p, problem.initial_state, uncertainty, dt=dt,
+        n_steps=steps_of(problem.duration, dt, "verification_dt" if stride == 1 and
+                         dt != problem.dt else "dt"),
+        sensitivity_stride=stride, threads=threads)
+    trajectory.minimise(propeller_power)
+    trajectory.output_constraint(lambda q, _: propeller_distances(q, problem.obstacle),
+                                 lower=problem.safe_distance, epsilon=epsilon_distance,
+                                 scale=_DISTANCE_SCALE, name="d")
+    u_min, u_max = tilthex.input_bounds()
+    trajectory.input_constraint(lower=u_min, upper=u_max, epsilon=epsilon_input)
+    return trajectory
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -788,48 +309,45 @@ class PlanEvaluation:
     summary: dict
 
 
-def evaluate_plan(problem: PlanningProblem, reference: PoseReference, uncertainty: Uncertainty,
-                  dt: float, *, system: ClosedLoopSystem | None = None) -> PlanEvaluation:
-    """Propagate ``reference`` at step ``dt`` and evaluate eq. (25)'s quantities with the
-    tubes of ``uncertainty`` (eq. 17 without the epsilon)."""
-    system = system or tilthex.make_system(residual_wrench=True)
-    p = tilthex.nominal_parameters(system.n_p > tilthex.N_PARAMETERS)
-    n_steps = steps_of(problem.duration, dt, "verification_dt")
-    trajectory = system.propagate(problem.initial_state, p, reference, dt, n_steps)
-    output = output_sensitivity(trajectory, lambda q, _: propeller_distances(q, problem.obstacle))
-    tubes = uncertainty.output_tubes(output)
-    input_tubes = uncertainty.input_tubes(trajectory)
-    margins = output.y - tubes - problem.safe_distance
-    u_min, u_max = tilthex.input_bounds()
-    input_margin = np.minimum(trajectory.u - input_tubes - u_min, u_max - trajectory.u - input_tubes)
-    k_tau = p[tilthex.PARAMETER_SLICES["drag_coefficients"]]
-    power = np.maximum(trajectory.u, 0.0) ** 1.5 @ k_tau
-    cost = float(dt * (power.sum() - 0.5 * (power[0] + power[-1])))
+def evaluate_plan(problem: PlanningProblem, reference, uncertainty: Uncertainty, dt: float, *,
+                  system: ClosedLoopSystem | None = None) -> PlanEvaluation:
+    """Propagate ``reference`` (a PolynomialReference, or the free coefficients (6, 2)) at
+    step ``dt`` and evaluate eq. (25)'s quantities with the tubes of ``uncertainty``
+    (eq. 17 without the epsilon): :meth:`RobustTrajectoryProblem.evaluate` of
+    :func:`trajectory_problem` on that grid, and the summary of the closest approach."""
+    evaluation = trajectory_problem(problem, uncertainty, system, dt=dt).evaluate(reference)
+    trajectory = evaluation["trajectory"]
+    distances, tubes = evaluation["outputs"][0], evaluation["output_tubes"][0]
+    margins = evaluation["margins"][:, :6]  # d - alpha_d - (r_obs + r_props); then the inputs
     body = np.linalg.norm(trajectory.q[:, :3] - problem.obstacle.centre, axis=1)
-    clearance = output.y - problem.safe_distance
+    clearance = distances - problem.safe_distance
     k_closest, i_closest = np.unravel_index(np.argmin(clearance), clearance.shape)
     k, i = np.unravel_index(np.argmin(margins), margins.shape)
+    if not isinstance(reference, PolynomialReference):
+        reference = problem.reference(reference)
+    rpy = reference.sample(trajectory.t)[:, 9:12]
     summary = {
         "clearance_m": float(clearance[k_closest, i_closest]),
         "tube_radius_at_closest_m": float(tubes[k_closest, i_closest]),
         "closest_time_s": float(trajectory.t[k_closest]),
         "closest_propeller": int(i_closest) + 1,
-        "cost": cost,
+        "cost": evaluation["cost"],
         "min_margin_m": float(margins.min()),
         "min_margin_time_s": float(trajectory.t[k]),
         "min_margin_propeller": int(i) + 1,
         "tube_at_min_margin_m": float(tubes[k, i]),
         "max_distance_tube_m": float(tubes.max()),
         "min_clearance_m": float(clearance.min()),
-        "min_input_margin": float(input_margin.min()),
+        "min_input_margin": float(evaluation["margins"][:, 6:].min()),
         "body_clearance_m": float((body - problem.obstacle.radius).min()),
-        "max_reference_roll_pitch_rad": float(np.abs(reference.rpy(trajectory.t)[:, :2]).max()),
+        "max_reference_roll_pitch_rad": float(np.abs(rpy[:, :2]).max()),
     }
-    return PlanEvaluation(trajectory, output.y, tubes, input_tubes, margins, cost, summary)
+    return PlanEvaluation(trajectory, distances, tubes, evaluation["input_tubes"], margins,
+                          evaluation["cost"], summary)
 
 
 # --------------------------------------------------------------------------- verification
-def perturbed_distances(system: ClosedLoopSystem, runs, reference: PoseReference,
+def perturbed_distances(system: ClosedLoopSystem, runs, reference: PolynomialReference,
                         problem: PlanningProblem, dt: float, *, scheduler=None, batch_size=250,
                         advance=lambda n: None) -> np.ndarray:
     """Propeller distances ``(B, N+1, 6)`` of the perturbed runs (any Tilthex-based plant
@@ -928,28 +446,40 @@ def _study_systems(scenario: dict):
     return gains, system, None if truth is None else truth[0](gains=gains)
 
 
-def _plan_summary(name: str, plan: Plan, evaluation: PlanEvaluation, nlp_margin: float) -> dict:
+def _plan_summary(name: str, plan: Plan, evaluation: PlanEvaluation,
+                  planner: RobustTrajectoryProblem, initial_guess: str) -> dict:
+    """A plan's entry of ``summary.json``: the solve, the evaluation on the verification
+    grid, the input limits and the NLP's own distance margin (with the repair offsets)."""
     from .input_limits import input_limit_report
 
     u_min, u_max = tilthex.input_bounds()
     trajectory = evaluation.trajectory
-    offsets = plan.tube_offsets
+    c = plan.coefficients.reshape(-1)
+    g = planner.constraint_function(plan.robust, offsets=True)(c, plan.tube_offsets.reshape(-1))
+    distance_rows = np.array(g).reshape(planner.n_steps, -1)[:, :6]
+    p = planner.p_nominal
+    hover_energy = float(planner.reference.duration
+                         * np.sum(p[tilthex.PARAMETER_SLICES["drag_coefficients"]])
+                         * tilthex.NOMINAL_MODEL.hover_speed**3)
     return {
         "converged": plan.converged,
         "status": plan.status,
         "setup_s": plan.setup_s,
         "solve_time_s": plan.solve_time_s,
         "iterations": plan.iterations,
-        "initial_guess": plan.initial_guess,
-        "objective": plan.objective,
+        "initial_guess": initial_guess,
+        "objective": plan.cost / hover_energy,
         **evaluation.summary,
         **input_limit_report(f"plan {name}", trajectory.t, trajectory.u, u_min, u_max,
                              tube=evaluation.input_tubes),
-        "min_margin_nlp_m": nlp_margin,
+        "min_margin_nlp_m": float(distance_rows.min()),
         "fine_grid_repair_rounds": plan.repair_rounds,
-        "max_fine_grid_offset_m": 0.0 if offsets is None else float(offsets[:, 6:].max()),
-        "free": plan.free,
+        "max_fine_grid_offset_m": float(plan.tube_offsets[:, :6].max()),
+        "free": plan.coefficients,
     }
+
+
+_STRAIGHT_LINE = "straight line (free = 0)"
 
 
 def _say(message: str, quiet: bool) -> None:
@@ -993,28 +523,24 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     _say(f"nominal TO ({problem.n_steps} steps of {problem.dt} s)", quiet)
     iterations = options["max_iter"]
     with watch("nominal_solve"):
-        nominal_to = TrajectoryOptimisation(problem, NominalConstraints(), solver_options=options,
-                                            system=system)
+        planner = trajectory_problem(problem, uncertainty, system)
         with progress("plan: nominal TO, IPOPT iterations", iterations, quiet,
                       at_most=True) as advance:
-            nominal = nominal_to.solve(advance=advance)
+            nominal = planner.solve(robust=False, options=options, advance=advance)
     warm = scenario["solver"]["warm_start"] == "nominal"
     _say(f"robust TO (from the {'nominal plan' if warm else 'straight line'})", quiet)
     with watch("robust_solve"):
-        robust_to = TrajectoryOptimisation(problem, TubeConstraints(uncertainty),
-                                           solver_options=options, warm_start=warm, system=system)
         with progress("plan: robust TO, IPOPT iterations", iterations, quiet,
                       at_most=True) as advance:
-            robust = robust_to.solve(nominal if warm else None, advance=advance)
-    plans = {"robust": (robust, robust_to), "nominal": (nominal, nominal_to)}
+            robust = planner.solve(robust=True, start=nominal if warm else None, options=options,
+                                   advance=advance)
+    guesses = {"robust": "nominal plan" if warm else _STRAIGHT_LINE, "nominal": _STRAIGHT_LINE}
+    plans = {"robust": robust, "nominal": nominal}
 
     dt = scenario["verification_dt"]
     with watch("evaluate"):
         evaluations = {name: evaluate_plan(problem, plan.reference, uncertainty, dt, system=system)
-                       for name, (plan, _) in plans.items()}
-    nlp_margins = {name: float(np.array(to.tightened_constraint_function(
-        plan.free.reshape(-1, order="F"), plan.tube_offsets.reshape(-1))).reshape(-1, 18)[:, 12:]
-        .min() * _DISTANCE_SCALE) for name, (plan, to) in plans.items()}
+                       for name, plan in plans.items()}
 
     rng = np.random.default_rng(scenario["seed"])
     samples = scenario["samples"]
@@ -1031,15 +557,15 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
     distances = {}
     with progress("plan: Monte Carlo runs", samples * len(plans) * len(runs), quiet) as advance, \
             watch("monte_carlo"):
-        for name, (plan, _) in plans.items():
+        for name, plan in plans.items():
             for key, (plant, perturbations) in runs.items():
                 distances[name, key] = perturbed_distances(
                     plant, perturbations, plan.reference, problem, dt, scheduler=scheduler,
                     batch_size=scenario["batch_size"], advance=advance)
 
     summary = {}
-    for name, (plan, _) in plans.items():
-        entry = _plan_summary(name, plan, evaluations[name], nlp_margins[name])
+    for name, plan in plans.items():
+        entry = _plan_summary(name, plan, evaluations[name], planner, guesses[name])
         for key in ("mc", "mc_truth"):
             entry[key] = (count_violations(distances[name, key], evaluations[name], problem)
                           if (name, key) in distances else None)
@@ -1052,7 +578,7 @@ def run_plan(scenario: dict, out: str, *, quiet: bool = False, scheduler=None) -
         "hessian": "IPOPT limited-memory BFGS (history 30)",
         "kept_sensitivity_columns": [system.parameter_names[c] if c < system.n_p
                                      else f"q0:{system.state_names[c - system.n_p]}"
-                                     for c in robust_to.columns],
+                                     for c in planner.columns],
     }
     summary["uncertainty"] = uncertainty_info
     summary["controller"] = {**scenario["controller"], "gains": asdict(gains)}
@@ -1088,9 +614,8 @@ def plan_views(scenario: dict, summary: dict) -> dict:
     system = tilthex.make_system(residual_wrench=True, gains=gains_from(resolved))
     views = {}
     for name in ("robust", "nominal"):
-        reference = problem.reference(np.asarray(summary[name]["free"], dtype=float))
-        evaluation = evaluate_plan(problem, reference, uncertainty,
-                                            scenario["verification_dt"], system=system)
+        evaluation = evaluate_plan(problem, np.asarray(summary[name]["free"], dtype=float),
+                                   uncertainty, scenario["verification_dt"], system=system)
         q = evaluation.trajectory.q
         views[f"{name} plan"] = {
             "position": q[:, :3],
@@ -1101,12 +626,15 @@ def plan_views(scenario: dict, summary: dict) -> dict:
 
 
 def benchmark_solve(scenario: dict) -> dict:
-    """The default robust problem solved from a cold start (straight-line initial guess,
-    nothing built before): ``setup_s``, ``solve_time_s``, ``converged``, ``iterations``.
+    """The robust problem of a resolved ``plan`` scenario (``sensitube bench`` passes the
+    CLI's defaults), solved cold and warm.
 
-    ``scenario`` is a resolved ``plan`` scenario (``sensitube bench`` passes the CLI's
-    defaults). Resolving
-    the uncertainty set (identifying the residual-wrench bounds) happens before the clock
+    Cold: from the straight line, nothing built before (``setup_s``, ``solve_time_s``,
+    ``converged``, ``iterations``, ``fine_grid_repair_rounds``). Warm: the nominal TO
+    is solved, then the robust TO again from the nominal plan (its point and
+    multipliers), with the solver already built (``warm_solve_time_s``,
+    ``warm_iterations``, ``warm_converged``, ``nominal_solve_time_s``). Resolving the
+    uncertainty set (identifying the residual-wrench bounds) happens before the clock
     starts and is reported as ``uncertainty_s``.
     """
     began = time.perf_counter()
@@ -1114,10 +642,16 @@ def benchmark_solve(scenario: dict) -> dict:
     uncertainty_s = time.perf_counter() - began
     problem = problem_from(scenario)
     _, system, _ = _study_systems(scenario)
-    optimisation = TrajectoryOptimisation(problem, TubeConstraints(uncertainty),
-                                          solver_options=_solver_options(scenario), system=system)
-    plan = optimisation.solve()
-    return {"setup_s": optimisation.setup_s, "solve_time_s": plan.solve_time_s,
-            "converged": plan.converged, "iterations": plan.iterations,
-            "fine_grid_repair_rounds": plan.repair_rounds,
+    options = _solver_options(scenario)
+    planner = trajectory_problem(problem, uncertainty, system)
+    cold = planner.solve(robust=True, options=options)
+    nominal = planner.solve(robust=False, options=options)
+    planner.solve(robust=True, start=nominal, options=options)  # builds the warm solver
+    warm = planner.solve(robust=True, start=nominal, options=options)
+    return {"setup_s": cold.setup_s, "solve_time_s": cold.solve_time_s,
+            "converged": cold.converged, "iterations": cold.iterations,
+            "fine_grid_repair_rounds": cold.repair_rounds, "cold_margin_m": cold.margin,
+            "warm_solve_time_s": warm.solve_time_s, "warm_iterations": warm.iterations,
+            "warm_converged": warm.converged, "warm_margin_m": warm.margin,
+            "nominal_solve_time_s": nominal.solve_time_s,
             "uncertainty_s": uncertainty_s, "dt": problem.dt, "n_steps": problem.n_steps}
