@@ -451,8 +451,9 @@ def test_bench_prints_exactly_its_keys(capsys):
     assert main(["bench", "--json", "--no-plan", "--runs", "30"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert list(figures) == ["propagate_tubes_ms", "build_s", "monte_carlo_1500_s",
-                             "plan_solve_s", "machine"]
+                             "plan_solve_s", "plan_warm_solve_s", "machine"]
     assert figures["plan_solve_s"] is None  # --no-plan
+    assert figures["plan_warm_solve_s"] is None
     for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s"):
         assert figures[key] > 0  # figures, not pass/fail criteria
     assert {"cpu", "cores", "casadi", "evaluation", "date"} <= set(figures["machine"])

@@ -17,9 +17,12 @@ RK4. It reports (``--json`` prints exactly these keys):
     Median wall time of 3 campaigns (after a warm-up) of 1500 perturbed nonlinear
     simulations (:func:`sensitube.core.campaign.simulate_batches`, in-process).
 ``plan_solve_s``
-    The robust trajectory optimisation's solve time
-    (:func:`sensitube.studies.plan.benchmark_solve`), ``null`` when that is not available
-    or with ``--no-plan``.
+    The robust trajectory optimisation's solve time, cold: from the straight line,
+    nothing built before (:func:`sensitube.studies.plan.benchmark_solve` on the
+    ``sensitube plan`` defaults), ``null`` when that is not available or with ``--no-plan``.
+``plan_warm_solve_s``
+    The same robust solve from the nominal plan (its point and multipliers), the solver
+    built (replanning); ``null`` as above.
 ``machine``
     CPU, cores, versions, compiler, SIMD width, how the engine evaluated, and the date.
 
@@ -40,7 +43,8 @@ import time
 import numpy as np
 
 #: The keys of ``--json``, in order.
-KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s", "machine")
+KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s",
+        "plan_warm_solve_s", "machine")
 DURATION, DT, SAMPLES, SEED = 3.0, 0.01, 1500, 2024
 
 
@@ -99,20 +103,26 @@ def machine(system) -> dict:
     return info
 
 
-def _plan_solve_s(skip: bool) -> tuple[float | None, str]:
+def _plan_solve_s(skip: bool) -> tuple[float | None, float | None, str, str]:
+    """``(cold s, warm s, cold note, warm note)`` of the robust solve."""
     if skip:
-        return None, "skipped (--no-plan)"
+        return None, None, "skipped (--no-plan)", "skipped (--no-plan)"
     try:
         from ..studies.plan import benchmark_solve
     except ImportError as error:
-        return None, f"not available ({error})"
+        return None, None, f"not available ({error})", f"not available ({error})"
     from .plan import SCHEMA
     from .scenario import resolve
 
     result = benchmark_solve(resolve({}, SCHEMA, "<benchmark>"))
-    state = "converged" if result.get("converged") else "did not converge"
-    return float(result["solve_time_s"]), (f"{state} in {result.get('iterations')} iterations, "
-                                           f"setup {result.get('setup_s', float('nan')):.2f} s")
+
+    def note(converged, iterations, extra):
+        state = "converged" if converged else "did not converge"
+        return f"{state} in {iterations} iterations, {extra}"
+
+    return (float(result["solve_time_s"]), float(result["warm_solve_time_s"]),
+            note(result["converged"], result["iterations"], f"setup {result['setup_s']:.2f} s"),
+            note(result["warm_converged"], result["warm_iterations"], "from the nominal plan"))
 
 
 def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
@@ -146,12 +156,13 @@ def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
     perturbations = Perturbations.around(q0, p, d_q0, d_p)
     monte_carlo_s = median(lambda: simulate_batches(system, perturbations, stages, DT, n_steps),
                             3)
-    plan_solve_s, plan_note = _plan_solve_s(not plan)
+    plan_solve_s, plan_warm_solve_s, plan_note, warm_note = _plan_solve_s(not plan)
     figures = dict(propagate_tubes_ms=propagate_tubes_ms, build_s=build_s,
                    monte_carlo_1500_s=monte_carlo_s, plan_solve_s=plan_solve_s,
-                   machine=machine(system))
+                   plan_warm_solve_s=plan_warm_solve_s, machine=machine(system))
     notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns",
-             "monte_carlo_1500_s": "median of 3 campaigns", "plan_solve_s": plan_note}
+             "monte_carlo_1500_s": "median of 3 campaigns", "plan_solve_s": plan_note,
+             "plan_warm_solve_s": warm_note}
     return {key: figures[key] for key in KEYS}, notes
 
 

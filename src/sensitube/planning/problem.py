@@ -41,19 +41,52 @@ constraint's unit, default 1e-6). Only the columns of :math:`S = \partial x/\par
 \gamma` with a non-zero bound reach a tube; the others are structural zeros that
 CasADi prunes, so the cost grows with the number of *uncertain* quantities only.
 
+Two grids and the fine-grid repair
+----------------------------------
+The nominal closed loop and every constraint live on the grid ``dt``. The
+sensitivities, the expensive part (an ``n_x x m`` matrix per step against the state's
+``n_x``), may be propagated with the coarser step ``sensitivity_stride * dt``; the
+output sensitivities :math:`\Gamma_y` and :math:`[\Theta\ \Phi]` (smooth in time,
+unlike the radii, which have a kink wherever a sensitivity crosses zero) are then
+interpolated linearly onto the grid and the radii :math:`\hat\alpha` computed there.
+Linear interpolation errs by up to :math:`\tfrac{h^2}{8}\max|\ddot\Gamma|` between
+nodes, so :math:`\hat\alpha` can fall short of the grid's radius :math:`\alpha` of the
+full propagation, and a plan whose constraint holds with equality would violate the
+fine-grid constraint by that much. :meth:`RobustTrajectoryProblem.solve` removes the
+defect with constant offsets :math:`\delta \ge 0` per grid time and row (a parameter of
+the NLP, so no rebuild):
+
+.. math::
+
+    y(t_k) - \hat\alpha_y(t_k) - \delta_k \ge y_{\min}, \qquad
+    \delta \leftarrow \max\bigl(\delta,\ \alpha(c) - \hat\alpha(c)\bigr)
+
+(likewise for upper bounds and inputs). The offsets start at the shortfall at the
+initial guess; after each solve the grid's tubes at the solution are computed with
+:meth:`ClosedLoopSystem.propagate`, and where a slack with them is below
+:math:`-\varepsilon/10` the offsets are raised to the shortfall there and the problem
+re-solved warm (at most ``max_repair_rounds`` times). The shortfall is a smooth
+function of ``c`` and a re-solve moves ``c`` little, so what is left after a round is
+second order. The offsets never loosen a constraint. :attr:`Plan.margins` are always
+those of the full propagation.
+
 Derivatives and solver
 ----------------------
 The constraints and the objective are CasADi graphs of the engine's RK4 maps
 (:attr:`ClosedLoopSystem.step_function`, :attr:`~ClosedLoopSystem.sensitivity_step_function`,
 :attr:`~ClosedLoopSystem.input_function`) chained over the horizon (``mapaccum``), so
 their first derivatives are the exact derivatives of the discrete RK4 recursion (tubes
-included), by algorithmic differentiation. IPOPT (bundled with CasADi) solves; the
-Hessian of the Lagrangian is IPOPT's limited-memory BFGS approximation by default
-(:data:`DEFAULT_OPTIONS`: an exact Hessian needs third derivatives of the closed loop
-through the whole propagation; on the arm of ``examples/arm_planning.py`` it was
-several times slower per solve). The objective is divided by its value on the initial
-guess (when non-zero) and each constraint row by its ``scale`` (inputs: the largest
-limit), so IPOPT sees O(1) numbers; :attr:`Plan.cost` and the margins are unscaled.
+and interpolation included), by algorithmic differentiation: the constraint Jacobian
+in forward mode, one direction per free coefficient, the directions split over
+``threads`` threads. IPOPT (bundled with CasADi) solves; the Hessian of the Lagrangian
+is IPOPT's limited-memory BFGS approximation by default (:data:`DEFAULT_OPTIONS`: an
+exact Hessian needs third derivatives of the closed loop through the whole
+propagation; on the arm of ``examples/arm_planning.py`` it was several times slower
+per solve). The objective is divided by its value on the initial guess (when
+non-zero) and each constraint row by its ``scale`` (inputs: the largest limit), so
+IPOPT sees O(1) numbers; :attr:`Plan.cost` and the margins are unscaled. A solve from
+a :class:`Plan` starts IPOPT warm at its point and multipliers
+(:data:`WARM_START_OPTIONS`).
 
 Verification
 ------------
