@@ -240,3 +240,23 @@ def test_a_loop_without_controller_state(pendulum):
     assert robust.margin >= 0 and robust.nominal_margin > 1e-3
     summary = robust.summary()
     assert summary["binding_row"] == "omega[0] <= 1.1" and summary["margin"] == robust.margin
+
+
+def test_the_coarse_to_fine_interpolation_is_second_order():
+    """The weights that carry the output sensitivities from the sensitivity grid to the
+    constraint grid keep the nodes, reproduce straight lines exactly and their error on
+    a smooth signal stays within h^2/8 max|f''| and falls by 4 when the coarse step
+    halves."""
+    from sensitube.planning.problem import _interpolation
+
+    fine = np.linspace(0.0, 1.0, 61)
+    for n in (4, 10, 20):
+        coarse = np.linspace(0.0, 1.0, n + 1)
+        weights = _interpolation(n, 60)
+        np.testing.assert_allclose(weights.sum(axis=0), 1.0, atol=1e-14)
+        np.testing.assert_allclose((2.0 * coarse - 0.5) @ weights, 2.0 * fine - 0.5, atol=1e-14)
+        np.testing.assert_array_equal(weights[:, ::60 // n], np.eye(n + 1))
+    errors = [np.abs(np.sin(3 * np.linspace(0, 1, n + 1)) @ _interpolation(n, 60)
+                     - np.sin(3 * fine)).max() for n in (10, 20)]
+    assert errors[0] <= 0.1**2 / 8 * 9.0
+    assert 3.5 < errors[0] / errors[1] < 4.5
