@@ -188,33 +188,6 @@ def steps_of(duration: float, dt: float, name: str = "dt") -> int:
     return n_steps
 
 
-def propeller_distances(q, obstacle: Obstacle):
-    """Distances ``d_{p_i} = ||p_{p_i}(q) - p_obs||`` (m) of the 6 propeller centres to the
-    obstacle centre (eq. 26); CasADi column (6) for a CasADi state ``q`` (18 entries)."""
-    centres = tilthex.propeller_positions(q)
-    offsets = centres - ca.repmat(ca.DM(obstacle.centre), 1, 6)
-    return ca.sqrt(ca.sum1(offsets**2)).T
-
-
-def _distance_batch(states: np.ndarray, obstacle: Obstacle) -> np.ndarray:
-    """Distances ``(..., 6)`` for states ``(..., >= 18)`` (only the first 18 are used)."""
-    q = ca.SX.sym("q", tilthex.N_STATES)
-    lead = states.shape[:-1]
-    flat = np.asarray(states[..., : tilthex.N_STATES]).reshape(-1, tilthex.N_STATES)
-    function = ca.Function("distances", [q], [propeller_distances(q, obstacle)])
-    values = np.array(function.map(flat.shape[0])(flat.T)).T
-    return values.reshape(lead + (6,))
-
-
-def steps_of(duration: float, dt: float, name: str = "dt") -> int:
-    """``duration / dt`` as a whole number of steps, or ``ValueError`` naming ``name``."""
-    n_steps = int(round(duration / dt))
-    if n_steps < 1 or abs(n_steps * dt - duration) > 1e-9 * duration:
-        raise ValueError(f"duration {duration} s must be a whole number of steps "
-                         f"{name} = {dt} s")
-    return n_steps
-
-
 def pose_reference(pos, vel, acc):
     r"""The Tilthex's 18-entry reference :math:`[p_r, \dot p_r, \ddot p_r, \phi_r,
     \omega_r, \dot\omega_r]` from the six coordinates ``(x, y, z, roll, pitch, yaw)``,
@@ -273,15 +246,14 @@ def trajectory_problem(problem: PlanningProblem, uncertainty: Uncertainty,
         raise ValueError(f"uncertainty has {uncertainty.n_p} parameter bounds, the system needs "
                          f"{system.n_p}: build it with tilthex.uncertainty(..., residual_wrench=...)")
     if dt is None:
-        dt, stride = problem.dt, problem.n_steps // problem.n_sensitivity_steps
+        dt, n_steps = problem.dt, problem.n_steps
+        stride = problem.n_steps // problem.n_sensitivity_steps
     else:
-        stride = 1
+        n_steps, stride = steps_of(problem.duration, dt, "verification_dt"), 1
     p = tilthex.nominal_parameters(system.n_p > tilthex.N_PARAMETERS)
-    trajectory = RobustTrajectoryProblem(
-        system, problem.reference(), p, problem.initial_state, uncertainty, dt=dt,
-        n_steps=steps_of(problem.duration, dt, "verification_dt" if stride == 1 and
-                         dt != problem.dt else "dt"),
-        sensitivity_stride=stride, threads=threads)
+    trajectory = RobustTrajectoryProblem(system, problem.reference(), p, problem.initial_state,
+                                         uncertainty, dt=dt, n_steps=n_steps,
+                                         sensitivity_stride=stride, threads=threads)
     trajectory.minimise(propeller_power)
     trajectory.output_constraint(lambda q, _: propeller_distances(q, problem.obstacle),
                                  lower=problem.safe_distance, epsilon=epsilon_distance,
