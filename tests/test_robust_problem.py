@@ -145,6 +145,8 @@ def test_warm_start_from_a_plan_and_from_coefficients(system, plans):
     np.testing.assert_allclose(again.coefficients, robust.coefficients, atol=1e-4)
     once_more = problem.solve(robust=True, start=again)
     assert once_more.setup_s == 0.0  # the warm-start solver is reused
+    tuned = problem.solve(robust=True, start=again, options={"mu_init": 1e-4})
+    assert tuned.converged and tuned.setup_s > 0.0  # another warm solver, the user's mu_init
     np.testing.assert_allclose(once_more.coefficients, robust.coefficients, atol=1e-4)
     from_array = problem.solve(robust=True, start=nominal.coefficients.reshape(-1))
     np.testing.assert_allclose(from_array.coefficients, robust.coefficients, atol=1e-3)
@@ -260,3 +262,30 @@ def test_the_coarse_to_fine_interpolation_is_second_order():
                      - np.sin(3 * fine)).max() for n in (10, 20)]
     assert errors[0] <= 0.1**2 / 8 * 9.0
     assert 3.5 < errors[0] / errors[1] < 4.5
+
+
+def test_sensitivities_on_a_coarser_grid_are_repaired_on_the_fine_one(system, plans):
+    """``sensitivity_stride``: the tubes come from sensitivities on a 5x coarser grid,
+    interpolated; the NLP's rows then differ from the grid's exact ones (so the
+    interpolation is really used), and the fine-grid repair leaves the plan's margin
+    with the exact tubes at >= -epsilon / 10 (here 1e-7 m), as for the plan on the
+    fine grid, whose optimum it matches to the interpolation's accuracy."""
+    _, _, fine = plans
+    reference = st.PolynomialReference([0.0], [1.0], 2.0, order=7, n_free=2)
+    coarse = st.RobustTrajectoryProblem(system, reference, P, Q0, uncertainty(), dt=DT,
+                                        n_steps=N_STEPS, sensitivity_stride=5)
+    coarse.minimise(lambda q, u, p: -q[0])
+    coarse.output_constraint(position, upper=UPPER, name="x")
+    coarse.input_constraint(lower=-20.0, upper=20.0)
+    c = np.array([0.3, -0.2])
+    g = np.array(coarse.constraint_function(True)(c)).reshape(N_STEPS, -1)
+    exact = coarse.evaluate(c)["margins"][1:]
+    tube = coarse.evaluate(c)["output_tubes"][0]
+    assert 1e-9 < np.abs(g[:, 0] - exact[:, 0]).max() < 1e-2 * tube.max()  # the x row (m)
+    plan = coarse.solve(robust=True)
+    assert plan.converged and plan.margin >= -1e-7
+    np.testing.assert_allclose(plan.coefficients, fine.coefficients, atol=1e-3)
+    assert plan.tube_offsets.shape == (N_STEPS, 3) and np.all(plan.tube_offsets >= 0)
+    with pytest.raises(ValueError, match="sensitivity_stride"):
+        st.RobustTrajectoryProblem(system, reference, P, Q0, uncertainty(), dt=DT,
+                                   n_steps=N_STEPS, sensitivity_stride=7)

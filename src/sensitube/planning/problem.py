@@ -741,7 +741,7 @@ class RobustTrajectoryProblem:
                 and start.multipliers.size == rows * self.n_steps:
             multipliers = start.multipliers
         cold = dict(DEFAULT_OPTIONS, **(options or {}))
-        warm = dict(cold, **WARM_START_OPTIONS, **(options or {}))
+        warm = {**cold, **WARM_START_OPTIONS, **(options or {})}  # the user's options win
         solver, setup_s = self._built(robust, warm if multipliers is not None else cold)
         began = time.perf_counter()
         repairing = robust and self.sensitivity_stride > 1
