@@ -453,8 +453,9 @@ def test_bench_prints_exactly_its_keys(capsys):
     assert list(figures) == ["propagate_tubes_ms", "build_s", "monte_carlo_1500_s",
                              "plan_solve_s", "propagate_then_tubes_ms", "propagate_batch_per_s",
                              "peak_memory_mb", "casadi_vm_propagate_tubes_ms",
-                             "casadi_c_propagate_ms", "machine"]
+                             "casadi_c_propagate_ms", "plan_warm_solve_s", "machine"]
     assert figures["plan_solve_s"] is None  # --no-plan
+    assert figures["plan_warm_solve_s"] is None
     assert figures["casadi_vm_propagate_tubes_ms"] is None  # no --baselines
     for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "propagate_then_tubes_ms",
                 "propagate_batch_per_s"):

@@ -140,10 +140,14 @@ def test_output_tube_matches_the_monte_carlo_envelope_to_first_order(system, pla
 
 def test_warm_start_from_a_plan_and_from_coefficients(system, plans):
     problem, nominal, robust = plans
-    again = problem.solve(robust=True, start=robust)
+    again = problem.solve(robust=True, start=robust)  # its point and multipliers, warm IPOPT
     assert again.converged and again.iterations <= robust.iterations
     np.testing.assert_allclose(again.coefficients, robust.coefficients, atol=1e-4)
-    assert again.setup_s == 0.0  # the solver is reused
+    once_more = problem.solve(robust=True, start=again)
+    assert once_more.setup_s == 0.0  # the warm-start solver is reused
+    tuned = problem.solve(robust=True, start=again, options={"mu_init": 1e-4})
+    assert tuned.converged and tuned.setup_s > 0.0  # another warm solver, the user's mu_init
+    np.testing.assert_allclose(once_more.coefficients, robust.coefficients, atol=1e-4)
     from_array = problem.solve(robust=True, start=nominal.coefficients.reshape(-1))
     np.testing.assert_allclose(from_array.coefficients, robust.coefficients, atol=1e-3)
 
@@ -238,3 +242,50 @@ def test_a_loop_without_controller_state(pendulum):
     assert robust.margin >= 0 and robust.nominal_margin > 1e-3
     summary = robust.summary()
     assert summary["binding_row"] == "omega[0] <= 1.1" and summary["margin"] == robust.margin
+
+
+def test_the_coarse_to_fine_interpolation_is_second_order():
+    """The weights that carry the output sensitivities from the sensitivity grid to the
+    constraint grid keep the nodes, reproduce straight lines exactly and their error on
+    a smooth signal stays within h^2/8 max|f''| and falls by 4 when the coarse step
+    halves."""
+    from sensitube.planning.problem import _interpolation
+
+    fine = np.linspace(0.0, 1.0, 61)
+    for n in (4, 10, 20):
+        coarse = np.linspace(0.0, 1.0, n + 1)
+        weights = _interpolation(n, 60)
+        np.testing.assert_allclose(weights.sum(axis=0), 1.0, atol=1e-14)
+        np.testing.assert_allclose((2.0 * coarse - 0.5) @ weights, 2.0 * fine - 0.5, atol=1e-14)
+        np.testing.assert_array_equal(weights[:, ::60 // n], np.eye(n + 1))
+    errors = [np.abs(np.sin(3 * np.linspace(0, 1, n + 1)) @ _interpolation(n, 60)
+                     - np.sin(3 * fine)).max() for n in (10, 20)]
+    assert errors[0] <= 0.1**2 / 8 * 9.0
+    assert 3.5 < errors[0] / errors[1] < 4.5
+
+
+def test_sensitivities_on_a_coarser_grid_are_repaired_on_the_fine_one(system, plans):
+    """``sensitivity_stride``: the tubes come from sensitivities on a 5x coarser grid,
+    interpolated; the NLP's rows then differ from the grid's exact ones (so the
+    interpolation is really used), and the fine-grid repair leaves the plan's margin
+    with the exact tubes at >= -epsilon / 10 (here 1e-7 m), as for the plan on the
+    fine grid, whose optimum it matches to the interpolation's accuracy."""
+    _, _, fine = plans
+    reference = st.PolynomialReference([0.0], [1.0], 2.0, order=7, n_free=2)
+    coarse = st.RobustTrajectoryProblem(system, reference, P, Q0, uncertainty(), dt=DT,
+                                        n_steps=N_STEPS, sensitivity_stride=5)
+    coarse.minimise(lambda q, u, p: -q[0])
+    coarse.output_constraint(position, upper=UPPER, name="x")
+    coarse.input_constraint(lower=-20.0, upper=20.0)
+    c = np.array([0.3, -0.2])
+    g = np.array(coarse.constraint_function(True)(c)).reshape(N_STEPS, -1)
+    exact = coarse.evaluate(c)["margins"][1:]
+    tube = coarse.evaluate(c)["output_tubes"][0]
+    assert 1e-9 < np.abs(g[:, 0] - exact[:, 0]).max() < 1e-2 * tube.max()  # the x row (m)
+    plan = coarse.solve(robust=True)
+    assert plan.converged and plan.margin >= -1e-7
+    np.testing.assert_allclose(plan.coefficients, fine.coefficients, atol=1e-3)
+    assert plan.tube_offsets.shape == (N_STEPS, 3) and np.all(plan.tube_offsets >= 0)
+    with pytest.raises(ValueError, match="sensitivity_stride"):
+        st.RobustTrajectoryProblem(system, reference, P, Q0, uncertainty(), dt=DT,
+                                   n_steps=N_STEPS, sensitivity_stride=7)
