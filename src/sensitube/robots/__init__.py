@@ -1,15 +1,84 @@
 """Robot models for sensitube; :mod:`sensitube.robots.tilthex` is the paper's case study,
 :mod:`sensitube.robots.quadrotor` a standard quadrotor and :mod:`sensitube.robots.urdf`
-any fixed-base URDF arm (its adam-robotics dependency is imported when a system is made)."""
+any fixed-base URDF arm (its adam-robotics dependency is imported when a system is made).
+
+Each is also a :class:`~sensitube.robots.base.Robot` (:mod:`sensitube.robots.base`), the
+interface of the studies and the planner; :func:`get_robot` builds one by name or from a
+scenario's ``[robot]`` table.
+"""
+
+from collections.abc import Mapping
 
 from . import quadrotor, tilthex, urdf
-from .quadrotor import make_system as make_quadrotor_system
+from .base import Robot
+from .quadrotor import QuadrotorRobot, make_system as make_quadrotor_system
 from .tilthex import (
     TilthexGains,
     TilthexModel,
     make_system as make_tilthex_system,
 )
-from .urdf import make_ur5_system, make_urdf_system
+from .tilthex.robot import TilthexRobot
+from .urdf import URDFArm, make_ur5_system, make_urdf_system
 
-__all__ = ["TilthexGains", "TilthexModel", "make_quadrotor_system", "make_tilthex_system",
-           "make_ur5_system", "make_urdf_system", "quadrotor", "tilthex", "urdf"]
+__all__ = ["ROBOT_NAMES", "QuadrotorRobot", "Robot", "TilthexGains", "TilthexModel",
+           "TilthexRobot", "URDFArm", "get_robot", "make_quadrotor_system",
+           "make_tilthex_system", "make_ur5_system", "make_urdf_system", "quadrotor",
+           "tilthex", "urdf"]
+
+#: The robots :func:`get_robot` knows by name.
+ROBOT_NAMES = ("tilthex", "quadrotor", "ur5")
+_TABLE_KEYS = ("name", "urdf", "joints", "root", "tip")
+
+
+def get_robot(spec: "str | Mapping | None" = None) -> Robot:
+    """The :class:`Robot` named by ``spec``: ``"tilthex"`` (also for ``None`` or an empty
+    table), ``"quadrotor"``, ``"ur5"``, or a table ``{"name": NAME}`` or
+    ``{"urdf": PATH, "joints": [...], "root": LINK, "tip": LINK}`` (the last three
+    optional, as for :func:`~sensitube.robots.urdf.make_urdf_system`).
+
+    Every problem is a ``ValueError`` whose message starts with the key at fault
+    (``name``, ``urdf``, ``joints``, ``root``, ``tip``): an unknown robot, a missing
+    URDF file, joints or links absent from the URDF, both ``name`` and ``urdf``.
+    """
+    if spec is None or isinstance(spec, str):
+        spec = {} if spec is None else {"name": spec}
+    if not isinstance(spec, Mapping):
+        raise TypeError(f"spec must be a robot name or a table, got {type(spec).__name__}")
+    unknown = sorted(set(spec) - set(_TABLE_KEYS))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not a key of a robot table (allowed: "
+                         f"{', '.join(_TABLE_KEYS)})")
+    given = {key: value for key, value in spec.items() if value is not None}
+    if "urdf" in given:
+        if "name" in given:
+            raise ValueError("name: give either name or urdf, not both")
+        return _urdf_arm(given)
+    extra = [key for key in ("joints", "root", "tip") if key in given]
+    if extra:
+        raise ValueError(f"{extra[0]}: only a robot given by urdf = PATH takes {extra[0]}")
+    name = given.get("name", "tilthex")
+    if name == "tilthex":
+        return TilthexRobot()
+    if name == "quadrotor":
+        return QuadrotorRobot()
+    if name == "ur5":
+        return URDFArm.from_urdf(urdf.ur5_path(), tip="tool0", name="ur5",
+                                 cases=urdf.UR5_CASES)
+    raise ValueError(f"name: unknown robot {name!r} (known: {', '.join(ROBOT_NAMES)}, or "
+                     "urdf = PATH)")
+
+
+def _urdf_arm(spec: Mapping) -> URDFArm:
+    from pathlib import Path
+
+    path = Path(spec["urdf"])
+    if not path.is_file():
+        raise ValueError(f"urdf: URDF file {str(path)!r} does not exist")
+    try:
+        return URDFArm.from_urdf(path, spec.get("joints"), spec.get("root"), spec.get("tip"))
+    except ValueError as error:
+        message = str(error)
+        key = message.split(":", 1)[0]
+        if key == "path":  # make_urdf_system names its argument; the table calls it urdf
+            message = "urdf:" + message.split(":", 1)[1]
+        raise ValueError(message) from None

@@ -91,12 +91,13 @@ comes from the reference by differential flatness (:class:`FlatReference`), and
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import casadi as ca
 import numpy as np
 
 from ..core.system import ClosedLoopSystem
+from .base import check_uncertainty_names
 from .so3 import gram_defect as _gram_defect, skew as _skew, vee as _vee
 
 __all__ = [
@@ -110,6 +111,7 @@ __all__ = [
     "POSITION_ROWS",
     "QuadrotorGains",
     "QuadrotorModel",
+    "QuadrotorRobot",
     "REFERENCE_NAMES",
     "REFERENCE_SIZE",
     "STATE_NAMES",
@@ -614,3 +616,68 @@ def make_system(*, model: QuadrotorModel = NOMINAL_MODEL, gains: QuadrotorGains 
         state_names=STATE_NAMES, input_names=INPUT_NAMES, parameter_names=PARAMETER_NAMES,
         compile=compile,
     )
+
+
+# --------------------------------------------------------------------------- the Robot protocol
+#: Rest-to-rest cases (x, y, z, yaw in m and rad) of the validation study: the Tilthex's
+#: moves of 1.1-1.6 m in 3 s with their yaw, without roll and pitch (not flat outputs).
+DEFAULT_CASES = (
+    {"start": [0.0, 0.0, 1.0, 0.0], "goal": [1.0, 0.5, 1.5, 0.5]},
+    {"start": [0.0, 0.0, 1.0, 0.0], "goal": [-0.8, 0.8, 1.3, -0.6]},
+    {"start": [1.0, -1.0, 2.0, 0.3], "goal": [0.5, 0.0, 1.5, -0.3]},
+)
+#: The bounds of :func:`physical_uncertainty`, by keyword.
+UNCERTAINTY_PRESET = {"mass": 0.10, "inertia": 0.10, "com": 0.005, "thrust_coeff": 0.10,
+                      "drag_coeff": 0.10, "arm_length": 0.02, "initial_position": 0.15}
+UNCERTAINTY_UNITS = {"mass": "fraction of nominal", "inertia": "fraction of nominal",
+                     "com": "m, each component", "thrust_coeff": "fraction of nominal",
+                     "drag_coeff": "fraction of nominal", "arm_length": "fraction of nominal",
+                     "initial_position": "m, each component"}
+
+
+@dataclass(frozen=True)
+class QuadrotorRobot:
+    """The quadrotor behind :class:`sensitube.robots.base.Robot`: poses ``(x, y, z, yaw)``,
+    flat references (:func:`reference`), the four rotor centres as body points, the
+    position rows ``0:3``. No :math:`(M, h, F)` terms (``rigid_body_terms`` is ``None``)."""
+
+    gains: QuadrotorGains = DEFAULT_GAINS
+    model: QuadrotorModel = NOMINAL_MODEL
+    name = "quadrotor"
+    pose_size = 4
+    position_rows = POSITION_ROWS
+    uncertainty_preset = UNCERTAINTY_PRESET
+    uncertainty_units = UNCERTAINTY_UNITS
+    default_cases = DEFAULT_CASES
+
+    def with_poles(self, position_pole: float, attitude_pole: float) -> "QuadrotorRobot":
+        return replace(self, gains=QuadrotorGains.critically_damped(position_pole, attitude_pole))
+
+    def make_system(self, *, compile: bool | None = None) -> ClosedLoopSystem:
+        return make_system(model=self.model, gains=self.gains, compile=compile)
+
+    def nominal_parameters(self) -> np.ndarray:
+        return nominal_parameters(model=self.model)
+
+    def uncertainty(self, **bounds):
+        return uncertainty(**check_uncertainty_names(self.name, UNCERTAINTY_PRESET, bounds),
+                           model=self.model)
+
+    def initial_state(self, pose) -> np.ndarray:
+        return hover_state(pose)
+
+    def reference(self, start, goal, duration: float) -> FlatReference:
+        return reference(start, goal, duration, model=self.model)
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return input_bounds(model=self.model)
+
+    def body_points(self, q, p=None):
+        """The four rotor centres (3 x 4), :func:`rotor_positions`."""
+        return rotor_positions(q, p, model=self.model)
+
+    def position(self, q, p=None):
+        return q[POSITION_ROWS]
+
+    def rigid_body_terms(self, q, p):
+        return None

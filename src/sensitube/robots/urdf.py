@@ -74,18 +74,20 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from ..core.system import ClosedLoopSystem
+from .base import check_uncertainty_names
 
 __all__ = [
     "ComputedTorqueGains",
     "DEFAULT_GAINS",
     "JointReference",
+    "URDFArm",
     "URDFRobot",
     "example_robot_path",
     "make_urdf_system",
@@ -668,18 +670,130 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
         effort_limits=limits("effort", np.inf), gravity=float(gravity),
         _kinematics=kinematics, _links=links, _blocks=blocks,
     )
-    system = ClosedLoopSystem(
+    return closed_loop(robot, gains, compile=compile), robot
+
+
+def closed_loop(robot: URDFRobot, gains: ComputedTorqueGains = DEFAULT_GAINS, *,
+                compile: bool | None = None) -> ClosedLoopSystem:
+    """The :class:`~sensitube.ClosedLoopSystem` of ``robot`` with computed torque at
+    ``gains`` (``n_q = 2 n``, ``n_u = n``, ``n_xi = n``, ``n_r = 3 n``)."""
+    n = robot.n_joints
+    return ClosedLoopSystem(
         robot.dynamics,
         lambda q, xi, r, p: robot.control(q, xi, r, p, gains),
-        n_q=2 * n, n_u=n, n_p=len(names), n_r=3 * n,
+        n_q=2 * n, n_u=n, n_p=robot.nominal.size, n_r=3 * n,
         controller_dynamics=robot.controller_dynamics, n_xi=n,
-        state_names=robot.state_names, input_names=tuple(f"tau_{name}" for name in joints),
-        parameter_names=names, compile=compile,
+        state_names=robot.state_names, input_names=tuple(f"tau_{name}" for name in robot.joints),
+        parameter_names=robot.parameter_names, compile=compile,
     )
-    return system, robot
 
 
 def make_ur5_system(**options) -> tuple[ClosedLoopSystem, URDFRobot]:
     """:func:`make_urdf_system` on the UR5 of example-robot-data (tip ``tool0``)."""
     options.setdefault("tip", "tool0")
     return make_urdf_system(ur5_path(), **options)
+
+
+# --------------------------------------------------------------------------- the Robot protocol
+#: The UR5's rest-to-rest case of docs/robots.md (rad): shoulder lift and elbow folded,
+#: wrist down; 1.2 rad on the base joint in 3 s.
+UR5_CASES = ({"start": [0.0, -1.2, 1.2, -1.57, -1.57, 0.0],
+              "goal": [1.2, -0.6, 0.8, -1.2, -1.57, 0.5]},)
+#: The bounds of :meth:`URDFRobot.default_uncertainty`, by keyword of
+#: :meth:`URDFRobot.uncertainty` (kg, m, fraction, fraction, rad).
+UNCERTAINTY_PRESET = {"payload_mass": 0.5, "payload_com": 0.02, "friction": 0.5,
+                      "link_mass": 0.05, "initial_joint": 0.002}
+UNCERTAINTY_UNITS = {"payload_mass": "kg", "payload_com": "m, each component",
+                     "friction": "fraction of nominal", "link_mass": "fraction of nominal",
+                     "initial_joint": "rad, each joint"}
+_BLOCK_OF = {"payload_mass": "payload_mass", "payload_com": "payload_com",
+             "friction": "friction", "link_mass": "link_masses"}
+
+
+def _default_cases(robot: URDFRobot) -> tuple:
+    """One move for an arm without a worked case: from the middle of each joint's range
+    (0 where a side is unbounded) by +0.5 rad (or back by 0.5 rad where that leaves the
+    range)."""
+    lower, upper = robot.position_limits
+    start = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
+    start = np.clip(start, lower, upper)
+    goal = np.where(start + 0.5 <= upper, start + 0.5, start - 0.5)
+    return ({"start": start.tolist(), "goal": goal.tolist()},)
+
+
+@dataclass(frozen=True, eq=False)
+class URDFArm:
+    """A URDF arm behind :class:`sensitube.robots.base.Robot`: poses are joint vectors,
+    the position is the tip link's origin (an output of the joint angles, so
+    ``position_rows`` is ``None``), the body points are the origins of the moving links,
+    and :math:`(M, h, F) = (M, h + D\dot\theta, I)`."""
+
+    robot: URDFRobot
+    gains: ComputedTorqueGains = DEFAULT_GAINS
+    name: str = "urdf"
+    cases: tuple = ()
+    position_rows = None
+    uncertainty_units = UNCERTAINTY_UNITS
+
+    @classmethod
+    def from_urdf(cls, path, joints=None, root: str | None = None, tip: str | None = None, *,
+                  name: str | None = None, cases: tuple | None = None) -> "URDFArm":
+        """Build the arm of :func:`make_urdf_system` (its argument checks, every
+        uncertain block on)."""
+        _, robot = make_urdf_system(path, joints, root, tip, compile=False)
+        return cls(robot, name=Path(path).stem if name is None else name,
+                   cases=_default_cases(robot) if cases is None else cases)
+
+    @property
+    def pose_size(self) -> int:
+        return self.robot.n_joints
+
+    @property
+    def default_cases(self) -> tuple:
+        return self.cases
+
+    @property
+    def uncertainty_preset(self) -> dict:
+        """The preset keywords this arm has (its uncertain blocks, and the initial joints)."""
+        return {key: value for key, value in UNCERTAINTY_PRESET.items()
+                if key == "initial_joint" or _BLOCK_OF[key] in self.robot._blocks}
+
+    def with_poles(self, position_pole: float, attitude_pole: float) -> "URDFArm":
+        """Computed torque with the triple pole ``attitude_pole`` (the joint loop is the
+        inner, fast loop; an arm has no outer position loop, ``position_pole`` is unused)."""
+        return replace(self, gains=ComputedTorqueGains.critically_damped(attitude_pole))
+
+    def make_system(self, *, compile: bool | None = None) -> ClosedLoopSystem:
+        return closed_loop(self.robot, self.gains, compile=compile)
+
+    def nominal_parameters(self) -> np.ndarray:
+        return self.robot.nominal_parameters()
+
+    def uncertainty(self, **bounds):
+        return self.robot.uncertainty(**check_uncertainty_names(
+            self.name, self.uncertainty_preset, bounds))
+
+    def initial_state(self, pose) -> np.ndarray:
+        return self.robot.rest_state(pose)
+
+    def reference(self, start, goal, duration: float) -> JointReference:
+        return self.robot.reference(start, goal, duration)
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.robot.input_bounds()
+
+    def body_points(self, q, p=None):
+        """Origins of the moving links and the tip (3 x k), in the root frame."""
+        links = [*dict.fromkeys((*self.robot.moving_links, self.robot.tip))]
+        columns = [self.robot.point_position(link)(q) for link in links]
+        points = ca.horzcat(*columns)
+        return points if isinstance(q, (ca.SX, ca.MX)) else np.array(ca.DM(points))
+
+    def position(self, q, p=None):
+        """The tip link's origin (m, root frame), :meth:`URDFRobot.point_position`."""
+        return self.robot.point_position()(q, p)
+
+    def rigid_body_terms(self, q, p):
+        n = self.robot.n_joints
+        M, h, D = self.robot.dynamics_terms(q[:n], q[n:], p)
+        return M, h + ca.mtimes(D, q[n:]), ca.DM.eye(n)

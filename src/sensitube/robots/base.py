@@ -1,0 +1,137 @@
+r"""What a robot provides to the studies and the planner: the :class:`Robot` protocol.
+
+A robot is a plant :math:`\dot q = f(q, u, p)` with a controller
+:math:`u = g(q, \xi, r, p_n)`, :math:`\dot\xi = h(q, \xi, r, p_n)` (eqs. 1-3), packaged
+with what a study needs to fly it: nominal parameters, uncertainty presets, an initial
+state and a controller reference from a pose, input limits, the points of the body that
+collision constraints watch (eqs. 26-27), and its *position*, the output that the
+validation study draws tubes for.
+
+The position is an output :math:`y = f_y(q, p)` (3 entries, m) with the sensitivity
+:math:`[\Pi_y\ \Psi_y]` of eq. (6) and (27). For a flying robot it is three state rows
+(:attr:`Robot.position_rows`, and then :math:`\Pi_y` is those rows of :math:`\Pi`); for an
+arm it is the tip, a function of the joint angles (``position_rows`` is ``None``).
+
+A new robot is one class with these members; the studies (:mod:`sensitube.studies`)
+and the planner take a ``Robot`` and nothing robot-specific. Robots that are rigid
+bodies also give their :math:`(M, h, F)` of :math:`M(q)\dot\nu + h(q, \nu) = F(q) u + W`
+(eqs. 20, 24) through :meth:`Robot.rigid_body_terms` (``None`` where the robot does not
+provide them), for a momentum observer of the residual wrench :math:`W`
+(:mod:`sensitube.observers.momentum`).
+
+Implementations: :class:`sensitube.robots.tilthex.robot.TilthexRobot`,
+:class:`sensitube.robots.quadrotor.QuadrotorRobot` and
+:class:`sensitube.robots.urdf.URDFArm`; :func:`sensitube.robots.get_robot` builds one
+by name.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ..core.system import ClosedLoopSystem
+from ..core.uncertainty import Uncertainty
+
+__all__ = ["Robot", "check_uncertainty_names"]
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """The members every robot of sensitube implements (see the module docstring).
+
+    Attributes
+    ----------
+    name : str
+        Short name, as the scenario's ``[robot] name`` and ``--robot`` spell it (for a
+        URDF arm, the file's stem).
+    pose_size : int
+        Entries of a pose as the studies give it (``start``/``goal``): 6 for the
+        Tilthex (x, y, z, roll, pitch, yaw), 4 for the quadrotor (x, y, z, yaw), the
+        number of joints for an arm (joint angles, rad).
+    position_rows : slice or None
+        The state rows that are the position (world, m), or ``None`` when the position
+        is an output of the state (:meth:`position`).
+    uncertainty_preset : dict of str to float
+        The default bound of each keyword of :meth:`uncertainty` (its names are the
+        scenario's ``[uncertainty]`` keys); ``uncertainty()`` is the preset.
+    uncertainty_units : dict of str to str
+        What each bound of :attr:`uncertainty_preset` is (e.g. ``"fraction of
+        nominal"``, ``"m, each component"``).
+    default_cases : tuple of dict
+        Rest-to-rest boundary conditions ``{"start": pose, "goal": pose}`` that the
+        validation study flies by default (flyable within :meth:`input_bounds`).
+    gains : object
+        The controller gains :meth:`make_system` uses.
+    """
+
+    name: str
+    pose_size: int
+    position_rows: slice | None
+    uncertainty_preset: dict
+    uncertainty_units: dict
+    default_cases: tuple
+    gains: object
+
+    def with_poles(self, position_pole: float, attitude_pole: float) -> "Robot":
+        """The same robot with the controller of the ``[controller]`` table: triple real
+        poles (rad/s) of the outer (position) and inner (attitude, or joint) loops."""
+        ...
+
+    def make_system(self, *, compile: bool | None = None) -> ClosedLoopSystem:
+        """The closed loop (plant and controller at :attr:`gains`); ``compile`` as for
+        :class:`~sensitube.ClosedLoopSystem`."""
+        ...
+
+    def nominal_parameters(self) -> np.ndarray:
+        """The nominal plant parameters :math:`p_n` ``(n_p,)``."""
+        ...
+
+    def uncertainty(self, **bounds) -> Uncertainty:
+        """The uncertainty preset with the ``bounds`` given by name replaced (the names of
+        :attr:`uncertainty_preset`; another name is a ``ValueError`` naming it)."""
+        ...
+
+    def initial_state(self, pose) -> np.ndarray:
+        """The state ``(n_q,)`` at rest at ``pose`` (:attr:`pose_size` entries)."""
+        ...
+
+    def reference(self, start, goal, duration: float):
+        """A rest-to-rest controller reference ``r(t)`` from ``start`` to ``goal`` poses in
+        ``duration`` s, for :meth:`ClosedLoopSystem.propagate` (``n_r`` entries)."""
+        ...
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        r"""The actuator limits :math:`(\underline u, \overline u)`, each ``(n_u,)``."""
+        ...
+
+    def body_points(self, q, p=None):
+        """World positions of the points that collision constraints watch (eqs. 26-27):
+        ``3 x k`` (CasADi for CasADi ``q``, numpy ``(3, k)`` for numbers)."""
+        ...
+
+    def position(self, q, p=None):
+        """The validated position :math:`y = f_y(q, p)` (3 entries, m; CasADi in, CasADi
+        out), for :func:`~sensitube.output_sensitivity`."""
+        ...
+
+    def rigid_body_terms(self, q, p):
+        r"""``(M, h, F)`` of :math:`M\dot\nu + h = F u + W` at ``(q, p)`` (CasADi), or
+        ``None`` where the robot does not provide them."""
+        ...
+
+
+def check_uncertainty_names(robot_name: str, preset: dict, bounds: dict) -> dict:
+    """``preset`` updated by ``bounds``; a ``ValueError`` naming the first key of
+    ``bounds`` that is not a preset name, or a bound that is not a finite number >= 0."""
+    unknown = sorted(set(bounds) - set(preset))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not an uncertainty of the {robot_name} (allowed: "
+                         f"{', '.join(sorted(preset))})")
+    values = {**preset, **bounds}
+    for key, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not np.isfinite(value) or value < 0:
+            raise ValueError(f"{key}: must be a finite number >= 0, got {value!r}")
+    return values
