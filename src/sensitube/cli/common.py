@@ -6,13 +6,15 @@ import argparse
 import json
 import os
 import sys
+import tomllib
 from collections.abc import Callable
+from pathlib import Path
 
 from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.model import DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE
-from .scenario import Field, ScenarioError, source_of
+from .scenario import Field, ScenarioError, resolve, source_of
 
-__all__ = ["CONTROLLER", "add_output_options", "add_campaign_options", "default_out",
+__all__ = ["CONTROLLER", "ROBOT", "add_robot_option", "robot_from", "add_output_options", "add_campaign_options", "default_out",
            "report_summary", "memory_estimate", "available_memory",
            "check_memory"]
 
@@ -24,6 +26,58 @@ CONTROLLER = {
     "attitude_pole": Field("float", DEFAULT_ATTITUDE_POLE, minimum=0.0, exclusive=True,
                            help="triple pole of the attitude channels (rad/s)"),
 }
+
+
+#: The ``[robot]`` table of the verbs that take any robot: ``name`` (one of
+#: :data:`sensitube.robots.ROBOT_NAMES`) or ``urdf`` (a file; with optional ``joints``,
+#: ``root`` and ``tip``, see :func:`sensitube.robots.urdf.make_urdf_system`). Empty:
+#: the Tilthex.
+ROBOT = {
+    "name": Field("str", None, help="tilthex, quadrotor or ur5"),
+    "urdf": Field("str", None, help="path of a fixed-base URDF arm"),
+    "joints": Field("strings", None, min_length=1, help="actuated joints, in state order"),
+    "root": Field("str", None, help="link fixed to the world"),
+    "tip": Field("str", None, help="tip link (carries the payload; the validated position)"),
+}
+
+
+def add_robot_option(parser: argparse.ArgumentParser) -> None:
+    """``--robot NAME``: the scenario's ``[robot] name``, replacing its ``[robot]`` table."""
+    parser.add_argument("--robot", metavar="NAME", default=None,
+                        help="tilthex (default), quadrotor or ur5 (overrides the scenario's "
+                             "[robot] table)")
+
+
+def _robot_table(path) -> dict:
+    """The raw ``[robot]`` table of the scenario file (``{}`` without one, or when the
+    file cannot be read: :func:`load_scenario` reports that, naming the file)."""
+    if path is None:
+        return {}
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError):
+        return {}
+    return data.get("robot", {})
+
+
+def robot_from(path, name: str | None = None):
+    """The :class:`~sensitube.robots.base.Robot` of a scenario: ``--robot NAME`` if given,
+    else the file's ``[robot]`` table (checked against :data:`ROBOT`), else the Tilthex.
+    Returns ``(robot, table)``, the table resolved (``None`` for absent keys). Every
+    problem is a :class:`ScenarioError` naming the file and the key ``robot.<key>``.
+    A relative ``urdf`` path is read from the scenario file's folder."""
+    from ..robots import get_robot
+
+    source = source_of(path)
+    table = resolve({"name": name} if name is not None else _robot_table(path), ROBOT,
+                    source, "robot.")
+    if table["urdf"] is not None and path is not None and not Path(table["urdf"]).is_absolute():
+        table["urdf"] = str(Path(path).parent / table["urdf"])
+    try:
+        return get_robot(table), table
+    except ValueError as error:
+        key, _, message = str(error).partition(":")
+        raise ScenarioError(f"{source}: key 'robot.{key}':{message}") from None
 
 
 def default_out(verb: str) -> str:

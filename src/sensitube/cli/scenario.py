@@ -38,9 +38,9 @@ class ScenarioError(ValueError):
 class Field:
     """One scenario value.
 
-    ``kind`` is ``"float"``, ``"int"``, ``"bool"``, ``"str"`` or ``"vector"`` (a list
+    ``kind`` is ``"float"``, ``"int"``, ``"bool"``, ``"str"``, ``"vector"`` (a list
     of floats of ``length`` entries, any length of at least ``min_length`` when
-    ``length`` is ``None``). ``minimum`` bounds numbers and vector entries from below;
+    ``length`` is ``None``) or ``"strings"`` (a list of at least ``min_length`` strings). ``minimum`` bounds numbers and vector entries from below;
     ``exclusive`` makes the bound strict. A ``required`` key has no
     default: leaving it out is an error.
     """
@@ -107,6 +107,13 @@ def _value(value, source: str, key: str, field: Field):
                                 f"got {len(value)}")
         entry = Field("float", minimum=field.minimum, exclusive=field.exclusive)
         return [_number(v, _where(source, f"{key}[{i}]"), entry) for i, v in enumerate(value)]
+    if field.kind == "strings":
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ScenarioError(f"{where}: expected a list of strings, got {value!r}")
+        if len(value) < field.min_length:
+            raise ScenarioError(f"{where}: expected at least {field.min_length} string(s), "
+                                f"got {len(value)}")
+        return list(value)
     raise AssertionError(f"unknown field kind {field.kind!r}")
 
 

@@ -15,6 +15,18 @@ perturbed flights, which also correct up to 0.15 m of initial-position error, co
 squared speeds outside the limits in 308 of 1500 runs; with these, 12 of 1500 (seed
 2024) touch them, briefly. The simulator does not saturate;
 ``sampled_runs_within_input_limits`` reports the count.
+
+Other robots: the scenario's ``[robot]`` table (``name = "quadrotor"`` or ``"ur5"``, or
+``urdf = "PATH"`` with optional ``joints``, ``root``, ``tip``; a relative path is read
+from the scenario's folder) or ``--robot NAME`` picks the robot
+(:func:`sensitube.robots.get_robot`). Its poses, default cases and ``[uncertainty]``
+keys are the robot's (:func:`schema_for`): the quadrotor flies the Tilthex's moves in
+(x, y, z, yaw) with the preset of :func:`sensitube.robots.quadrotor.physical_uncertainty`;
+an arm moves its joints (the UR5: the move of ``docs/robots.md``) with the payload,
+friction, link-mass and initial-joint preset, and its validated position is the tip
+link's origin (an output, tubes on :math:`[\Pi_y\ \Psi_y]`). ``compile = false`` runs
+through CasADi's virtual machine instead of generated C: for the UR5 that skips a kernel
+build of minutes (once; it is cached) and a 10-run campaign takes seconds.
 """
 
 from __future__ import annotations
@@ -22,22 +34,22 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..robots.tilthex.robot import DEFAULT_CASES as TILTHEX_CASES
 from .scenario import Field, TableList, check_at_most, check_steps, load_scenario
-from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
-                     report_summary)
+from .common import (CONTROLLER, ROBOT, add_campaign_options, add_output_options,
+                     add_robot_option, check_memory, report_summary, robot_from)
 
-#: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing: moves
-#: of 1.1-1.6 m in 3 s (peak reference acceleration about 0.9 m/s^2), which leave the
-#: controller the thrust margin to correct the 0.15 m initial-position errors of Sect. V-A.
-DEFAULT_CASES = (
-    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [1.0, 0.5, 1.5, 0.0, 0.0, 0.5]},
-    {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-0.8, 0.8, 1.3, 0.05, -0.05, -0.6]},
-    {"start": [1.0, -1.0, 2.0, 0.0, 0.0, 0.3], "goal": [0.5, 0.0, 1.5, -0.05, 0.05, -0.3]},
-)
+#: The Tilthex's three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad):
+#: :data:`sensitube.robots.tilthex.robot.DEFAULT_CASES`.
+DEFAULT_CASES = TILTHEX_CASES
 
 POSE = Field("vector", length=6, required=True, help="[x, y, z, roll, pitch, yaw] in m and rad")
 SCHEMA = {
+    "robot": ROBOT,
     "controller": CONTROLLER,
+    "compile": Field("bool", None, help="generated C kernels (default: when a compiler is "
+                     "found); false: CasADi's virtual machine, no build (a UR5 kernel takes "
+                     "minutes to build once, then comes from the cache)"),
     "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
     "dt": Field("float", 0.01, minimum=0.0, exclusive=True, help="RK4 step in s"),
     "samples": Field("int", 500, minimum=1, help="perturbed simulations per case"),
@@ -57,20 +69,43 @@ SCHEMA = {
 }
 
 
+
+
+def schema_for(robot) -> dict:
+    """:data:`SCHEMA` for a :class:`~sensitube.robots.base.Robot`: its poses, its default
+    cases and its uncertainty preset as the ``[uncertainty]`` table (the Tilthex's is
+    :data:`SCHEMA` itself)."""
+    if robot.name == "tilthex":
+        return SCHEMA
+    pose = Field("vector", length=robot.pose_size, required=True,
+                 help=f"{robot.pose_size} numbers: a pose of the {robot.name}")
+    uncertainty = {key: Field("float", value, minimum=0.0, help=robot.uncertainty_units[key])
+                   for key, value in robot.uncertainty_preset.items()}
+    return {**SCHEMA, "case": TableList({"start": pose, "goal": pose},
+                                        default=robot.default_cases),
+            "uncertainty": uncertainty}
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     add_output_options(parser, "validate")
     add_campaign_options(parser)
+    add_robot_option(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    robot, table = robot_from(args.scenario, args.robot)
+    scenario = load_scenario(args.scenario, schema_for(robot),
+                             {"samples": args.samples, "seed": args.seed,
+                              "robot": None if args.robot is None else {"name": args.robot}})
+    scenario["robot"] = table
     n_steps = check_steps(scenario, args.scenario)
     check_at_most(scenario, args.scenario, "worst_case_times", "duration")
     check_memory(args.scenario, "'samples', 'duration', 'dt'", n_steps,
                  scenario["samples"] + 6 * len(scenario["worst_case_times"]))
     from ..studies.validation import run_validation
 
-    summary = run_validation(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler)
+    summary = run_validation(scenario, args.out, quiet=args.quiet, scheduler=args.scheduler,
+                             robot=robot)
     return report_summary(args, summary, print_table)
 
 
@@ -100,8 +135,11 @@ def print_table(summary: dict) -> None:
                           _ratio(case["sampled_worst_ratio"][kind]))
     console.print(table)
     lower, upper = summary["input_limits"]
-    table = Table(title="Tube size and squared propeller speeds u (10³ rad²/s²)",
-                  caption=f"limits {_thousands(lower, upper)}; tube median over t ≥ 0.5 s; "
+    unit = summary.get("input_limits_unit", "rad^2/s^2")
+    span = _thousands if unit == "rad^2/s^2" else (lambda low, high: f"{low:.3g} … {high:.3g}")
+    what = "squared propeller speeds u (10³ rad²/s²)" if unit == "rad^2/s^2" else f"inputs u ({unit})"
+    table = Table(title=f"{summary.get('robot', 'tilthex')}: tube size and {what}",
+                  caption=f"limits {span(lower, upper)}; tube median over t ≥ 0.5 s; "
                           "flyable: the nominal inputs stay within the limits")
     for column in ("case", "tube median", "u nominal", "u ∓ tube", "u sampled", "runs in limits",
                    "flyable"):
@@ -109,9 +147,9 @@ def print_table(summary: dict) -> None:
     for i, case in enumerate(summary["cases"]):
         median = case["position_tube_median_m"]
         table.add_row(str(i), "n/a" if median is None else f"{100 * median:.2f} cm",
-                      _thousands(case["nominal_input_min"], case["nominal_input_max"]),
-                      _thousands(case["input_minus_tube_min"], case["input_plus_tube_max"]),
-                      _thousands(case["sampled_input_min"], case["sampled_input_max"]),
+                      span(case["nominal_input_min"], case["nominal_input_max"]),
+                      span(case["input_minus_tube_min"], case["input_plus_tube_max"]),
+                      span(case["sampled_input_min"], case["sampled_input_max"]),
                       f"{case['sampled_runs_within_input_limits']}/{case['samples']}",
                       "yes" if case["nominal_inputs_within_limits"] else "NO")
     console.print(table)

@@ -34,8 +34,12 @@ def _validation_section(folder: Path, summary: dict) -> Section:
         + ("" if case["nominal_inputs_within_limits"] else " (outside the limits)")
         for i, case in enumerate(summary["cases"]))
     controller = summary["controller"]
+    robot = summary.get("robot", "tilthex")
+    inputs = ("Squared propeller speeds (rad²/s²" if summary["input_limits_unit"] == "rad^2/s^2"
+              else f"Inputs ({summary['input_limits_unit']}")
     text = [
-        "Perturbed nonlinear Tilthex flights (Δp, Δq0 uniform in the ellipsoid of Sect. V-A) "
+        f"Robot: {robot}. Perturbed nonlinear {'Tilthex' if robot == 'tilthex' else robot} runs "
+        "(Δp, Δq0 uniform in the ellipsoid of Sect. V-A) "
         "against the position tubes: proposed Π + Ψ (Fig. 2a), without Ψ (Fig. 2b), and the "
         "legacy radius of [11] on the ellipsoid of the position rows (Fig. 2c); the legacy "
         "radius on the whole-state ellipsoid is a diagnostic, not in the paper.",
@@ -45,7 +49,7 @@ def _validation_section(folder: Path, summary: dict) -> Section:
         "proposed tubes. worst_ratio is the actual deviation under the linear worst-case "
         "perturbation σ* divided by each tube's radius: near 1 means the first-order tube is "
         "accurate, above 1 that the tube underestimates.",
-        f"Squared propeller speeds (rad²/s², limits {lower:.3g} to {upper:.3g}) and tube "
+        f"{inputs}, limits {lower:.3g} to {upper:.3g}) and tube "
         f"medians over t ≥ 0.5 s: {cases}.",
     ]
     images = sorted(folder.glob("case*.png"))

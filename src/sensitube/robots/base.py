@@ -64,6 +64,8 @@ class Robot(Protocol):
         validation study flies by default (flyable within :meth:`input_bounds`).
     gains : object
         The controller gains :meth:`make_system` uses.
+    input_unit : str
+        The unit of the inputs ``u`` (e.g. ``"rad^2/s^2"``, ``"N m"``).
     """
 
     name: str
@@ -73,6 +75,7 @@ class Robot(Protocol):
     uncertainty_units: dict
     default_cases: tuple
     gains: object
+    input_unit: str
 
     def with_poles(self, position_pole: float, attitude_pole: float) -> "Robot":
         """The same robot with the controller of the ``[controller]`` table: triple real

@@ -649,6 +649,7 @@ class QuadrotorRobot:
     uncertainty_preset = UNCERTAINTY_PRESET
     uncertainty_units = UNCERTAINTY_UNITS
     default_cases = DEFAULT_CASES
+    input_unit = "rad^2/s^2"
 
     def with_poles(self, position_pole: float, attitude_pole: float) -> "QuadrotorRobot":
         return replace(self, gains=QuadrotorGains.critically_damped(position_pole, attitude_pole))

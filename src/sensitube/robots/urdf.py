@@ -734,6 +734,7 @@ class URDFArm:
     cases: tuple = ()
     position_rows = None
     uncertainty_units = UNCERTAINTY_UNITS
+    input_unit = "N m"
 
     @classmethod
     def from_urdf(cls, path, joints=None, root: str | None = None, tip: str | None = None, *,

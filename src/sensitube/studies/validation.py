@@ -51,12 +51,12 @@ import numpy as np
 from ..core.campaign import Perturbations, sample_deviations, simulate_batches
 from .input_limits import input_limit_report
 from ..core.system import ClosedLoopSystem
-from ..core.trajectory import Trajectory
+from ..core.trajectory import OutputSensitivity, Trajectory, output_sensitivity
 from ..core.tubes import legacy_tube_radius, tube_radius
 from ..core.uncertainty import Uncertainty
 
-__all__ = ["FIGURE_KINDS", "TUBE_KINDS", "CaseResult", "position_tubes", "validate_case",
-           "run_validation"]
+__all__ = ["FIGURE_KINDS", "TUBE_KINDS", "CaseResult", "output_position_tubes",
+           "position_tubes", "validate_case", "run_validation"]
 
 #: The tubes compared: the three of Fig. 2, in the order of its panels, and a diagnostic.
 TUBE_KINDS = ("proposed", "without_initial_state", "legacy", "legacy_whole_state")
@@ -85,6 +85,72 @@ def position_tubes(nominal: Trajectory, uncertainty: Uncertainty,
         "legacy": legacy_tube_radius(gamma[:, axes], W),
         "legacy_whole_state": legacy_tube_radius(gamma, W)[:, axes],
     }
+
+
+def output_position_tubes(output: OutputSensitivity, nominal: Trajectory,
+                          uncertainty: Uncertainty) -> dict[str, np.ndarray]:
+    r"""The tubes of :data:`TUBE_KINDS` for a position output ``y (N+1, k)`` with
+    :math:`[\Pi_y\ \Psi_y]` (eqs. 6, 27): :func:`position_tubes` with :math:`\Gamma_y` in
+    place of the position rows of :math:`\Gamma`. ``legacy_whole_state`` is the legacy
+    radius along the output axes of the ellipsoid of the whole state and the output
+    together (rows :math:`[\Gamma;\ \Gamma_y]`). For an output of the state alone
+    (:math:`\partial y/\partial p = 0`, an arm's tip) that ellipsoid is flat along every
+    pure output axis (an output deviation always comes with its state deviation), so this
+    diagnostic radius is 0 and its ratios are undefined."""
+    gamma_y = uncertainty._join(output.Pi_y, output.Psi_y)
+    stacked = np.concatenate([uncertainty.gamma(nominal), gamma_y], axis=1)
+    W_p = uncertainty.without_initial_state().W
+    return {
+        "proposed": tube_radius(gamma_y, uncertainty.W),
+        "without_initial_state": tube_radius(output.Pi_y, W_p),
+        "legacy": legacy_tube_radius(gamma_y, uncertainty.W),
+        "legacy_whole_state": legacy_tube_radius(stacked, uncertainty.W)[:, -gamma_y.shape[1]:],
+    }
+
+
+@dataclass(frozen=True)
+class _ValidatedPosition:
+    """The position a case validates: state rows ``axes`` or an output ``y = output(q, p)``;
+    its nominal value ``centre (N+1, k)``, its tubes, the linear worst cases along its
+    axes and its value along perturbed runs."""
+
+    centre: np.ndarray
+    tubes: dict
+    nominal: Trajectory
+    axes: slice
+    output: Callable | None
+    sensitivity: OutputSensitivity | None
+
+    @classmethod
+    def of(cls, nominal: Trajectory, uncertainty: Uncertainty, axes: slice,
+           output: Callable | None) -> "_ValidatedPosition":
+        if output is None:
+            return cls(nominal.q[:, axes], position_tubes(nominal, uncertainty, axes), nominal,
+                       axes, None, None)
+        sensitivity = output_sensitivity(nominal, output)
+        return cls(sensitivity.y, output_position_tubes(sensitivity, nominal, uncertainty),
+                   nominal, axes, output, sensitivity)
+
+    def worst_case(self, uncertainty: Uncertainty, k: int, axis: int, sign: float):
+        """``(Δp, Δq0)`` of the linear worst case along ``sign`` times position axis
+        ``axis`` at grid step ``k``."""
+        if self.output is None:
+            direction = np.zeros(self.nominal.q.shape[1])
+            direction[np.arange(direction.size)[self.axes][axis]] = sign
+            return uncertainty.worst_case(self.nominal, k, direction)
+        G = np.concatenate([self.sensitivity.Pi_y[k], self.sensitivity.Psi_y[k]], axis=-1)
+        direction = np.zeros(G.shape[0])
+        direction[axis] = sign
+        delta = uncertainty.uncertainty_set.worst_case(G, direction)
+        return delta[: uncertainty.n_p], delta[uncertainty.n_p:]
+
+    def along(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The position ``(B, N+1, k)`` along runs ``q (B, N+1, n_q)`` with plant
+        parameters ``p (B, n_p)``."""
+        if self.output is None:
+            return q[:, :, self.axes]
+        runs = Trajectory(t=self.nominal.t, q=q, xi=None, u=None, p=p, p_controller=p)
+        return output_sensitivity(runs, self.output).y
 
 
 def _within(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
@@ -135,6 +201,7 @@ def validate_case(
     n_steps: int,
     worst_case_times: np.ndarray,
     axes: slice = slice(0, 3),
+    output: Callable | None = None,
     input_limits: tuple | None = None,
     name: str = "case",
     scheduler: str | None = None,
@@ -147,11 +214,13 @@ def validate_case(
     ``(lower, upper)`` adds the input figures of :func:`input_limit_report` (``name``
     is the case's name in its warning line), the extremes of the sampled runs' inputs and
     how many sampled runs keep every input inside the limits (the simulator itself does
-    not saturate).
+    not saturate). ``output(q, p)`` (3 entries, CasADi) replaces the state rows ``axes``
+    as the validated position (an arm's tip): its tubes come from :math:`[\\Pi_y\\ \\Psi_y]`
+    (:func:`output_position_tubes`) and its worst cases are along its axes.
     """
     nominal = system.propagate(q0, nominal_parameters, reference, dt, n_steps)
-    tubes = position_tubes(nominal, uncertainty, axes)
-    centre = nominal.q[:, axes]
+    position = _ValidatedPosition.of(nominal, uncertainty, axes, output)
+    tubes, centre = position.tubes, position.centre
 
     d_p, d_q0 = sample_deviations(uncertainty, rng, samples)  # sample i: its own stream
     random_runs = Perturbations.around(q0, nominal_parameters, d_q0, d_p)
@@ -160,9 +229,7 @@ def validate_case(
     worst = [(k, axis, sign) for k in steps for axis in range(n_axes) for sign in (1.0, -1.0)]
     worst_dp, worst_dq0 = [], []
     for k, axis, sign in worst:
-        direction = np.zeros(system.n_q)
-        direction[np.arange(system.n_q)[axes][axis]] = sign
-        d_p_k, d_q0_k = uncertainty.worst_case(nominal, k, direction)
+        d_p_k, d_q0_k = position.worst_case(uncertainty, k, axis, sign)
         worst_dp.append(d_p_k)
         worst_dq0.append(d_q0_k)
     worst_runs = Perturbations.around(q0, nominal_parameters, np.array(worst_dq0), np.array(worst_dp))
@@ -171,7 +238,8 @@ def validate_case(
         (random_runs.p_controller, worst_runs.p_controller))))
     q, u = simulate_batches(system, runs, reference, dt, n_steps, scheduler=scheduler,
                             advance=advance, batch_size=batch_size)
-    samples_q, worst_q = q[:samples, :, axes], q[samples:, :, axes]
+    y = position.along(q, runs.p)
+    samples_q, worst_q = y[:samples], y[samples:]
 
     deviation = np.abs(samples_q - centre)
     signed = np.array([sign * (worst_q[i, k, axis] - centre[k, axis])
@@ -219,28 +287,38 @@ def validate_case(
 
 
 def run_validation(scenario: dict, out: str, *, quiet: bool = False,
-                   scheduler: str | None = None) -> dict:
-    """The Tilthex campaign of Sect. V-A for a resolved ``validate`` scenario.
+                   scheduler: str | None = None, robot=None) -> dict:
+    """The campaign of Sect. V-A for a resolved ``validate`` scenario, on any robot.
 
-    The controller's gains come from the scenario's ``[controller]`` table. Writes
-    ``out/summary.json`` and two figures per case (``out/case<i>.png``, positions with
-    the tubes on linear axes as Fig. 2; ``out/case<i>_deviation.png``, deviations on a
-    symmetric-log axis) through a staged folder, and returns the summary.
+    ``robot`` is a :class:`~sensitube.robots.base.Robot` (default: the scenario's
+    ``[robot]`` table through :func:`~sensitube.robots.get_robot`, else the Tilthex); its
+    controller takes the poles of the scenario's ``[controller]`` table
+    (:meth:`Robot.with_poles`), its cases and ``[uncertainty]`` bounds come from the
+    scenario (whose defaults are the robot's). The validated position is the robot's
+    position rows, or its :meth:`Robot.position` output when it has none (an arm's tip).
+    Writes ``out/summary.json`` and two figures per case (``out/case<i>.png``, positions
+    with the tubes on linear axes as Fig. 2; ``out/case<i>_deviation.png``, deviations on
+    a symmetric-log axis) through a staged folder, and returns the summary.
     """
-    from .config import gains_from
     from ..report.output import Stopwatch, run_metadata, staged_output, working_on, write_json
     from .progress import progress
-    from ..robots.tilthex.reference import rest_to_rest
     from ..report.validation import plot_case, plot_deviation
-    from ..robots.tilthex import model as tilthex
+    from ..robots import get_robot
 
     watch = Stopwatch()
     with watch("build"):
-        gains = gains_from(scenario)
-        system = tilthex.make_system(gains=gains)
-        nominal_parameters = tilthex.nominal_parameters()
-        uncertainty = tilthex.physical_uncertainty(**scenario["uncertainty"])
-        lower, upper = tilthex.input_bounds()
+        if robot is None:
+            robot = get_robot(scenario.get("robot"))
+        robot = robot.with_poles(**scenario["controller"])
+        gains = robot.gains
+        system = robot.make_system(compile=scenario.get("compile"))
+        nominal_parameters = robot.nominal_parameters()
+        uncertainty = robot.uncertainty(**scenario["uncertainty"])
+        lower, upper = robot.input_bounds()
+        if robot.position_rows is None:
+            axes, output = slice(0, 3), robot.position
+        else:
+            axes, output = robot.position_rows, None
     dt, duration = scenario["dt"], scenario["duration"]
     n_steps = int(round(duration / dt))
     if n_steps < 1 or abs(n_steps * dt - duration) > 1e-9 * duration:
@@ -253,14 +331,14 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                                                 quiet) as advance:
         for index, case in enumerate(scenario["case"]):
             working_on(f"case {index} ({case['start']} -> {case['goal']})")
-            reference = rest_to_rest(case["start"], case["goal"], duration)
-            q0 = tilthex.hover_state(case["start"][:3], case["start"][3:])
+            reference = robot.reference(case["start"], case["goal"], duration)
+            q0 = robot.initial_state(case["start"])
             with watch("campaign"):
                 result = validate_case(
                     system, nominal_parameters, q0, reference, uncertainty, samples=samples,
                     rng=rng, dt=dt, n_steps=n_steps,
                     worst_case_times=np.array(scenario["worst_case_times"]),
-                    input_limits=(lower, upper), name=f"validate case {index}",
+                    axes=axes, output=output, input_limits=(lower, upper), name=f"validate case {index}",
                     scheduler=scheduler, advance=advance, batch_size=scenario["batch_size"])
             with watch("figures"):
                 title = f"case {index}: {case['start']} -> {case['goal']}"
@@ -270,13 +348,14 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
             for kind in totals:
                 totals[kind] += result.summary["inside"][kind]
         summary = {
+            "robot": robot.name,
             "cases": cases,
             "tube_kinds": list(TUBE_KINDS),
             "figure_kinds": list(FIGURE_KINDS),
             "totals": {"samples": samples * len(cases), "inside": totals},
             "controller": {**scenario["controller"], "gains": asdict(gains)},
             "input_limits": [float(lower.min()), float(upper.max())],
-            "input_limits_unit": "rad^2/s^2",
+            "input_limits_unit": robot.input_unit,
             **run_metadata(scenario, scenario["seed"], watch.times),
         }
         write_json(folder / "summary.json", summary)

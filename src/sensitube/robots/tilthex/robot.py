@@ -48,6 +48,7 @@ class TilthexRobot:
     uncertainty_preset = PRESET
     uncertainty_units = UNITS
     default_cases = DEFAULT_CASES
+    input_unit = "rad^2/s^2"
 
     def with_poles(self, position_pole: float, attitude_pole: float) -> "TilthexRobot":
         return replace(self, gains=model.TilthexGains.critically_damped(position_pole,
