@@ -54,11 +54,12 @@ import argparse
 import sys
 
 from .scenario import Field, check_multiple, check_steps, load_scenario
-from .common import (CONTROLLER, add_campaign_options, add_output_options, check_memory,
-                     report_summary)
+from .common import (CONTROLLER, ROBOT, add_campaign_options, add_output_options,
+                     add_robot_option, check_memory, report_summary, robot_from)
 
 POSE = Field("vector", length=6, help="[x, y, z, roll, pitch, yaw] in m and rad")
 SCHEMA = {
+    "robot": ROBOT,
     "controller": CONTROLLER,
     "duration": Field("float", 3.0, minimum=0.0, exclusive=True, help="T in s"),
     "dt": Field("float", 0.01, minimum=0.0, exclusive=True,
@@ -101,11 +102,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     """The options of ``sensitube plan``."""
     add_output_options(parser, "plan")
     add_campaign_options(parser, "perturbed runs per plan and simulator (overrides the scenario)")
+    add_robot_option(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Resolve the scenario, run :func:`sensitube.studies.plan.run_plan`, print a table."""
-    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed})
+    """Resolve the scenario, run :func:`sensitube.studies.plan.run_plan`, print a table;
+    another robot than the Tilthex goes to :mod:`sensitube.cli.robot_plan`."""
+    robot, table = robot_from(args.scenario, args.robot)
+    if robot.name != "tilthex":
+        from .robot_plan import run as run_robot_plan
+
+        return run_robot_plan(args, robot, table)
+    scenario = load_scenario(args.scenario, SCHEMA, {"samples": args.samples, "seed": args.seed,
+                                                     "robot": None if args.robot is None
+                                                     else {"name": args.robot}})
     check_steps(scenario, args.scenario)
     check_steps(scenario, args.scenario, dt="sensitivity_dt")
     check_multiple(scenario, args.scenario, "sensitivity_dt", "dt")

@@ -53,6 +53,9 @@ class Robot(Protocol):
     position_rows : slice or None
         The state rows that are the position (world, m), or ``None`` when the position
         is an output of the state (:meth:`position`).
+    velocity_rows : slice
+        The state rows of the rates of motion: the linear velocity of a flying robot,
+        the joint rates of an arm (the planner's default cost is their squared norm).
     uncertainty_preset : dict of str to float
         The default bound of each keyword of :meth:`uncertainty` (its names are the
         scenario's ``[uncertainty]`` keys); ``uncertainty()`` is the preset.
@@ -71,6 +74,7 @@ class Robot(Protocol):
     name: str
     pose_size: int
     position_rows: slice | None
+    velocity_rows: slice
     uncertainty_preset: dict
     uncertainty_units: dict
     default_cases: tuple
@@ -103,6 +107,13 @@ class Robot(Protocol):
     def reference(self, start, goal, duration: float):
         """A rest-to-rest controller reference ``r(t)`` from ``start`` to ``goal`` poses in
         ``duration`` s, for :meth:`ClosedLoopSystem.propagate` (``n_r`` entries)."""
+        ...
+
+    def reference_output(self, position, velocity, acceleration):
+        """The controller reference ``r`` (``n_r`` entries, CasADi) from the values, rates
+        and accelerations of the pose coordinates (CasADi :attr:`pose_size`-columns): the
+        ``output=`` of a :class:`~sensitube.PolynomialReference` over poses, for the
+        planner."""
         ...
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:

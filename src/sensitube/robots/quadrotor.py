@@ -646,6 +646,7 @@ class QuadrotorRobot:
     name = "quadrotor"
     pose_size = 4
     position_rows = POSITION_ROWS
+    velocity_rows = slice(12, 15)
     uncertainty_preset = UNCERTAINTY_PRESET
     uncertainty_units = UNCERTAINTY_UNITS
     default_cases = DEFAULT_CASES
@@ -669,6 +670,17 @@ class QuadrotorRobot:
 
     def reference(self, start, goal, duration: float) -> FlatReference:
         return reference(start, goal, duration, model=self.model)
+
+    def reference_output(self, position, velocity, acceleration):
+        """The 16 entries of :data:`REFERENCE_NAMES` from (x, y, z, yaw) with its rates and
+        accelerations: the attitude feed-forward of :func:`flat_state` without jerk and
+        snap (a polynomial reference over poses gives neither), i.e. the body rates of the
+        yaw motion only; the attitude loop corrects the rest."""
+        zero = ca.DM.zeros(3)
+        _, omega, domega = flat_state(acceleration[0:3], zero, zero, position[3], velocity[3],
+                                      acceleration[3], gravity=self.model.gravity)
+        return ca.vertcat(position[0:3], velocity[0:3], acceleration[0:3], position[3],
+                          omega, domega)
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return input_bounds(model=self.model)

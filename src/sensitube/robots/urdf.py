@@ -723,7 +723,7 @@ def _default_cases(robot: URDFRobot) -> tuple:
 
 @dataclass(frozen=True, eq=False)
 class URDFArm:
-    """A URDF arm behind :class:`sensitube.robots.base.Robot`: poses are joint vectors,
+    r"""A URDF arm behind :class:`sensitube.robots.base.Robot`: poses are joint vectors,
     the position is the tip link's origin (an output of the joint angles, so
     ``position_rows`` is ``None``), the body points are the origins of the moving links,
     and :math:`(M, h, F) = (M, h + D\dot\theta, I)`."""
@@ -748,6 +748,10 @@ class URDFArm:
     @property
     def pose_size(self) -> int:
         return self.robot.n_joints
+
+    @property
+    def velocity_rows(self) -> slice:
+        return slice(self.robot.n_joints, 2 * self.robot.n_joints)
 
     @property
     def default_cases(self) -> tuple:
@@ -779,6 +783,10 @@ class URDFArm:
 
     def reference(self, start, goal, duration: float) -> JointReference:
         return self.robot.reference(start, goal, duration)
+
+    def reference_output(self, position, velocity, acceleration):
+        r"""The joint reference :math:`(\theta_r, \dot\theta_r, \ddot\theta_r)` itself."""
+        return ca.vertcat(position, velocity, acceleration)
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self.robot.input_bounds()

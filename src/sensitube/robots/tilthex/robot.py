@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import casadi as ca
 import numpy as np
 
 from ..base import check_uncertainty_names
 from . import model
-from .reference import rest_to_rest
+from .reference import body_rates_from_rpy, rest_to_rest
 
 __all__ = ["DEFAULT_CASES", "TilthexRobot"]
 
@@ -45,6 +46,7 @@ class TilthexRobot:
     name = "tilthex"
     pose_size = 6
     position_rows = model.STATE_SLICES["position"]
+    velocity_rows = model.STATE_SLICES["velocity"]
     uncertainty_preset = PRESET
     uncertainty_units = UNITS
     default_cases = DEFAULT_CASES
@@ -72,6 +74,13 @@ class TilthexRobot:
 
     def reference(self, start, goal, duration: float):
         return rest_to_rest(start, goal, duration)
+
+    def reference_output(self, position, velocity, acceleration):
+        r""":math:`r = [p_r, \dot p_r, \ddot p_r, \phi_r, \omega_r, \dot\omega_r]` with the
+        body rates of :func:`body_rates_from_rpy` (the layout of :mod:`.reference`)."""
+        omega, domega = body_rates_from_rpy(position[3:6], velocity[3:6], acceleration[3:6])
+        return ca.vertcat(position[0:3], velocity[0:3], acceleration[0:3], position[3:6],
+                          omega, domega)
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return model.input_bounds()

@@ -1,0 +1,52 @@
+"""The figure of the robot plan study (:mod:`sensitube.studies.robot_plan`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["plot_robot_plan"]
+
+_COLOURS = {"nominal": "tab:red", "robust": "tab:blue"}
+
+
+def plot_robot_plan(robot_name: str, nominal, robust, path: Path, *, shown: int = 40) -> None:
+    """Left: the path of the robot's position (top view, x-y) of both plans around the
+    obstacle's cross-section. Right: the clearance of the closest body point in time,
+    nominal, with its tube (eq. 17), and ``shown`` perturbed runs of each plan."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (top, gap) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1, 1.3]})
+    for name, result in (("nominal", nominal), ("robust", robust)):
+        colour, t = _COLOURS[name], result.plan.trajectory.t
+        top.plot(result.path[:, 0], result.path[:, 1], color=colour, label=f"{name} plan")
+        clearance = result.distances - result.safe_distance
+        closest = np.argmin(clearance, axis=1)
+        rows = np.arange(t.size)
+        centre, tube = clearance[rows, closest], result.tubes[rows, closest]
+        for b in range(min(shown, result.runs_closest.shape[0])):
+            gap.plot(t, 1e3 * result.runs_closest[b], color=colour, alpha=0.1, lw=0.8,
+                     label=f"{name}: perturbed runs" if b == 0 else None)
+        gap.plot(t, 1e3 * centre, color=colour, lw=2, label=f"{name}: nominal clearance")
+        gap.fill_between(t, 1e3 * (centre - tube), 1e3 * (centre + tube), color=colour,
+                         alpha=0.2, label=f"{name}: tube (eq. 17)")
+    obstacle = nominal.obstacle
+    top.add_patch(plt.Circle(obstacle[:2], obstacle[3], color="0.4", alpha=0.5,
+                             label="obstacle (section)"))
+    top.set(aspect="equal", xlabel="x (m)", ylabel="y (m)",
+            title=f"{robot_name}: position path, top view")
+    top.legend(fontsize=8)
+    gap.axhline(0.0, color="k", lw=1)
+    low = 1e3 * min(r.runs_closest.min() for r in (nominal, robust))
+    high = 1e3 * max(np.percentile(r.distances - r.safe_distance, 30) for r in (nominal, robust))
+    gap.set(xlabel="t (s)", ylabel="clearance of the closest body point (mm)",
+            ylim=(min(low, 0.0) * 1.3 - 1.0, max(high, 5.0)),
+            title=f"clearance: nominal, tube and {shown} perturbed runs per plan")
+    gap.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

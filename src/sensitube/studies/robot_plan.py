@@ -1,0 +1,231 @@
+r"""Robust planning past a spherical obstacle for any robot (paper Sect. VI, eqs. 25-27).
+
+The Tilthex's study (:mod:`sensitube.studies.plan`, Fig. 5) made generic: a
+:class:`~sensitube.robots.base.Robot` tracks a rest-to-rest
+:class:`~sensitube.PolynomialReference` over its poses (order 7, two free coefficients per
+coordinate, mapped to the controller's reference by :meth:`Robot.reference_output`), and
+:class:`~sensitube.RobustTrajectoryProblem` plans it twice:
+
+* **nominal** (``robust=False``): every body point :math:`b_j(q, p)`
+  (:meth:`Robot.body_points`) keeps :math:`\|b_j - c\| \ge r_{obs} + r_{body}` and the
+  inputs stay within :meth:`Robot.input_bounds`;
+* **robust** (``robust=True``): the same constraints tightened by the tubes of eq. (17)
+  on :math:`[\Pi_y\ \Psi_y]` (eq. 27) and :math:`[\Theta\ \Phi]`.
+
+Both minimise :math:`\int \|\dot q_{pose}\|^2 dt`, the squared speed of the pose
+coordinates (joint speeds for an arm, the linear velocity for a flying robot): the
+shortest, most even path, so the nominal plan grazes the obstacle (clearance 0) and the
+robust one keeps a tube's width from it.
+
+Each plan is then flown by ``samples`` perturbed closed loops (:math:`\Delta p,
+\Delta q_0` uniform in the uncertainty ellipsoid, controller at the nominal parameters),
+and a *violation* is a run whose body points ever come closer than
+:math:`r_{obs} + r_{body}`. The robust plan should have none, the nominal one some
+(about half of its runs scatter to the wrong side of a constraint it touches).
+
+Defaults (:data:`SETTINGS`): the quadrotor flies 2.5 m in 3 s past a sphere of 0.3 m
+beside the straight line (rotor radius 0.1 m), with the robot's uncertainty preset but
+2 cm on the initial position (as the Tilthex plan: the 0.15 m of Sect. V-A make tubes of
+the size of the obstacle); the UR5 makes the move of ``docs/robots.md`` with its tool
+passing a 5 cm sphere placed on the straight-line path of the tool, with its preset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from ..core.campaign import Perturbations, sample_deviations, simulate_batches
+from ..core.trajectory import Trajectory, output_sensitivity
+from ..planning.polynomial import PolynomialReference
+from ..planning.problem import RobustTrajectoryProblem
+from .input_limits import input_limit_report
+
+__all__ = ["SETTINGS", "PlanSetting", "RobotPlan", "plan_robot", "run_robot_plan",
+           "setting_for"]
+
+
+@dataclass(frozen=True)
+class PlanSetting:
+    """The default problem of one robot (SI units, rad).
+
+    ``start``/``goal`` are poses of the robot; ``obstacle_centre`` (m, world or the arm's
+    root frame) and ``obstacle_radius`` the sphere; ``body_radius`` the radius around
+    each body point (a rotor disc); ``uncertainty`` overrides of the robot's preset.
+    """
+
+    start: tuple
+    goal: tuple
+    duration: float = 3.0
+    dt: float = 0.01
+    obstacle_centre: tuple = (0.0, 0.0, 0.0)
+    obstacle_radius: float = 0.1
+    body_radius: float = 0.0
+    uncertainty: dict = field(default_factory=dict)
+
+
+#: The default problems, by robot name.
+SETTINGS = {
+    "quadrotor": PlanSetting(start=(0.0, 0.0, 1.0, 0.0), goal=(2.5, 0.0, 1.0, 0.0),
+                             obstacle_centre=(1.25, 0.35, 1.0), obstacle_radius=0.3,
+                             body_radius=0.1, uncertainty={"initial_position": 0.02}),
+    "ur5": PlanSetting(start=(0.0, -1.2, 1.2, -1.57, -1.57, 0.0),
+                       goal=(1.2, -0.6, 0.8, -1.2, -1.57, 0.5),
+                       obstacle_centre=(0.534, 0.498, 0.257), obstacle_radius=0.05),
+}
+
+
+def setting_for(robot) -> PlanSetting | None:
+    """The default :class:`PlanSetting` of ``robot`` (``None`` if it has none)."""
+    return SETTINGS.get(robot.name)
+
+
+@dataclass(frozen=True)
+class RobotPlan:
+    """A solved plan with its re-evaluation and its Monte Carlo check (:meth:`summary`)."""
+
+    plan: object
+    distances: np.ndarray       # (N+1, k) nominal body-point distances to the centre
+    tubes: np.ndarray           # (N+1, k) their tubes (eq. 17)
+    safe_distance: float
+    runs_closest: np.ndarray    # (B, N+1) clearance of each perturbed run's closest point
+    path: np.ndarray            # (N+1, 3) the nominal position (Robot.position)
+    obstacle: np.ndarray        # (4,) centre (m) and radius (m)
+    input_report: dict
+
+    @property
+    def runs_clearance(self) -> np.ndarray:
+        """The smallest clearance of each perturbed run ``(B,)`` (< 0: a violation)."""
+        return self.runs_closest.min(axis=1)
+
+    def summary(self) -> dict:
+        """The keys of the Tilthex plan's summary that apply, and the solve's."""
+        plan, clearance = self.plan, self.distances - self.safe_distance
+        k, i = np.unravel_index(np.argmin(clearance), clearance.shape)
+        margins = clearance - self.tubes
+        return {
+            "converged": bool(plan.converged), "iterations": int(plan.iterations),
+            "status": plan.status, "setup_s": float(plan.setup_s),
+            "solve_time_s": float(plan.solve_time_s), "cost": float(plan.cost),
+            "clearance_m": float(clearance[k, i]),
+            "tube_radius_at_closest_m": float(self.tubes[k, i]),
+            "closest_time_s": float(plan.trajectory.t[k]), "closest_point": int(i),
+            "min_margin_m": float(margins.min()),
+            "max_distance_tube_m": float(self.tubes.max()),
+            "margin": float(plan.margin), "binding_row": plan.binding[0],
+            "coefficients": plan.coefficients.tolist(),
+            **self.input_report,
+            "mc": {"samples": int(self.runs_clearance.size),
+                   "violations": int(np.sum(self.runs_clearance < 0.0)),
+                   "min_clearance_m": float(self.runs_clearance.min())},
+        }
+
+
+def _distances(robot, centre: np.ndarray):
+    """``(q, p) -> ||b_j(q, p) - c||`` for each body point (CasADi column)."""
+    def distances(q, p):
+        points = robot.body_points(q, p)
+        offsets = points - ca.repmat(ca.DM(centre), 1, points.shape[1])
+        return ca.sqrt(ca.sum1(offsets**2)).T
+    return distances
+
+
+def _pose_speed(robot):
+    """Running cost: the squared norm of :attr:`Robot.velocity_rows` (the joint rates of
+    an arm, the linear velocity of a flying robot)."""
+    rows = robot.velocity_rows
+    return lambda q, u, p: ca.sumsqr(q[rows])
+
+
+def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: float = 1e-5,
+               max_iter: int = 200, compile: bool | None = None, scheduler=None,
+               batch_size: int = 250) -> tuple[RobotPlan, RobotPlan, dict]:
+    """Solve the nominal and the robust problem of ``setting`` for ``robot`` and fly both
+    ``samples`` times; returns ``(nominal, robust, problem description)``."""
+    system = robot.make_system(compile=compile)
+    p = robot.nominal_parameters()
+    uncertainty = robot.uncertainty(**setting.uncertainty)
+    q0 = robot.initial_state(setting.start)
+    n_steps = int(round(setting.duration / setting.dt))
+    centre = np.asarray(setting.obstacle_centre, dtype=float)
+    safe = float(setting.obstacle_radius + setting.body_radius)
+    reference = PolynomialReference(setting.start, setting.goal, setting.duration, order=7,
+                                    n_free=2, output=robot.reference_output)
+    problem = RobustTrajectoryProblem(system, reference, p, q0, uncertainty, dt=setting.dt,
+                                      n_steps=n_steps)
+    distances = _distances(robot, centre)
+    lower, upper = robot.input_bounds()
+    problem.minimise(_pose_speed(robot))
+    problem.output_constraint(distances, lower=safe, scale=setting.obstacle_radius,
+                              name="distance")
+    problem.input_constraint(lower=lower, upper=upper)
+    options = {"tol": tol, "max_iter": max_iter}
+    nominal = problem.solve(robust=False, options=options)
+    robust = problem.solve(robust=True, start=nominal, options=options)
+
+    d_p, d_q0 = sample_deviations(uncertainty, np.random.default_rng(seed), samples)
+    runs = Perturbations.around(q0, p, d_q0, d_p)
+    results = []
+    for name, plan in (("nominal", nominal), ("robust", robust)):
+        q, _ = simulate_batches(system, runs, plan.reference, setting.dt, n_steps,
+                                scheduler=scheduler, batch_size=batch_size)
+        flown = _flown_distances(robot, q, runs.p, centre)
+        report = input_limit_report(f"plan {robot.name} {name}", plan.trajectory.t,
+                                    plan.trajectory.u, lower, upper, tube=plan.input_tubes)
+        path = output_sensitivity(plan.trajectory, robot.position).y
+        results.append(RobotPlan(plan, plan.outputs[0], plan.output_tubes[0], safe,
+                                 (flown - safe).min(axis=2), path,
+                                 np.append(centre, setting.obstacle_radius), report))
+    description = {"start": list(setting.start), "goal": list(setting.goal),
+                   "duration": setting.duration, "dt": setting.dt,
+                   "obstacle": {"centre": centre.tolist(), "radius": setting.obstacle_radius},
+                   "body_radius": setting.body_radius, "safe_distance_m": safe,
+                   "body_points": int(results[0].distances.shape[1]),
+                   "uncertainty": {**robot.uncertainty_preset, **setting.uncertainty},
+                   "n_uncertain": int(np.count_nonzero(uncertainty.semi_axes))}
+    return results[0], results[1], description
+
+
+def _flown_distances(robot, q: np.ndarray, p: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Body-point distances ``(B, N+1, k)`` along perturbed runs (each with its own ``p``)."""
+    runs = Trajectory(t=np.arange(q.shape[1], dtype=float), q=q, xi=None, u=None, p=p,
+                      p_controller=p)
+    return output_sensitivity(runs, _distances(robot, centre)).y
+
+
+def run_robot_plan(scenario: dict, out: str, robot, *, quiet: bool = False,
+                   scheduler: str | None = None) -> dict:
+    """The study for a resolved robot ``plan`` scenario (see :mod:`sensitube.cli.robot_plan`):
+    writes ``out/summary.json`` and ``out/plan.png`` (a staged folder) and returns the
+    summary (``robust``, ``nominal``, ``problem``, ``robot``, ``controller``)."""
+    from ..report.output import Stopwatch, run_metadata, staged_output, write_json
+    from ..report.robot_plan import plot_robot_plan
+
+    robot = robot.with_poles(**scenario["controller"])
+    obstacle = scenario["obstacle"]
+    setting = PlanSetting(start=tuple(scenario["start"]), goal=tuple(scenario["goal"]),
+                          duration=scenario["duration"], dt=scenario["dt"],
+                          obstacle_centre=tuple(obstacle["centre"]),
+                          obstacle_radius=obstacle["radius"],
+                          body_radius=scenario["body_radius"],
+                          uncertainty=dict(scenario["uncertainty"]))
+    watch = Stopwatch()
+    with watch("plan"):
+        nominal, robust, description = plan_robot(
+            robot, setting, samples=scenario["samples"], seed=scenario["seed"],
+            tol=scenario["solver"]["tol"], max_iter=scenario["solver"]["max_iter"],
+            compile=scenario["compile"], scheduler=scheduler,
+            batch_size=scenario["batch_size"])
+    with staged_output(out) as folder:
+        plot_robot_plan(robot.name, nominal, robust, folder / "plan.png")
+        summary = {"robot": robot.name, "robust": robust.summary(),
+                   "nominal": nominal.summary(), "problem": description,
+                   "controller": {**scenario["controller"], "gains": asdict(robot.gains)},
+                   "input_limits": [float(b.min()) for b in robot.input_bounds()[:1]]
+                   + [float(robot.input_bounds()[1].max())],
+                   "input_limits_unit": robot.input_unit,
+                   **run_metadata(scenario, scenario["seed"], watch.times)}
+        write_json(folder / "summary.json", summary)
+    return summary
