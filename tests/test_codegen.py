@@ -448,10 +448,11 @@ def test_the_casadi_functions_stay_symbolic():
 def test_bench_prints_exactly_its_keys(capsys):
     from sensitube.cli import main
 
-    assert main(["bench", "--json", "--no-plan", "--runs", "30"]) == 0
+    assert main(["bench", "--json", "--no-plan", "--no-robots", "--runs", "30"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert list(figures) == ["propagate_tubes_ms", "build_s", "monte_carlo_1500_s",
-                             "plan_solve_s", "machine"]
+                             "plan_solve_s", "robots", "machine"]
+    assert figures["robots"] is None  # --no-robots
     assert figures["plan_solve_s"] is None  # --no-plan
     for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s"):
         assert figures[key] > 0  # figures, not pass/fail criteria

@@ -20,6 +20,12 @@ RK4. It reports (``--json`` prints exactly these keys):
     The robust trajectory optimisation's solve time
     (:func:`sensitube.studies.plan.benchmark_solve`), ``null`` when that is not available
     or with ``--no-plan``.
+``robots``
+    For each other robot (:data:`OTHER_ROBOTS`, :func:`sensitube.robots.get_robot`) on its
+    first default validation case with its uncertainty preset, ``T = 3 s``,
+    ``dt = 0.01 s``: ``propagate_tubes_ms`` as above (median of ``--runs``),
+    ``n_uncertain`` (its tracked columns) and ``build_s``; ``null`` with ``--no-robots``.
+    The UR5's first build compiles a large kernel (minutes, then cached).
 ``machine``
     CPU, cores, versions, compiler, SIMD width, how the engine evaluated, and the date.
 
@@ -40,7 +46,10 @@ import time
 import numpy as np
 
 #: The keys of ``--json``, in order.
-KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s", "machine")
+KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s", "robots",
+        "machine")
+#: The robots besides the Tilthex whose propagation ``robots`` times.
+OTHER_ROBOTS = ("quadrotor", "ur5")
 DURATION, DT, SAMPLES, SEED = 3.0, 0.01, 1500, 2024
 
 
@@ -50,6 +59,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="timed propagations for the median (>= 30, default 100)")
     parser.add_argument("--no-plan", action="store_true",
                         help="skip the robust trajectory optimisation (tens of seconds)")
+    parser.add_argument("--no-robots", action="store_true",
+                        help="skip the quadrotor and UR5 timings (the UR5's first kernel "
+                             "build takes minutes)")
 
 
 def median(function, runs: int) -> float:
@@ -115,7 +127,33 @@ def _plan_solve_s(skip: bool) -> tuple[float | None, str]:
                                            f"setup {result.get('setup_s', float('nan')):.2f} s")
 
 
-def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
+def _robot_figures(name: str, runs: int) -> dict:
+    """``propagate_tubes_ms``, ``n_uncertain`` and ``build_s`` of one robot (see above)."""
+    from ..robots import get_robot
+
+    began = time.perf_counter()
+    robot = get_robot(name)
+    system = robot.make_system()
+    case = robot.default_cases[0]
+    uncertainty = robot.uncertainty()
+    p, q0 = robot.nominal_parameters(), robot.initial_state(case["start"])
+    n_steps = int(round(DURATION / DT))
+    stages = system.reference_stages(robot.reference(case["start"], case["goal"], DURATION),
+                                     DT, n_steps)
+    columns = dict(parameters=uncertainty.parameter_bounds > 0,
+                   initial_states=uncertainty.initial_state_bounds > 0)
+
+    def propagate_and_tubes():
+        nominal = system.propagate(q0, p, stages, DT, n_steps, **columns)
+        return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
+
+    propagate_and_tubes()
+    build_s = time.perf_counter() - began
+    return {"propagate_tubes_ms": 1e3 * median(propagate_and_tubes, runs),
+            "n_uncertain": int(np.count_nonzero(uncertainty.semi_axes)), "build_s": build_s}
+
+
+def measure(runs: int = 100, plan: bool = True, robots: bool = True) -> tuple[dict, dict]:
     """``(figures, notes)``: the figures with exactly :data:`KEYS`, and remarks on them."""
     from ..core.campaign import Perturbations, simulate_batches
     from ..robots.tilthex.reference import rest_to_rest
@@ -147,9 +185,10 @@ def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
     monte_carlo_s = median(lambda: simulate_batches(system, perturbations, stages, DT, n_steps),
                             3)
     plan_solve_s, plan_note = _plan_solve_s(not plan)
+    others = {name: _robot_figures(name, runs) for name in OTHER_ROBOTS} if robots else None
     figures = dict(propagate_tubes_ms=propagate_tubes_ms, build_s=build_s,
                    monte_carlo_1500_s=monte_carlo_s, plan_solve_s=plan_solve_s,
-                   machine=machine(system))
+                   robots=others, machine=machine(system))
     notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns",
              "monte_carlo_1500_s": "median of 3 campaigns", "plan_solve_s": plan_note}
     return {key: figures[key] for key in KEYS}, notes
@@ -158,16 +197,19 @@ def measure(runs: int = 100, plan: bool = True) -> tuple[dict, dict]:
 def run(args: argparse.Namespace) -> int:
     if args.runs < 30:
         raise ValueError(f"--runs must be >= 30 (a median of at least 30 runs), got {args.runs}")
-    figures, notes = measure(args.runs, plan=not args.no_plan)
+    figures, notes = measure(args.runs, plan=not args.no_plan, robots=not args.no_robots)
     if args.json:
         json.dump(figures, sys.stdout, indent=2)
         print()
         return 0
-    for key in KEYS[:-1]:
+    for key in KEYS[:-2]:
         value = figures[key]
         text = "null" if value is None else f"{value:.4g}"
         note = notes.get(key, "")
         print(f"{key:20s} {text:>10s}   {note}")
+    for name, values in (figures["robots"] or {}).items():
+        print(f"{name + ' propagate_tubes_ms':20s} {values['propagate_tubes_ms']:>10.4g}   "
+              f"{values['n_uncertain']} tracked columns, build {values['build_s']:.3g} s")
     for key, value in figures["machine"].items():
         print(f"  {key}: {value}")
     return 0

@@ -60,7 +60,7 @@ def plot_deviation(result, path: Path, title: str = "") -> None:
 
 def _draw(result, path: Path, title: str, relative: bool) -> None:
     t = result.nominal.t
-    centre = result.nominal.q[:, : len(_AXES)]
+    centre = result.nominal_position
     runs_q = result.samples_q - centre if relative else result.samples_q
     middle = np.zeros_like(centre) if relative else centre
     kinds = result.figure_kinds

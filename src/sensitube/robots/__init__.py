@@ -63,7 +63,7 @@ def get_robot(spec: "str | Mapping | None" = None) -> Robot:
         return QuadrotorRobot()
     if name == "ur5":
         return URDFArm.from_urdf(urdf.ur5_path(), tip="tool0", name="ur5",
-                                 cases=urdf.UR5_CASES)
+                                 cases=urdf.UR5_CASES, preset=urdf.UNCERTAINTY_PRESET)
     raise ValueError(f"name: unknown robot {name!r} (known: {', '.join(ROBOT_NAMES)}, or "
                      "urdf = PATH)")
 

@@ -721,6 +721,26 @@ def _default_cases(robot: URDFRobot) -> tuple:
     return ({"start": start.tolist(), "goal": goal.tolist()},)
 
 
+def _arm_preset(robot: URDFRobot, pose, gains: ComputedTorqueGains = DEFAULT_GAINS) -> dict:
+    r"""The preset of a held-out arm: 50 % on its nominal payload, 2 cm on the payload's CoM,
+    5 % on each link's mass, 2 mrad on each initial joint, and on the friction the
+    fraction :math:`f = \min(0.5,\ 	frac14 K_D \min_j M_{jj}/d_j)` at ``pose``.
+
+    The controller cancels its nominal friction :math:`d_j`, so a shortfall :math:`f d_j`
+    acts as negative damping :math:`f d_j / M_{jj}` on joint ``j``, which must stay well
+    below :math:`K_D` (a small arm's wrist has :math:`M_{jj} \sim 10^{-4}` kg m^2: the
+    UR5's 50 % diverge there within 0.05 s)."""
+    payload = robot.nominal[robot._blocks["payload_mass"]][0] if "payload_mass" in robot._blocks         else 0.0
+    preset = {"payload_mass": 0.5 * payload, "payload_com": 0.02, "friction": 0.5,
+              "link_mass": 0.05, "initial_joint": 0.002}
+    if "friction" in robot._blocks:
+        n = robot.n_joints
+        M, _, _ = robot.numeric_terms(np.asarray(pose, dtype=float), np.zeros(n), robot.nominal)
+        damping = robot.nominal[robot._blocks["friction"]]
+        preset["friction"] = float(min(0.5, 0.25 * gains.derivative * np.min(np.diag(M) / damping)))
+    return preset
+
+
 @dataclass(frozen=True, eq=False)
 class URDFArm:
     r"""A URDF arm behind :class:`sensitube.robots.base.Robot`: poses are joint vectors,
@@ -732,18 +752,35 @@ class URDFArm:
     gains: ComputedTorqueGains = DEFAULT_GAINS
     name: str = "urdf"
     cases: tuple = ()
+    preset: dict = field(default_factory=lambda: dict(UNCERTAINTY_PRESET))
     position_rows = None
     uncertainty_units = UNCERTAINTY_UNITS
     input_unit = "N m"
 
     @classmethod
     def from_urdf(cls, path, joints=None, root: str | None = None, tip: str | None = None, *,
-                  name: str | None = None, cases: tuple | None = None) -> "URDFArm":
+                  name: str | None = None, cases: tuple | None = None,
+                  preset: dict | None = None) -> "URDFArm":
         """Build the arm of :func:`make_urdf_system` (its argument checks, every
-        uncertain block on)."""
-        _, robot = make_urdf_system(path, joints, root, tip, compile=False)
-        return cls(robot, name=Path(path).stem if name is None else name,
-                   cases=_default_cases(robot) if cases is None else cases)
+        uncertain block on).
+
+        Without ``preset`` (an arm without a worked setting) the payload and the bounds
+        are sized to the arm: a nominal payload of 10 % of the moving links' mass with
+        50 % on it, and a friction bound no larger than keeps the nominal loop stable
+        (:func:`_arm_preset`); with ``preset`` (the UR5's :data:`UNCERTAINTY_PRESET`) the
+        payload is 1 kg."""
+        if preset is not None:
+            _, robot = make_urdf_system(path, joints, root, tip, compile=False)
+            cases = _default_cases(robot) if cases is None else cases
+        else:
+            _, probe = make_urdf_system(path, joints, root, tip, compile=False)
+            payload = 0.1 * sum(probe._links[link].mass for link in probe.moving_links)
+            _, robot = make_urdf_system(path, joints, root, tip, payload_mass=payload,
+                                        compile=False)
+            cases = _default_cases(robot) if cases is None else cases
+            preset = _arm_preset(robot, cases[0]["start"])
+        return cls(robot, name=Path(path).stem if name is None else name, cases=cases,
+                   preset=preset)
 
     @property
     def pose_size(self) -> int:
@@ -760,7 +797,7 @@ class URDFArm:
     @property
     def uncertainty_preset(self) -> dict:
         """The preset keywords this arm has (its uncertain blocks, and the initial joints)."""
-        return {key: value for key, value in UNCERTAINTY_PRESET.items()
+        return {key: value for key, value in self.preset.items()
                 if key == "initial_joint" or _BLOCK_OF[key] in self.robot._blocks}
 
     def with_poles(self, position_pole: float, attitude_pole: float) -> "URDFArm":

@@ -172,7 +172,9 @@ def _largest_ratio(deviation: np.ndarray, radius: np.ndarray) -> float | None:
 class CaseResult:
     """Outcome of one boundary-condition case (the keys of ``summary.json``).
 
-    ``inside_runs[kind]`` flags each random run ``(samples,)`` that stays in that tube.
+    ``inside_runs[kind]`` flags each random run ``(samples,)`` that stays in that tube;
+    ``samples_q`` and ``worst_q`` are the validated position along the runs, ``centre``
+    its nominal value.
     """
 
     nominal: Trajectory
@@ -181,6 +183,13 @@ class CaseResult:
     worst_q: np.ndarray
     summary: dict
     inside_runs: dict[str, np.ndarray]
+    centre: np.ndarray | None = None
+
+    @property
+    def nominal_position(self) -> np.ndarray:
+        """The nominal value ``(N+1, 3)`` of the validated position (``centre``; by
+        default the first three state rows)."""
+        return self.nominal.q[:, :3] if self.centre is None else self.centre
 
     @property
     def figure_kinds(self) -> list[str]:
@@ -283,7 +292,7 @@ def validate_case(
         summary["sampled_runs_within_input_limits"] = int(np.all(
             (sampled_u >= lower) & (sampled_u <= upper), axis=(1, 2)).sum())
     return CaseResult(nominal=nominal, tubes=tubes, samples_q=samples_q, worst_q=worst_q,
-                      summary=summary, inside_runs=inside_runs)
+                      summary=summary, inside_runs=inside_runs, centre=centre)
 
 
 def run_validation(scenario: dict, out: str, *, quiet: bool = False,
