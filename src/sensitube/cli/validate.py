@@ -24,7 +24,7 @@ keys are the robot's (:func:`schema_for`): the quadrotor flies the Tilthex's mov
 (x, y, z, yaw) with the preset of :func:`sensitube.robots.quadrotor.physical_uncertainty`;
 an arm moves its joints (the UR5: the move of ``docs/robots.md``) with the payload,
 friction, link-mass and initial-joint preset, and its validated position is the tip
-link's origin (an output, tubes on :math:`[\Pi_y\ \Psi_y]`). ``compile = false`` runs
+link's origin (an output, tubes on [Π_y Ψ_y], eqs. 6 and 27). ``compile = false`` runs
 through CasADi's virtual machine instead of generated C: for the UR5 that skips a kernel
 build of minutes (once; it is cached) and a 10-run campaign takes seconds.
 """
