@@ -89,6 +89,7 @@ __all__ = [
     "JointReference",
     "URDFArm",
     "URDFRobot",
+    "closed_loop",
     "example_robot_path",
     "make_urdf_system",
     "make_ur5_system",
