@@ -732,7 +732,7 @@ def _arm_preset(robot: URDFRobot, pose, gains: ComputedTorqueGains = DEFAULT_GAI
     below :math:`K_D` (a small arm's wrist has :math:`M_{jj} \sim 10^{-4}` kg m^2: the
     UR5's 50 % diverge there within 0.05 s)."""
     payload = robot.nominal[robot._blocks["payload_mass"]][0] if "payload_mass" in robot._blocks         else 0.0
-    preset = {"payload_mass": 0.5 * payload, "payload_com": 0.02, "friction": 0.5,
+    preset = {"payload_mass": float(0.5 * payload), "payload_com": 0.02, "friction": 0.5,
               "link_mass": 0.05, "initial_joint": 0.002}
     if "friction" in robot._blocks:
         n = robot.n_joints

@@ -72,8 +72,9 @@ SETTINGS = {
                              obstacle_centre=(1.25, 0.35, 1.0), obstacle_radius=0.3,
                              body_radius=0.1, uncertainty={"initial_position": 0.02}),
     "ur5": PlanSetting(start=(0.0, -1.2, 1.2, -1.57, -1.57, 0.0),
-                       goal=(1.2, -0.6, 0.8, -1.2, -1.57, 0.5),
-                       obstacle_centre=(0.534, 0.498, 0.257), obstacle_radius=0.05),
+                       goal=(1.2, -0.6, 0.8, -1.2, -1.57, 0.5), dt=0.03,
+                       obstacle_centre=(0.534, 0.498, 0.257), obstacle_radius=0.05,
+                       uncertainty={"friction": 0.0, "link_mass": 0.0}),
 }
 
 
