@@ -75,6 +75,7 @@ def test_reduced_campaign_writes_summary_and_figures(reduced_run):
         assert case["worst_ratio"]["legacy_whole_state"] > case["worst_ratio"]["legacy"]
     assert summary["scenario"]["samples"] == 12 and summary["seed"] == 7
     assert summary["sensitube_version"]
+    assert summary["robot"] == "tilthex" and summary["input_limits_unit"] == "rad^2/s^2"
 
 
 def test_the_default_controller_is_recorded(reduced_run):
