@@ -109,12 +109,11 @@ def test_an_unknown_robot_option_exits_2(tmp_path, capsys):
     assert code == 2 and "key 'robot.name'" in captured.err and not out.exists()
 
 
-@pytest.mark.slow
 def test_plan_quadrotor_robust_has_no_violation_nominal_some(tmp_path, capsys):
     """The robust plan keeps every perturbed flight clear; the nominal one, which grazes
-    the obstacle, does not (on a coarser grid than the default, for time)."""
+    the obstacle, does not (on a 0.05 s grid instead of 0.01 s, for time: about 20 s)."""
     scenario = tmp_path / "plan.toml"
-    scenario.write_text("dt = 0.02\nsamples = 40\n[solver]\ntol = 1e-4\n")
+    scenario.write_text("dt = 0.05\nsamples = 30\n[solver]\ntol = 1e-3\nmax_iter = 100\n")
     out = tmp_path / "plan"
     assert main(["plan", "--robot", "quadrotor", "--scenario", str(scenario), "--out", str(out),
                  "--json", "--quiet"]) == 0

@@ -29,7 +29,7 @@ def plot_robot_plan(robot_name: str, nominal, robust, path: Path, *, shown: int 
         rows = np.arange(t.size)
         centre, tube = clearance[rows, closest], result.tubes[rows, closest]
         for b in range(min(shown, result.runs_closest.shape[0])):
-            gap.plot(t, 1e3 * result.runs_closest[b], color=colour, alpha=0.1, lw=0.8,
+            gap.plot(t, 1e3 * result.runs_closest[b], color=colour, alpha=0.25, lw=0.7,
                      label=f"{name}: perturbed runs" if b == 0 else None)
         gap.plot(t, 1e3 * centre, color=colour, lw=2, label=f"{name}: nominal clearance")
         gap.fill_between(t, 1e3 * (centre - tube), 1e3 * (centre + tube), color=colour,
@@ -41,11 +41,19 @@ def plot_robot_plan(robot_name: str, nominal, robust, path: Path, *, shown: int 
             title=f"{robot_name}: position path, top view")
     top.legend(fontsize=8)
     gap.axhline(0.0, color="k", lw=1)
-    low = 1e3 * min(r.runs_closest.min() for r in (nominal, robust))
-    high = 1e3 * max(np.percentile(r.distances - r.safe_distance, 30) for r in (nominal, robust))
+    # zoom on the closest approach: a few tube widths around it
+    width = max(float(np.max(r.tubes[np.argmin(np.min(r.distances, axis=1))]))
+                for r in (nominal, robust))
+    low = min(min(r.runs_closest.min() for r in (nominal, robust)), -width)
+    high = 4.0 * max(width, robust.summary()["clearance_m"])
+    near = np.flatnonzero(np.min(nominal.distances - nominal.safe_distance, axis=1) < high)
+    t = nominal.plan.trajectory.t
+    span = t[near[-1]] - t[near[0]] if near.size else t[-1]
     gap.set(xlabel="t (s)", ylabel="clearance of the closest body point (mm)",
-            ylim=(min(low, 0.0) * 1.3 - 1.0, max(high, 5.0)),
-            title=f"clearance: nominal, tube and {shown} perturbed runs per plan")
+            ylim=(1.3e3 * low, 1e3 * high),
+            xlim=(t[near[0]] - 0.3 * span, t[near[-1]] + 0.3 * span) if near.size else None,
+            title=f"closest pass: nominal, tube and "
+                  f"{min(shown, robust.runs_closest.shape[0])} perturbed runs per plan")
     gap.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -27,7 +27,16 @@ Defaults (:data:`SETTINGS`): the quadrotor flies 2.5 m in 3 s past a sphere of 0
 beside the straight line (rotor radius 0.1 m), with the robot's uncertainty preset but
 2 cm on the initial position (as the Tilthex plan: the 0.15 m of Sect. V-A make tubes of
 the size of the obstacle); the UR5 makes the move of ``docs/robots.md`` with its tool
-passing a 5 cm sphere placed on the straight-line path of the tool, with its preset.
+passing a 5 cm sphere placed 2 cm below the tool's straight-line path at mid-move, with
+the payload (±0.5 kg, ±2 cm) and initial-joint (±2 mrad) bounds of its preset only, on a
+0.03 s grid.
+
+Cost: the planner differentiates the RK4 recursion of the sensitivities, one column per
+uncertain quantity, through CasADi's virtual machine. The UR5's closed loop is about
+13 000 instructions (the quadrotor's 900), so its default plan (10 uncertain quantities,
+100 steps) takes about 6 minutes on a shared 2-core machine, and its full preset (22
+quantities at 300 steps) would take far longer; the quadrotor's (19 quantities, 300
+steps) about 5 minutes.
 """
 
 from __future__ import annotations
