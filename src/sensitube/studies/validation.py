@@ -36,6 +36,11 @@ uncertain) counts as outside in ``inside``. When every radius a ratio would divi
 is 0 (on a long horizon with integral action the position sensitivities decay to 0),
 the ratio is ``null`` and ``undefined_ratio_reasons`` says why.
 
+Any :class:`~sensitube.robots.base.Robot` can be validated: the position is its
+position rows, or (an arm's tip) its output :math:`y = f_y(q, p)` with the tubes of
+:math:`[\Pi_y\ \Psi_y]` (eqs. 6, 27; :func:`output_position_tubes`) and the worst cases
+along the output axes.
+
 With ``input_limits`` each case also reports the nominal inputs and the input tube of
 :math:`[\Theta\ \Phi]` against the actuator limits
 (:func:`sensitube.studies.input_limits.input_limit_report`).
