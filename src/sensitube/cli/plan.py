@@ -46,6 +46,9 @@ robust plan must keep clear by the tube width, about 3 cm, visible in Fig. 5 and
 the paths. The sphere's radius (0.5 m) exceeds what the six-point robot model could
 straddle: with r_obs >= 0.42 m no pose keeps all six propellers clear while the body
 centre is inside the sphere.
+
+``--robot quadrotor`` or ``ur5`` (or a scenario's ``[robot]`` table) plans another
+robot past a sphere with the generic planner: :mod:`sensitube.cli.robot_plan`.
 """
 
 from __future__ import annotations
