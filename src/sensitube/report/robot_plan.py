@@ -11,30 +11,34 @@ __all__ = ["plot_robot_plan"]
 _COLOURS = {"nominal": "tab:red", "robust": "tab:blue"}
 
 
-def _plane(points: np.ndarray, side: bool) -> np.ndarray:
-    """``(..., 2)``: (x, y), or (distance from the z axis, z) for a ``side`` view."""
-    if not side:
-        return points[..., :2]
-    return np.stack([np.hypot(points[..., 0], points[..., 1]), points[..., 2]], axis=-1)
+def _closest_plane(result) -> np.ndarray:
+    """Unit vectors ``(2, 3)`` of the plane through the obstacle's centre that holds the
+    position's tangent at its closest approach and the offset to it: the sphere cuts it
+    in a great circle, and the path lies in it where it passes the sphere."""
+    offsets = result.path - result.obstacle[:3]
+    k = int(np.argmin(np.linalg.norm(offsets, axis=1)))
+    tangent = result.path[min(k + 1, len(result.path) - 1)] - result.path[max(k - 1, 0)]
+    e1 = tangent / np.linalg.norm(tangent)
+    e2 = offsets[k] - (offsets[k] @ e1) * e1
+    return np.stack([e1, e2 / np.linalg.norm(e2)])
 
 
-def plot_robot_plan(robot_name: str, nominal, robust, path: Path, *, shown: int = 40,
-                    side: bool = False) -> None:
-    """Left: the path of the robot's position of both plans around the obstacle's
-    cross-section, from above (x, y), or from the side (``side``: distance from the
-    root's z axis and height, as an arm's tool lifts over it). Right: the clearance of
-    the closest body point in time, nominal, with its tube (eq. 17), and ``shown``
-    perturbed runs of each plan."""
+def plot_robot_plan(robot_name: str, nominal, robust, path: Path, *, shown: int = 40) -> None:
+    """Left: the path of the robot's position of both plans around the obstacle's great
+    circle, in the plane of :func:`_closest_plane` (the robust plan's). Right: the
+    clearance of the closest body point in time, nominal, with its tube (eq. 17), and
+    ``shown`` perturbed runs of each plan."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    plane = _closest_plane(robust)
     fig, (top, gap) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1, 1.3]})
     for name, result in (("nominal", nominal), ("robust", robust)):
         colour, t = _COLOURS[name], result.plan.trajectory.t
-        plane = _plane(result.path, side)
-        top.plot(plane[:, 0], plane[:, 1], color=colour, label=f"{name} plan")
+        view = (result.path - result.obstacle[:3]) @ plane.T
+        top.plot(view[:, 0], view[:, 1], color=colour, label=f"{name} plan: position")
         clearance = result.distances - result.safe_distance
         closest = np.argmin(clearance, axis=1)
         rows = np.arange(t.size)
@@ -46,11 +50,13 @@ def plot_robot_plan(robot_name: str, nominal, robust, path: Path, *, shown: int 
         gap.fill_between(t, 1e3 * (centre - tube), 1e3 * (centre + tube), color=colour,
                          alpha=0.2, label=f"{name}: tube (eq. 17)")
     obstacle = nominal.obstacle
-    top.add_patch(plt.Circle(_plane(obstacle[:3], side), obstacle[3], color="0.4", alpha=0.5,
-                             label="obstacle (section)"))
-    top.set(aspect="equal", xlabel="distance from the base axis (m)" if side else "x (m)",
-            ylabel="z (m)" if side else "y (m)",
-            title=f"{robot_name}: position path, {'side' if side else 'top'} view")
+    top.add_patch(plt.Circle((0.0, 0.0), obstacle[3], color="0.4", alpha=0.5,
+                             label="obstacle (great circle)"))
+    reach = 4.0 * obstacle[3]
+    top.set(aspect="equal", xlim=(-reach, reach), ylim=(-0.6 * reach, 1.2 * reach),
+            xlabel="along the path at the closest approach (m)",
+            ylabel="towards the closest approach (m)",
+            title=f"{robot_name}: position near the obstacle")
     top.legend(fontsize=8)
     gap.axhline(0.0, color="k", lw=1)
     # zoom on the closest approach: a few tube widths around it

@@ -229,8 +229,7 @@ def run_robot_plan(scenario: dict, out: str, robot, *, quiet: bool = False,
             compile=scenario["compile"], scheduler=scheduler,
             batch_size=scenario["batch_size"])
     with staged_output(out) as folder:
-        plot_robot_plan(robot.name, nominal, robust, folder / "plan.png",
-                        side=robot.position_rows is None)
+        plot_robot_plan(robot.name, nominal, robust, folder / "plan.png")
         summary = {"robot": robot.name, "robust": robust.summary(),
                    "nominal": nominal.summary(), "problem": description,
                    "controller": {**scenario["controller"], "gains": asdict(robot.gains)},
