@@ -448,12 +448,13 @@ def test_the_casadi_functions_stay_symbolic():
 def test_bench_prints_exactly_its_keys(capsys):
     from sensitube.cli import main
 
-    assert main(["bench", "--json", "--no-plan", "--runs", "30"]) == 0
+    assert main(["bench", "--json", "--no-plan", "--no-robots", "--runs", "30"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert list(figures) == ["propagate_tubes_ms", "build_s", "monte_carlo_1500_s",
                              "plan_solve_s", "propagate_then_tubes_ms", "propagate_batch_per_s",
                              "peak_memory_mb", "casadi_vm_propagate_tubes_ms",
-                             "casadi_c_propagate_ms", "plan_warm_solve_s", "machine"]
+                             "casadi_c_propagate_ms", "plan_warm_solve_s", "robots", "machine"]
+    assert figures["robots"] is None  # --no-robots
     assert figures["plan_solve_s"] is None  # --no-plan
     assert figures["plan_warm_solve_s"] is None
     assert figures["casadi_vm_propagate_tubes_ms"] is None  # no --baselines

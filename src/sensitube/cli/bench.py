@@ -39,6 +39,12 @@ RK4. It reports (``--json`` prints exactly these keys):
 ``plan_warm_solve_s``
     The same robust solve from the nominal plan (its point and multipliers), the solver
     built (replanning); ``null`` as above.
+``robots``
+    For each other robot (:data:`OTHER_ROBOTS`, :func:`sensitube.robots.get_robot`) on its
+    first default validation case with its uncertainty preset, ``T = 3 s``,
+    ``dt = 0.01 s``: ``propagate_tubes_ms`` as above (median of ``--runs``),
+    ``n_uncertain`` (its tracked columns) and ``build_s``; ``null`` with ``--no-robots``.
+    The UR5's first build compiles a large kernel (minutes, then cached).
 ``machine``
     CPU, cores, versions, compiler, SIMD width, how the engine evaluated, and the date.
 
@@ -61,9 +67,12 @@ import numpy as np
 #: The keys of ``--json``, in order.
 KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s",
         "propagate_then_tubes_ms", "propagate_batch_per_s", "peak_memory_mb",
-        "casadi_vm_propagate_tubes_ms", "casadi_c_propagate_ms", "plan_warm_solve_s", "machine")
+        "casadi_vm_propagate_tubes_ms", "casadi_c_propagate_ms", "plan_warm_solve_s", "robots",
+        "machine")
 #: Parameter points of ``propagate_batch_per_s``; horizons of ``peak_memory_mb``.
 BATCH, MEMORY_HORIZONS = 256, (300, 10_000)
+#: The robots besides the Tilthex whose propagation ``robots`` times.
+OTHER_ROBOTS = ("quadrotor", "ur5")
 DURATION, DT, SAMPLES, SEED = 3.0, 0.01, 1500, 2024
 
 
@@ -76,6 +85,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baselines", action="store_true",
                         help="also time CasADi's virtual machine and CasADi-generated C -O3 "
                              "(the first build of the latter compiles for ~30 s)")
+    parser.add_argument("--no-robots", action="store_true",
+                        help="skip the quadrotor and UR5 timings (the UR5's first kernel "
+                             "build takes minutes)")
 
 
 def median(function, runs: int) -> float:
@@ -193,7 +205,34 @@ def _baselines(uncertainty, q0, p, stages, n_steps, columns) -> tuple[float, flo
     return vm_ms, c_ms
 
 
-def measure(runs: int = 100, plan: bool = True, baselines: bool = False) -> tuple[dict, dict]:
+def _robot_figures(name: str, runs: int) -> dict:
+    """``propagate_tubes_ms``, ``n_uncertain`` and ``build_s`` of one robot (see above)."""
+    from ..robots import get_robot
+
+    began = time.perf_counter()
+    robot = get_robot(name)
+    system = robot.make_system()
+    case = robot.default_cases[0]
+    uncertainty = robot.uncertainty()
+    p, q0 = robot.nominal_parameters(), robot.initial_state(case["start"])
+    n_steps = int(round(DURATION / DT))
+    stages = system.reference_stages(robot.reference(case["start"], case["goal"], DURATION),
+                                     DT, n_steps)
+    columns = dict(parameters=uncertainty.parameter_bounds > 0,
+                   initial_states=uncertainty.initial_state_bounds > 0)
+
+    def propagate_and_tubes():
+        nominal = system.propagate(q0, p, stages, DT, n_steps, **columns)
+        return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
+
+    propagate_and_tubes()
+    build_s = time.perf_counter() - began
+    return {"propagate_tubes_ms": 1e3 * median(propagate_and_tubes, runs),
+            "n_uncertain": int(np.count_nonzero(uncertainty.semi_axes)), "build_s": build_s}
+
+
+def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
+            robots: bool = True) -> tuple[dict, dict]:
     """``(figures, notes)``: the figures with exactly :data:`KEYS`, and remarks on them."""
     from ..core.campaign import Perturbations, simulate_batches
     from ..robots.tilthex.reference import rest_to_rest
@@ -233,12 +272,14 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False) -> tupl
     monte_carlo_s = median(lambda: simulate_batches(system, perturbations, stages, DT, n_steps),
                             3)
     plan_solve_s, plan_warm_solve_s, plan_note, warm_note = _plan_solve_s(not plan)
+    others = {name: _robot_figures(name, runs) for name in OTHER_ROBOTS} if robots else None
     figures = dict(propagate_tubes_ms=propagate_tubes_ms, build_s=build_s,
                    monte_carlo_1500_s=monte_carlo_s, plan_solve_s=plan_solve_s,
                    propagate_then_tubes_ms=propagate_then_tubes_ms,
                    propagate_batch_per_s=BATCH / batch_s, peak_memory_mb=memory,
                    casadi_vm_propagate_tubes_ms=vm_ms, casadi_c_propagate_ms=c_ms,
-                   plan_warm_solve_s=plan_warm_solve_s, machine=machine(system))
+                   plan_warm_solve_s=plan_warm_solve_s, robots=others,
+                   machine=machine(system))
     notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns, tubes in the kernel",
              "propagate_then_tubes_ms": f"median of {runs} runs: propagate, then numpy tubes",
              "propagate_batch_per_s": f"B = {BATCH} parameter points, median of 5 calls",
@@ -252,17 +293,21 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False) -> tupl
 def run(args: argparse.Namespace) -> int:
     if args.runs < 30:
         raise ValueError(f"--runs must be >= 30 (a median of at least 30 runs), got {args.runs}")
-    figures, notes = measure(args.runs, plan=not args.no_plan, baselines=args.baselines)
+    figures, notes = measure(args.runs, plan=not args.no_plan, baselines=args.baselines,
+                             robots=not args.no_robots)
     if args.json:
         json.dump(figures, sys.stdout, indent=2)
         print()
         return 0
-    for key in KEYS[:-1]:
+    for key in KEYS[:-2]:
         value = figures[key]
         text = ("null" if value is None else json.dumps(value) if isinstance(value, dict)
                 else f"{value:.4g}")
         note = notes.get(key, "")
         print(f"{key:20s} {text:>10s}   {note}")
+    for name, values in (figures["robots"] or {}).items():
+        print(f"{name + ' propagate_tubes_ms':20s} {values['propagate_tubes_ms']:>10.4g}   "
+              f"{values['n_uncertain']} tracked columns, build {values['build_s']:.3g} s")
     for key, value in figures["machine"].items():
         print(f"  {key}: {value}")
     return 0

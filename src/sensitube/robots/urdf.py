@@ -74,19 +74,22 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from ..core.system import ClosedLoopSystem
+from .base import check_uncertainty_names
 
 __all__ = [
     "ComputedTorqueGains",
     "DEFAULT_GAINS",
     "JointReference",
+    "URDFArm",
     "URDFRobot",
+    "closed_loop",
     "example_robot_path",
     "make_urdf_system",
     "make_ur5_system",
@@ -668,18 +671,176 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
         effort_limits=limits("effort", np.inf), gravity=float(gravity),
         _kinematics=kinematics, _links=links, _blocks=blocks,
     )
-    system = ClosedLoopSystem(
+    return closed_loop(robot, gains, compile=compile), robot
+
+
+def closed_loop(robot: URDFRobot, gains: ComputedTorqueGains = DEFAULT_GAINS, *,
+                compile: bool | None = None) -> ClosedLoopSystem:
+    """The :class:`~sensitube.ClosedLoopSystem` of ``robot`` with computed torque at
+    ``gains`` (``n_q = 2 n``, ``n_u = n``, ``n_xi = n``, ``n_r = 3 n``)."""
+    n = robot.n_joints
+    return ClosedLoopSystem(
         robot.dynamics,
         lambda q, xi, r, p: robot.control(q, xi, r, p, gains),
-        n_q=2 * n, n_u=n, n_p=len(names), n_r=3 * n,
+        n_q=2 * n, n_u=n, n_p=robot.nominal.size, n_r=3 * n,
         controller_dynamics=robot.controller_dynamics, n_xi=n,
-        state_names=robot.state_names, input_names=tuple(f"tau_{name}" for name in joints),
-        parameter_names=names, compile=compile,
+        state_names=robot.state_names, input_names=tuple(f"tau_{name}" for name in robot.joints),
+        parameter_names=robot.parameter_names, compile=compile,
     )
-    return system, robot
 
 
 def make_ur5_system(**options) -> tuple[ClosedLoopSystem, URDFRobot]:
     """:func:`make_urdf_system` on the UR5 of example-robot-data (tip ``tool0``)."""
     options.setdefault("tip", "tool0")
     return make_urdf_system(ur5_path(), **options)
+
+
+# --------------------------------------------------------------------------- the Robot protocol
+#: The UR5's rest-to-rest case of docs/robots.md (rad): shoulder lift and elbow folded,
+#: wrist down; 1.2 rad on the base joint in 3 s.
+UR5_CASES = ({"start": [0.0, -1.2, 1.2, -1.57, -1.57, 0.0],
+              "goal": [1.2, -0.6, 0.8, -1.2, -1.57, 0.5]},)
+#: The bounds of :meth:`URDFRobot.default_uncertainty`, by keyword of
+#: :meth:`URDFRobot.uncertainty` (kg, m, fraction, fraction, rad).
+UNCERTAINTY_PRESET = {"payload_mass": 0.5, "payload_com": 0.02, "friction": 0.5,
+                      "link_mass": 0.05, "initial_joint": 0.002}
+UNCERTAINTY_UNITS = {"payload_mass": "kg", "payload_com": "m, each component",
+                     "friction": "fraction of nominal", "link_mass": "fraction of nominal",
+                     "initial_joint": "rad, each joint"}
+_BLOCK_OF = {"payload_mass": "payload_mass", "payload_com": "payload_com",
+             "friction": "friction", "link_mass": "link_masses"}
+
+
+def _default_cases(robot: URDFRobot) -> tuple:
+    """One move for an arm without a worked case: from the middle of each joint's range
+    (0 where a side is unbounded) by +0.5 rad (or back by 0.5 rad where that leaves the
+    range)."""
+    lower, upper = robot.position_limits
+    start = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
+    start = np.clip(start, lower, upper)
+    goal = np.where(start + 0.5 <= upper, start + 0.5, start - 0.5)
+    return ({"start": start.tolist(), "goal": goal.tolist()},)
+
+
+def _arm_preset(robot: URDFRobot, pose, gains: ComputedTorqueGains = DEFAULT_GAINS) -> dict:
+    r"""The preset of a held-out arm: 50 % on its nominal payload, 2 cm on the payload's CoM,
+    5 % on each link's mass, 2 mrad on each initial joint, and on the friction the
+    fraction :math:`f = \min(0.5,\ 	frac14 K_D \min_j M_{jj}/d_j)` at ``pose``.
+
+    The controller cancels its nominal friction :math:`d_j`, so a shortfall :math:`f d_j`
+    acts as negative damping :math:`f d_j / M_{jj}` on joint ``j``, which must stay well
+    below :math:`K_D` (a small arm's wrist has :math:`M_{jj} \sim 10^{-4}` kg m^2: the
+    UR5's 50 % diverge there within 0.05 s)."""
+    payload = robot.nominal[robot._blocks["payload_mass"]][0] if "payload_mass" in robot._blocks         else 0.0
+    preset = {"payload_mass": float(0.5 * payload), "payload_com": 0.02, "friction": 0.5,
+              "link_mass": 0.05, "initial_joint": 0.002}
+    if "friction" in robot._blocks:
+        n = robot.n_joints
+        M, _, _ = robot.numeric_terms(np.asarray(pose, dtype=float), np.zeros(n), robot.nominal)
+        damping = robot.nominal[robot._blocks["friction"]]
+        preset["friction"] = float(min(0.5, 0.25 * gains.derivative * np.min(np.diag(M) / damping)))
+    return preset
+
+
+@dataclass(frozen=True, eq=False)
+class URDFArm:
+    r"""A URDF arm behind :class:`sensitube.robots.base.Robot`: poses are joint vectors,
+    the position is the tip link's origin (an output of the joint angles, so
+    ``position_rows`` is ``None``), the body points are the origins of the moving links,
+    and :math:`(M, h, F) = (M, h + D\dot\theta, I)`."""
+
+    robot: URDFRobot
+    gains: ComputedTorqueGains = DEFAULT_GAINS
+    name: str = "urdf"
+    cases: tuple = ()
+    preset: dict = field(default_factory=lambda: dict(UNCERTAINTY_PRESET))
+    position_rows = None
+    uncertainty_units = UNCERTAINTY_UNITS
+    input_unit = "N m"
+
+    @classmethod
+    def from_urdf(cls, path, joints=None, root: str | None = None, tip: str | None = None, *,
+                  name: str | None = None, cases: tuple | None = None,
+                  preset: dict | None = None) -> "URDFArm":
+        """Build the arm of :func:`make_urdf_system` (its argument checks, every
+        uncertain block on).
+
+        Without ``preset`` (an arm without a worked setting) the payload and the bounds
+        are sized to the arm: a nominal payload of 10 % of the moving links' mass with
+        50 % on it, and a friction bound no larger than keeps the nominal loop stable
+        (:func:`_arm_preset`); with ``preset`` (the UR5's :data:`UNCERTAINTY_PRESET`) the
+        payload is 1 kg."""
+        if preset is not None:
+            _, robot = make_urdf_system(path, joints, root, tip, compile=False)
+            cases = _default_cases(robot) if cases is None else cases
+        else:
+            _, probe = make_urdf_system(path, joints, root, tip, compile=False)
+            payload = 0.1 * sum(probe._links[link].mass for link in probe.moving_links)
+            _, robot = make_urdf_system(path, joints, root, tip, payload_mass=payload,
+                                        compile=False)
+            cases = _default_cases(robot) if cases is None else cases
+            preset = _arm_preset(robot, cases[0]["start"])
+        return cls(robot, name=Path(path).stem if name is None else name, cases=cases,
+                   preset=preset)
+
+    @property
+    def pose_size(self) -> int:
+        return self.robot.n_joints
+
+    @property
+    def velocity_rows(self) -> slice:
+        return slice(self.robot.n_joints, 2 * self.robot.n_joints)
+
+    @property
+    def default_cases(self) -> tuple:
+        return self.cases
+
+    @property
+    def uncertainty_preset(self) -> dict:
+        """The preset keywords this arm has (its uncertain blocks, and the initial joints)."""
+        return {key: value for key, value in self.preset.items()
+                if key == "initial_joint" or _BLOCK_OF[key] in self.robot._blocks}
+
+    def with_poles(self, position_pole: float, attitude_pole: float) -> "URDFArm":
+        """Computed torque with the triple pole ``attitude_pole`` (the joint loop is the
+        inner, fast loop; an arm has no outer position loop, ``position_pole`` is unused)."""
+        return replace(self, gains=ComputedTorqueGains.critically_damped(attitude_pole))
+
+    def make_system(self, *, compile: bool | None = None) -> ClosedLoopSystem:
+        return closed_loop(self.robot, self.gains, compile=compile)
+
+    def nominal_parameters(self) -> np.ndarray:
+        return self.robot.nominal_parameters()
+
+    def uncertainty(self, **bounds):
+        return self.robot.uncertainty(**check_uncertainty_names(
+            self.name, self.uncertainty_preset, bounds))
+
+    def initial_state(self, pose) -> np.ndarray:
+        return self.robot.rest_state(pose)
+
+    def reference(self, start, goal, duration: float) -> JointReference:
+        return self.robot.reference(start, goal, duration)
+
+    def reference_output(self, position, velocity, acceleration):
+        r"""The joint reference :math:`(\theta_r, \dot\theta_r, \ddot\theta_r)` itself."""
+        return ca.vertcat(position, velocity, acceleration)
+
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.robot.input_bounds()
+
+    def body_points(self, q, p=None):
+        """Origins of the moving links and the tip (3 x k), in the root frame."""
+        links = [*dict.fromkeys((*self.robot.moving_links, self.robot.tip))]
+        columns = [self.robot.point_position(link)(q) for link in links]
+        points = ca.horzcat(*columns)
+        return points if isinstance(q, (ca.SX, ca.MX)) else np.array(ca.DM(points))
+
+    def position(self, q, p=None):
+        """The tip link's origin (m, root frame), :meth:`URDFRobot.point_position`."""
+        return self.robot.point_position()(q, p)
+
+    def rigid_body_terms(self, q, p):
+        n = self.robot.n_joints
+        M, h, D = self.robot.dynamics_terms(q[:n], q[n:], p)
+        return M, h + ca.mtimes(D, q[n:]), ca.DM.eye(n)

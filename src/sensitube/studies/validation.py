@@ -45,6 +45,11 @@ The runs are reduced batch by batch (:class:`_CampaignReduction`,
 the numbers of the whole campaign held at once. :func:`adversarial_check` adds the
 nonlinear worst cases (:func:`sensitube.nonlinear_worst_case`) against every set's tube.
 
+Any :class:`~sensitube.robots.base.Robot` can be validated: the position is its
+position rows, or (an arm's tip) its output :math:`y = f_y(q, p)` with the tubes of
+:math:`[\Pi_y\ \Psi_y]` (eqs. 6, 27; :func:`output_position_tubes`) and the worst cases
+along the output axes.
+
 With ``input_limits`` each case also reports the nominal inputs and the input tube of
 :math:`[\Theta\ \Phi]` against the actuator limits
 (:func:`sensitube.studies.input_limits.input_limit_report`).
@@ -62,12 +67,12 @@ from ..core.adversarial import nonlinear_worst_case
 from ..core.campaign import Perturbations, reduce_batches, sample_deviations, simulate_batches
 from .input_limits import input_limit_report
 from ..core.system import ClosedLoopSystem
-from ..core.trajectory import Trajectory
+from ..core.trajectory import OutputSensitivity, Trajectory, output_sensitivity
 from ..core.tubes import legacy_tube_radius, tube_radius
 from ..core.uncertainty import SET_KINDS, Uncertainty
 
-__all__ = ["FIGURE_KINDS", "SET_KINDS", "TUBE_KINDS", "CaseResult", "position_tubes",
-           "set_tubes", "validate_case", "adversarial_check", "run_validation"]
+__all__ = ["FIGURE_KINDS", "SET_KINDS", "TUBE_KINDS", "CaseResult", "output_position_tubes",
+           "position_tubes", "set_tubes", "validate_case", "adversarial_check", "run_validation"]
 
 #: The tubes compared: the three of Fig. 2, in the order of its panels, and a diagnostic.
 TUBE_KINDS = ("proposed", "without_initial_state", "legacy", "legacy_whole_state")
@@ -123,6 +128,72 @@ def _stacked(nominal: Trajectory, uncertainty: Uncertainty, rows: slice,
     return np.concatenate(parts, axis=-1)
 
 
+def output_position_tubes(output: OutputSensitivity, nominal: Trajectory,
+                          uncertainty: Uncertainty) -> dict[str, np.ndarray]:
+    r"""The tubes of :data:`TUBE_KINDS` for a position output ``y (N+1, k)`` with
+    :math:`[\Pi_y\ \Psi_y]` (eqs. 6, 27): :func:`position_tubes` with :math:`\Gamma_y` in
+    place of the position rows of :math:`\Gamma`. ``legacy_whole_state`` is the legacy
+    radius along the output axes of the ellipsoid of the whole state and the output
+    together (rows :math:`[\Gamma;\ \Gamma_y]`). For an output of the state alone
+    (:math:`\partial y/\partial p = 0`, an arm's tip) that ellipsoid is flat along every
+    pure output axis (an output deviation always comes with its state deviation), so this
+    diagnostic radius is 0 and its ratios are undefined."""
+    gamma_y = uncertainty._join(output.Pi_y, output.Psi_y)
+    stacked = np.concatenate([uncertainty.gamma(nominal), gamma_y], axis=1)
+    W_p = uncertainty.without_initial_state().W
+    return {
+        "proposed": tube_radius(gamma_y, uncertainty.W),
+        "without_initial_state": tube_radius(output.Pi_y, W_p),
+        "legacy": legacy_tube_radius(gamma_y, uncertainty.W),
+        "legacy_whole_state": legacy_tube_radius(stacked, uncertainty.W)[:, -gamma_y.shape[1]:],
+    }
+
+
+@dataclass(frozen=True)
+class _ValidatedPosition:
+    """The position a case validates: state rows ``axes`` or an output ``y = output(q, p)``;
+    its nominal value ``centre (N+1, k)``, its tubes, the linear worst cases along its
+    axes and its value along perturbed runs."""
+
+    centre: np.ndarray
+    tubes: dict
+    nominal: Trajectory
+    axes: slice
+    output: Callable | None
+    sensitivity: OutputSensitivity | None
+
+    @classmethod
+    def of(cls, nominal: Trajectory, uncertainty: Uncertainty, axes: slice,
+           output: Callable | None) -> "_ValidatedPosition":
+        if output is None:
+            return cls(nominal.q[:, axes], position_tubes(nominal, uncertainty, axes), nominal,
+                       axes, None, None)
+        sensitivity = output_sensitivity(nominal, output)
+        return cls(sensitivity.y, output_position_tubes(sensitivity, nominal, uncertainty),
+                   nominal, axes, output, sensitivity)
+
+    def worst_case(self, uncertainty: Uncertainty, k: int, axis: int, sign: float):
+        """``(Δp, Δq0)`` of the linear worst case along ``sign`` times position axis
+        ``axis`` at grid step ``k``."""
+        if self.output is None:
+            direction = np.zeros(self.nominal.q.shape[1])
+            direction[np.arange(direction.size)[self.axes][axis]] = sign
+            return uncertainty.worst_case(self.nominal, k, direction)
+        G = np.concatenate([self.sensitivity.Pi_y[k], self.sensitivity.Psi_y[k]], axis=-1)
+        direction = np.zeros(G.shape[0])
+        direction[axis] = sign
+        delta = uncertainty.uncertainty_set.worst_case(G, direction)
+        return delta[: uncertainty.n_p], delta[uncertainty.n_p:]
+
+    def along(self, q: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The position ``(B, N+1, k)`` along runs ``q (B, N+1, n_q)`` with plant
+        parameters ``p (B, n_p)``."""
+        if self.output is None:
+            return q[:, :, self.axes]
+        runs = Trajectory(t=self.nominal.t, q=q, xi=None, u=None, p=p, p_controller=p)
+        return output_sensitivity(runs, self.output).y
+
+
 def _within(deviation: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """Whether each ``|deviation| (B, N+1, k)`` is within ``radius (N+1, k)`` (relative
     tolerance 1e-9, absolute 1e-12 m)."""
@@ -153,22 +224,6 @@ def set_tubes(nominal: Trajectory, uncertainty: Uncertainty,
     return tubes
 
 
-def _worst_points(system, nominal, uncertainty, worst_case_times, dt, n_steps, axes):
-    """The linear worst cases of ``uncertainty``'s set: ``[(step, axis, sign)]`` and
-    their perturbations ``(Δp (W, n_p), Δq0 (W, n_q))``."""
-    steps = np.unique(np.clip(np.rint(np.asarray(worst_case_times) / dt).astype(int), 1, n_steps))
-    indices = np.arange(system.n_q)[axes]
-    worst = [(k, axis, sign) for k in steps for axis in range(indices.size) for sign in (1.0, -1.0)]
-    d_p, d_q0 = [], []
-    for k, axis, sign in worst:
-        direction = np.zeros(system.n_q)
-        direction[indices[axis]] = sign
-        d_p_k, d_q0_k = uncertainty.worst_case(nominal, k, direction)
-        d_p.append(d_p_k)
-        d_q0.append(d_q0_k)
-    return steps, worst, np.array(d_p), np.array(d_q0)
-
-
 class _CampaignReduction:
     """The reducer of :func:`~sensitube.core.campaign.reduce_batches` for one case
     (issue 14, item 14): memory O(batch), not O(samples).
@@ -180,13 +235,15 @@ class _CampaignReduction:
     positions; over the random runs the input extremes and how many keep every input
     within ``limits``; and the positions of the runs the figures draw: for every tube
     of ``figure_tubes`` the first ``shown`` runs inside it and the first ``shown``
-    outside. Every quantity is a count, a maximum or a run kept whole, so the outcome
-    is that of the whole campaign held at once, whatever the batches.
+    outside. ``position_of(start, q)`` maps a batch's states ``q (b, N+1, n_q)``, runs
+    ``start ..``, to the validated position ``(b, N+1, k)``. Every quantity is a count, a
+    maximum or a run kept whole, so the outcome is that of the whole campaign held at
+    once, whatever the batches.
     """
 
-    def __init__(self, centre, axes, tubes: dict, samples: int, worst: list, limits,
+    def __init__(self, centre, position_of, tubes: dict, samples: int, worst: list, limits,
                  figure_tubes, shown: int):
-        self.centre, self.axes, self.tubes, self.samples = centre, axes, tubes, samples
+        self.centre, self.position_of, self.tubes, self.samples = centre, position_of, tubes, samples
         self.worst, self.limits, self.figure_tubes, self.shown = worst, limits, figure_tubes, shown
         self.inside_runs = {name: np.zeros(samples, dtype=bool) for name in tubes}
         self.inside_points = dict.fromkeys(tubes, 0)
@@ -198,11 +255,12 @@ class _CampaignReduction:
 
     def __call__(self, start: int, q: np.ndarray, u: np.ndarray) -> None:
         random = max(0, min(len(q), self.samples - start))
+        y = self.position_of(start, q)  # the validated position along the batch's runs
         if random:
-            self._random(start, q[:random, :, self.axes], u[:random])
+            self._random(start, y[:random], u[:random])
         if random < len(q):
             first = start + random - self.samples
-            self.worst_q[first: first + len(q) - random] = q[random:, :, self.axes]
+            self.worst_q[first: first + len(q) - random] = y[random:]
 
     def _random(self, start: int, q: np.ndarray, u: np.ndarray) -> None:
         deviation = np.abs(q - self.centre)
@@ -252,10 +310,11 @@ class CaseResult:
     """Outcome of one boundary-condition case (the keys of ``summary.json``).
 
     ``inside_runs[kind]`` flags each random run ``(samples,)`` that stays in that tube.
-    ``samples_q`` holds the positions of the random runs ``kept_runs`` only (the ones
-    the figures draw; every run when ``samples`` is small), row ``i`` for run
-    ``kept_runs[i]``. ``set_tube`` is ``(set, radius (N+1, 3), inside (samples,))`` of
-    the proposed tube of the set the runs were sampled in, when it is not the ellipsoid.
+    ``samples_q`` holds the validated positions of the random runs ``kept_runs`` only (the
+    ones the figures draw; every run when ``samples`` is small), row ``i`` for run
+    ``kept_runs[i]``; ``worst_q`` those of the linear worst cases; ``centre`` the nominal
+    position. ``set_tube`` is ``(set, radius (N+1, 3), inside (samples,))`` of the
+    proposed tube of the set the runs were sampled in, when it is not the ellipsoid.
     """
 
     nominal: Trajectory
@@ -266,6 +325,13 @@ class CaseResult:
     inside_runs: dict[str, np.ndarray]
     kept_runs: np.ndarray | None = None
     set_tube: tuple | None = None
+    centre: np.ndarray | None = None
+
+    @property
+    def nominal_position(self) -> np.ndarray:
+        """The nominal value ``(N+1, 3)`` of the validated position (``centre``; by
+        default the first three state rows)."""
+        return self.nominal.q[:, :3] if self.centre is None else self.centre
 
     @property
     def figure_kinds(self) -> list[str]:
@@ -286,6 +352,7 @@ def validate_case(
     n_steps: int,
     worst_case_times: np.ndarray,
     axes: slice = slice(0, 3),
+    output: Callable | None = None,
     input_limits: tuple | None = None,
     name: str = "case",
     scheduler: str | None = None,
@@ -305,26 +372,35 @@ def validate_case(
     ``(lower, upper)`` adds the input figures of :func:`input_limit_report` (``name``
     is the case's name in its warning line), the extremes of the sampled runs' inputs and
     how many sampled runs keep every input inside the limits (the simulator itself does
-    not saturate). ``adversarial`` adds the nonlinear worst cases of
-    :func:`adversarial_check` under ``summary["adversarial"]``.
+    not saturate). ``output(q, p)`` (3 entries, CasADi) replaces the state rows ``axes``
+    as the validated position (an arm's tip): its tubes come from :math:`[\\Pi_y\\ \\Psi_y]`
+    (:func:`output_position_tubes`) and its worst cases are along its axes; ``by_set``
+    (the tubes of the other sets) is then left out. ``adversarial`` adds the nonlinear
+    worst cases of :func:`adversarial_check` under ``summary["adversarial"]`` (state
+    rows only).
     """
     nominal = system.propagate(q0, nominal_parameters, reference, dt, n_steps)
-    tubes = position_tubes(nominal, uncertainty, axes)
-    by_set = set_tubes(nominal, uncertainty, axes)
-    centre = nominal.q[:, axes]
+    position = _ValidatedPosition.of(nominal, uncertainty, axes, output)
+    tubes, centre = position.tubes, position.centre
+    by_set = set_tubes(nominal, uncertainty, axes) if output is None else {}
 
     d_p, d_q0 = sample_deviations(uncertainty, rng, samples)  # sample i: its own stream
-    steps, worst, worst_dp, worst_dq0 = _worst_points(system, nominal, uncertainty,
-                                                      worst_case_times, dt, n_steps, axes)
+    steps = np.unique(np.clip(np.rint(np.asarray(worst_case_times) / dt).astype(int), 1, n_steps))
+    worst = [(k, axis, sign) for k in steps for axis in range(centre.shape[1])
+             for sign in (1.0, -1.0)]
+    worst_dp, worst_dq0 = (np.array(part) for part in zip(
+        *(position.worst_case(uncertainty, k, axis, sign) for k, axis, sign in worst)))
     runs = Perturbations.around(q0, nominal_parameters, np.concatenate([d_q0, worst_dq0]),
                                 np.concatenate([d_p, worst_dp]))
     all_tubes = {**tubes, **{(kind, tube): radius for kind, of_set in by_set.items()
                              for tube, radius in of_set.items()}}
-    sampled_tube = None if uncertainty.set == "ellipsoid" else (uncertainty.set, "proposed")
+    sampled_tube = None if uncertainty.set == "ellipsoid" or not by_set else (uncertainty.set,
+                                                                              "proposed")
     figure_tubes = [kind for kind in FIGURE_KINDS if kind in tubes] + (
         [sampled_tube] if sampled_tube else [])
-    reduction = _CampaignReduction(centre, axes, all_tubes, samples, worst, input_limits,
-                                   figure_tubes, SHOWN_RUNS)
+    reduction = _CampaignReduction(centre, lambda start, q: position.along(
+        q, runs.p[start: start + len(q)]), all_tubes, samples, worst, input_limits,
+        figure_tubes, SHOWN_RUNS)
     reduce_batches(system, runs, reference, dt, n_steps, reduction, batch_size=batch_size,
                    scheduler=scheduler, advance=advance)
 
@@ -359,7 +435,7 @@ def validate_case(
         summary["sampled_input_min"] = reduction.u_min
         summary["sampled_input_max"] = reduction.u_max
         summary["sampled_runs_within_input_limits"] = reduction.runs_within_limits
-    if adversarial:
+    if adversarial and output is None:
         summary["adversarial"] = adversarial_check(
             system, nominal_parameters, q0, reference, uncertainty, nominal, dt=dt,
             n_steps=n_steps, worst_case_times=worst_case_times, axes=axes,
@@ -370,7 +446,7 @@ def validate_case(
     return CaseResult(nominal=nominal, tubes=tubes, samples_q=samples_q,
                       worst_q=reduction.worst_q, summary=summary,
                       inside_runs={kind: reduction.inside_runs[kind] for kind in tubes},
-                      kept_runs=kept,
+                      kept_runs=kept, centre=centre,
                       set_tube=None if sampled_tube is None else (
                           uncertainty.set, all_tubes[sampled_tube],
                           reduction.inside_runs[sampled_tube]))
@@ -461,28 +537,38 @@ def set_totals(cases: list[dict]) -> dict:
 
 
 def run_validation(scenario: dict, out: str, *, quiet: bool = False,
-                   scheduler: str | None = None) -> dict:
-    """The Tilthex campaign of Sect. V-A for a resolved ``validate`` scenario.
+                   scheduler: str | None = None, robot=None) -> dict:
+    """The campaign of Sect. V-A for a resolved ``validate`` scenario, on any robot.
 
-    The controller's gains come from the scenario's ``[controller]`` table. Writes
-    ``out/summary.json`` and two figures per case (``out/case<i>.png``, positions with
-    the tubes on linear axes as Fig. 2; ``out/case<i>_deviation.png``, deviations on a
-    symmetric-log axis) through a staged folder, and returns the summary.
+    ``robot`` is a :class:`~sensitube.robots.base.Robot` (default: the scenario's
+    ``[robot]`` table through :func:`~sensitube.robots.get_robot`, else the Tilthex); its
+    controller takes the poles of the scenario's ``[controller]`` table
+    (:meth:`Robot.with_poles`), its cases and ``[uncertainty]`` bounds come from the
+    scenario (whose defaults are the robot's). The validated position is the robot's
+    position rows, or its :meth:`Robot.position` output when it has none (an arm's tip).
+    Writes ``out/summary.json`` and two figures per case (``out/case<i>.png``, positions
+    with the tubes on linear axes as Fig. 2; ``out/case<i>_deviation.png``, deviations on
+    a symmetric-log axis) through a staged folder, and returns the summary.
     """
-    from .config import gains_from
     from ..report.output import Stopwatch, run_metadata, staged_output, working_on, write_json
     from .progress import progress
-    from ..robots.tilthex.reference import rest_to_rest
     from ..report.validation import plot_case, plot_deviation
-    from ..robots.tilthex import model as tilthex
+    from ..robots import get_robot
 
     watch = Stopwatch()
     with watch("build"):
-        gains = gains_from(scenario)
-        system = tilthex.make_system(gains=gains)
-        nominal_parameters = tilthex.nominal_parameters()
-        uncertainty = with_set(tilthex.physical_uncertainty, scenario["uncertainty"])
-        lower, upper = tilthex.input_bounds()
+        if robot is None:
+            robot = get_robot(scenario.get("robot"))
+        robot = robot.with_poles(**scenario["controller"])
+        gains = robot.gains
+        system = robot.make_system(compile=scenario.get("compile"))
+        nominal_parameters = robot.nominal_parameters()
+        uncertainty = with_set(robot.uncertainty, scenario["uncertainty"])
+        lower, upper = robot.input_bounds()
+        if robot.position_rows is None:
+            axes, output = slice(0, 3), robot.position
+        else:
+            axes, output = robot.position_rows, None
     dt, duration = scenario["dt"], scenario["duration"]
     n_steps = int(round(duration / dt))
     if n_steps < 1 or abs(n_steps * dt - duration) > 1e-9 * duration:
@@ -495,15 +581,16 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                                                 quiet) as advance:
         for index, case in enumerate(scenario["case"]):
             working_on(f"case {index} ({case['start']} -> {case['goal']})")
-            reference = rest_to_rest(case["start"], case["goal"], duration)
-            q0 = tilthex.hover_state(case["start"][:3], case["start"][3:])
+            reference = robot.reference(case["start"], case["goal"], duration)
+            q0 = robot.initial_state(case["start"])
             with watch("campaign"):
                 result = validate_case(
                     system, nominal_parameters, q0, reference, uncertainty, samples=samples,
                     rng=rng, dt=dt, n_steps=n_steps,
                     worst_case_times=np.array(scenario["worst_case_times"]),
-                    input_limits=(lower, upper), name=f"validate case {index}",
-                    scheduler=scheduler, advance=advance, batch_size=scenario["batch_size"],
+                    axes=axes, output=output, input_limits=(lower, upper),
+                    name=f"validate case {index}", scheduler=scheduler, advance=advance,
+                    batch_size=scenario["batch_size"],
                     adversarial=scenario.get("adversarial", False))
             with watch("figures"):
                 title = f"case {index}: {case['start']} -> {case['goal']}"
@@ -513,6 +600,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
             for kind in totals:
                 totals[kind] += result.summary["inside"][kind]
         summary = {
+            "robot": robot.name,
             "cases": cases,
             "tube_kinds": list(TUBE_KINDS),
             "set": uncertainty.set,
@@ -525,7 +613,7 @@ def run_validation(scenario: dict, out: str, *, quiet: bool = False,
                        "by_set": set_totals(cases)},
             "controller": {**scenario["controller"], "gains": asdict(gains)},
             "input_limits": [float(lower.min()), float(upper.max())],
-            "input_limits_unit": "rad^2/s^2",
+            "input_limits_unit": robot.input_unit,
             **run_metadata(scenario, scenario["seed"], watch.times),
         }
         write_json(folder / "summary.json", summary)
