@@ -37,7 +37,9 @@ The output sensitivity is :math:`\Gamma_y = [\Pi_y\ \Psi_y]` with
     \alpha = \sqrt{G W G^T + \varepsilon^2}, \qquad 0 \le \alpha - \alpha_{(17)} \le \varepsilon,
 
 so the tightening is never smaller than eq. (17) (``epsilon`` per constraint, in the
-constraint's unit, default 1e-6). Only the columns of :math:`S = \partial x/\partial
+constraint's unit, default 1e-6). With ``Uncertainty(set="box")`` or ``"superquadric"``
+the radius is that set's support function, smoothed the same way
+(:func:`sensitube.planning.set_radius.kept_set_radius_casadi`). Only the columns of :math:`S = \partial x/\partial
 \gamma` with a non-zero bound reach a tube; the others are structural zeros that
 CasADi prunes, so the cost grows with the number of *uncertain* quantities only.
 
@@ -110,6 +112,7 @@ import numpy as np
 
 from ..core._checks import as_count, as_finite_array, as_positive_float, as_vector
 from .polynomial import PolynomialReference
+from .set_radius import kept_set_radius_casadi
 from ..core.system import ClosedLoopSystem, stage_times
 from ..core.trajectory import Trajectory, output_function, output_sensitivity
 from ..core.uncertainty import Uncertainty
@@ -372,10 +375,13 @@ class RobustTrajectoryProblem:
             raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and {uncertainty.n_q} "
                              f"initial-state bounds, the system needs n_p = {system.n_p} and "
                              f"n_q = {system.n_q}")
-        kind = getattr(uncertainty, "set", "ellipsoid")
-        if kind != "ellipsoid":
-            raise ValueError(f"uncertainty: RobustTrajectoryProblem supports the ellipsoid "
-                             f"(eq. 13), got set = {kind!r}")
+        if uncertainty.signals is not None:
+            raise ValueError("uncertainty: bounded signals are not constraints of the NLP yet; "
+                             "plan with the constant set and check the plan with "
+                             "Uncertainty(signals=...).output_tubes(..., system=...)")
+        if uncertainty.initial_state_set is not None:
+            raise ValueError("uncertainty: RobustTrajectoryProblem takes one set over gamma "
+                             "(ellipsoid, box or superquadric), not a product of two")
         self.system, self.reference, self.uncertainty = system, reference, uncertainty
         self.p_nominal = as_vector("p_nominal", p_nominal, system.n_p)
         self.q0 = as_vector("q0", q0, system.n_q)
@@ -558,8 +564,10 @@ class RobustTrajectoryProblem:
         G = ca.SX.sym("G", sum(n * m for n, _ in sizes))
         radii, offset = [], 0
         for n, epsilon in sizes:
-            radii.append(smooth_tube_radius(ca.reshape(G[offset: offset + n * m], n, m),
-                                            self._weights, epsilon))
+            block = ca.reshape(G[offset: offset + n * m], n, m)
+            radii.append(smooth_tube_radius(block, self._weights, epsilon)
+                         if self.uncertainty.set == "ellipsoid" else
+                         kept_set_radius_casadi(self.uncertainty, self.columns, block, epsilon))
             offset += n * m
         return (ca.Function("output_sensitivities", [x, S, r], [ca.vertcat(*sensitivities)]),
                 ca.Function("tube_radii", [G], [ca.vertcat(*radii)]))

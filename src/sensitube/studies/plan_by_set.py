@@ -21,43 +21,25 @@ clearance of the nominal flight), ``min_margin_m`` (clearance minus that set's t
 and the Monte Carlo violations of the same perturbations as the ellipsoid plan
 (drawn from the scenario's seed in the ellipsoid; the nominal simulator).
 
-The superquadric solve goes through a subclass of
-:class:`~sensitube.studies.plan.TrajectoryOptimisation` that replaces only its tube
-radius function (``_tube_functions``): the solver itself is unchanged.
+The superquadric solve is the study's own problem (:func:`sensitube.studies.plan.trajectory_problem`,
+a :class:`~sensitube.RobustTrajectoryProblem`) built on the superquadric uncertainty,
+warm-started from the ellipsoid plan: the planner takes any set's radius.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 
-import casadi as ca
 import numpy as np
 
 from ..core.signals import BoundedSignal
 from ..core.trajectory import output_sensitivity
 from ..core.uncertainty import Uncertainty
-from ..planning.set_radius import kept_set_radius_casadi
 from ..robots.tilthex import model as tilthex
-from .plan import (TrajectoryOptimisation, TubeConstraints, count_violations, evaluate_plan,
-                   perturbed_distances, propeller_distances)
+from .plan import (count_violations, evaluate_plan, perturbed_distances, propeller_distances,
+                   trajectory_problem)
 
-__all__ = ["SetTubeOptimisation", "residual_signal", "signal_margins", "plans_by_set"]
-
-
-class SetTubeOptimisation(TrajectoryOptimisation):
-    """:class:`TrajectoryOptimisation` whose tubes are the radius of the constraints'
-    ``uncertainty.tube_set`` (any of ellipsoid, box, superquadric), not only eq. (17)."""
-
-    def _tube_functions(self, inputs, columns):
-        sensitivities, _ = super()._tube_functions(inputs, columns)
-        strategy, m = self.constraints, len(columns)
-        G = ca.SX.sym("G", 12 * m)
-        radii = ca.Function("tube_radii", [G], [ca.vertcat(
-            kept_set_radius_casadi(strategy.uncertainty, columns, ca.reshape(G[: 6 * m], 6, m),
-                                   strategy.epsilon_input),
-            kept_set_radius_casadi(strategy.uncertainty, columns, ca.reshape(G[6 * m:], 6, m),
-                                   strategy.epsilon_distance))])
-        return sensitivities, radii
+__all__ = ["residual_signal", "signal_margins", "plans_by_set"]
 
 
 def residual_signal(uncertainty: Uncertainty) -> Uncertainty | None:
@@ -117,9 +99,9 @@ def plans_by_set(scenario: dict, problem, system, uncertainty: Uncertainty, robu
         return count_violations(distances, evaluation, problem)
 
     superquadric = replace(uncertainty, set="superquadric", p=p)
-    solver = SetTubeOptimisation(problem, TubeConstraints(superquadric), solver_options=options,
-                                 warm_start=True, system=system)
-    plans = {"ellipsoid": (robust, uncertainty), "superquadric": (solver.solve(robust), superquadric)}
+    solver = trajectory_problem(problem, superquadric, system)
+    plans = {"ellipsoid": (robust, uncertainty),
+             "superquadric": (solver.solve(robust=True, start=robust, options=options), superquadric)}
     by_set = {}
     for name, (plan, of_set) in plans.items():
         evaluation = evaluate_plan(problem, plan.reference, of_set, dt, system=system)

@@ -530,10 +530,11 @@ def with_set(make_uncertainty: Callable[..., Uncertainty], table: dict) -> Uncer
 
 
 def set_totals(cases: list[dict]) -> dict:
-    """Runs inside each set's tubes, summed over the cases: ``{set: {tube: count}}``."""
+    """Runs inside each set's tubes, summed over the cases: ``{set: {tube: count}}``
+    (the sets each case compared: none for an output position, see :func:`validate_case`)."""
     return {kind: {tube: sum(case["by_set"][kind]["inside"][tube] for case in cases)
                    for tube in cases[0]["by_set"][kind]["inside"]}
-            for kind in SET_KINDS}
+            for kind in SET_KINDS if kind in cases[0]["by_set"]}
 
 
 def run_validation(scenario: dict, out: str, *, quiet: bool = False,
