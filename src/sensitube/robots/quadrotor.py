@@ -98,6 +98,7 @@ import numpy as np
 
 from ..core.system import ClosedLoopSystem
 from .base import check_uncertainty_names
+from .rigid_body import as_column as _column, split_state as _split_state
 from .so3 import gram_defect as _gram_defect, skew as _skew, vee as _vee
 
 __all__ = [
@@ -296,23 +297,6 @@ DEFAULT_GAINS = QuadrotorGains()
 
 
 # --------------------------------------------------------------------------- helpers
-def _column(value, rows: int, name: str):
-    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        try:
-            value = ca.DM(np.asarray(value, dtype=float).reshape(-1))
-        except (TypeError, ValueError) as error:
-            raise TypeError(f"{name} must be numeric or CasADi, got {type(value).__name__}") \
-                from error
-    if value.numel() != rows:
-        raise ValueError(f"{name} must have {rows} entries, got shape {value.shape}")
-    return ca.reshape(value, rows, 1)
-
-
-def _split_state(q):
-    q = _column(q, N_STATES, "q")
-    return q[0:3], ca.reshape(q[3:12], 3, 3), q[12:15], q[15:18]
-
-
 def _split_parameters(p):
     """``(m, J (3), r_c, k_f, k_tau, L)``."""
     p = _column(p, N_PARAMETERS, "p")

@@ -106,6 +106,7 @@ import numpy as np
 
 from .reference import REFERENCE_SIZE, rpy_to_rotation
 from ...core.system import ClosedLoopSystem
+from ..rigid_body import as_column as _as_casadi, split_state as _split_state
 from ..so3 import gram_defect as _gram_defect, skew as _skew, vee as _vee
 
 __all__ = [
@@ -340,24 +341,6 @@ DEFAULT_GAINS = TilthexGains()
 
 
 # --------------------------------------------------------------------------- helpers
-def _as_casadi(value, rows: int, name: str):
-    """A CasADi column of ``rows`` entries (numbers become ``DM``)."""
-    if not isinstance(value, _SYMBOLIC + (ca.DM,)):
-        try:
-            value = ca.DM(np.asarray(value, dtype=float).reshape(-1))
-        except (TypeError, ValueError) as error:
-            raise TypeError(f"{name} must be numeric or CasADi, got {type(value).__name__}") \
-                from error
-    if value.numel() != rows:
-        raise ValueError(f"{name} must have {rows} entries, got shape {value.shape}")
-    return ca.reshape(value, rows, 1)
-
-
-def _split_state(q):
-    q = _as_casadi(q, N_STATES, "q")
-    return q[0:3], ca.reshape(q[3:12], 3, 3), q[12:15], q[15:18]
-
-
 def _split_parameters(p):
     """``(m, r_c, k_f, k_tau, alpha, W or None)`` from a 22- or 28-entry vector."""
     size = p.numel() if isinstance(p, _SYMBOLIC + (ca.DM,)) else np.size(p)
