@@ -44,11 +44,16 @@ def test_the_planner_radius_of_each_set_on_the_kept_columns():
 
 
 @pytest.mark.slow
-def test_plan_by_set_solves_the_superquadric_plan_and_evaluates_the_signal_tube(tmp_path):
+def test_plan_by_set_solves_the_superquadric_and_the_bounded_signal_plans(tmp_path):
     text = Path(__file__).with_name("test_planning.py").read_text()
     scenario = re.search(r'SCENARIO = """(.*?)"""', text, re.S).group(1)
-    (tmp_path / "s.toml").write_text("by_set = true\n" + scenario.replace("samples = 40",
-                                                                          "samples = 10"))
+    # W_residual bounds of 0.3 N / 0.03 N m: with the 1 N of test_planning the signal
+    # tube's inputs leave the limits and the bounded-signal plan has no feasible point
+    scenario = scenario.replace("samples = 40", "samples = 10").replace(
+        "residual_wrench = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1]",
+        "residual_wrench = [0.3, 0.3, 0.3, 0.03, 0.03, 0.03]")
+    assert "0.03, 0.03, 0.03]" in scenario
+    (tmp_path / "s.toml").write_text("by_set = true\n" + scenario)
     out = io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
         assert main(["plan", "--scenario", str(tmp_path / "s.toml"), "--out",
@@ -68,6 +73,11 @@ def test_plan_by_set_solves_the_superquadric_plan_and_evaluates_the_signal_tube(
     # the residual as a signal: never below the constant tube (constant signals are
     # admissible, and sqrt(a^2 + b^2) <= a + b), so the ellipsoid plan's margin shrinks
     signal = by_set["bounded_signal_residual"]
-    assert signal["solved"] is False
     assert signal["ellipsoid_plan"]["max_distance_tube_m"] >= ellipsoid["max_distance_tube_m"]
     assert signal["ellipsoid_plan"]["min_margin_m"] <= ellipsoid["min_margin_m"] + 1e-12
+    # the plan solved with the signal tube keeps that tube clear, further away than the
+    # ellipsoid plan, where the ellipsoid plan does not hold it
+    assert signal["solved"] and signal["converged"]
+    assert signal["min_margin_m"] >= -1e-6 > signal["ellipsoid_plan"]["min_margin_m"]
+    assert signal["clearance_m"] > ellipsoid["clearance_m"]
+    assert signal["max_distance_tube_m"] > ellipsoid["max_distance_tube_m"]

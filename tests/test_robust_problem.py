@@ -289,3 +289,40 @@ def test_sensitivities_on_a_coarser_grid_are_repaired_on_the_fine_one(system, pl
     with pytest.raises(ValueError, match="sensitivity_stride"):
         st.RobustTrajectoryProblem(system, reference, P, Q0, uncertainty(), dt=DT,
                                    n_steps=N_STEPS, sensitivity_stride=7)
+
+
+def test_a_bounded_signal_enters_the_robust_plan_through_the_repair():
+    """A force w(t), |w| <= 0.1 N, unknown to the controller: the robust plan must keep
+    the full tube (constant set + signal radius) below the bound, which the plan with the
+    constant set alone does not."""
+
+    def dynamics(q, u, p):  # the mass-spring-damper of conftest with a force signal p[3]
+        return msd_dynamics(q, u + p[3], p)
+
+    loop = st.ClosedLoopSystem(dynamics, msd_control, n_q=2, n_u=1, n_p=4, n_r=3,
+                               controller_dynamics=msd_integrator, n_xi=1)
+    constant = st.Uncertainty([0.3, 0.0, 0.2, 0.0], [0.02, 0.0])
+    with_signal = st.Uncertainty([0.3, 0.0, 0.2, 0.0], [0.02, 0.0],
+                                 signals=st.BoundedSignal([3], [0.1]))
+
+    def plan(uncertainty):
+        reference = st.PolynomialReference([0.0], [1.0], 2.0, order=7, n_free=2)
+        problem = st.RobustTrajectoryProblem(loop, reference, np.append(P, 0.0), Q0,
+                                             uncertainty, dt=DT, n_steps=N_STEPS,
+                                             max_repair_rounds=8)
+        problem.minimise(lambda q, u, p: -q[0])
+        problem.output_constraint(position, upper=UPPER, name="x")
+        return problem, problem.solve(robust=True)
+
+    problem, robust = plan(with_signal)
+    _, ignoring = plan(constant)
+    assert robust.converged
+    assert robust.margin >= -1e-6  # with the signal radius in the tubes
+    signal_tube = with_signal.signals.output_radius(loop, robust.trajectory, position)
+    assert signal_tube.max() > 0.003  # the signal matters here
+    # the offsets carry the signal part the NLP's constant-set radius lacks
+    assert robust.tube_offsets.max() >= 0.9 * signal_tube[1:].max()
+    # the constant-set plan, checked with the signal tube, violates
+    assert problem.evaluate(ignoring.reference)["margins"].min() < -0.5 * signal_tube.max()
+    # the robust plan's full tube (constant set + signal) stays below the bound
+    assert np.all(robust.outputs[0] + robust.output_tubes[0] <= UPPER + 1e-6)

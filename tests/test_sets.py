@@ -13,7 +13,11 @@ from scipy import stats
 
 import sensitube as st
 
-finite = hs.floats(-10, 10, allow_nan=False, allow_infinity=False)
+# Entries are 0 or of magnitude >= 1e-100: eq. (17) squares products of them, which
+# underflow below about 1e-154 (documented in sensitube.core.tubes), far outside any
+# physical sensitivity or bound.
+finite = hs.one_of(hs.just(0.0), hs.floats(1e-100, 10), hs.floats(-10, -1e-100))
+nonnegative = hs.one_of(hs.just(0.0), hs.floats(1e-100, 3))
 
 
 @hs.composite
@@ -21,7 +25,7 @@ def problems(draw, max_m=6):
     rows = draw(hs.integers(1, 4))
     m = draw(hs.integers(1, max_m))
     G = draw(arrays(float, (rows, m), elements=finite))
-    a = draw(arrays(float, (m,), elements=hs.floats(0, 3, allow_nan=False)))
+    a = draw(arrays(float, (m,), elements=nonnegative))
     n = draw(arrays(float, (rows,), elements=finite))
     return G, a, n
 

@@ -72,6 +72,18 @@ function of ``c`` and a re-solve moves ``c`` little, so what is left after a rou
 second order. The offsets never loosen a constraint. :attr:`Plan.margins` are always
 those of the full propagation.
 
+Bounded signals
+---------------
+With ``Uncertainty(signals=BoundedSignal(...))`` the tubes of the full propagation add
+the signal radius :math:`\sum_j b_j \sum_{s<k} |c_k^T \Phi(k, s+1) B_{j,s}|`
+(:mod:`sensitube.core.signals`) to the constant set's. The NLP's radius stays the
+constant set's; the signal part enters through the same offsets: it is the shortfall
+of the NLP's radius against the full tube, so a robust solve repairs it on every grid
+(also with ``sensitivity_stride = 1``), warm, round after round. The signal radius is
+not differentiated in the NLP, so this is a fixed point: it holds when the offsets stop
+changing the solution, and :attr:`Plan.margin` (with the full tubes) says whether the
+rounds sufficed; raise ``max_repair_rounds`` if it is negative.
+
 Derivatives and solver
 ----------------------
 The constraints and the objective are CasADi graphs of the engine's RK4 maps
@@ -375,10 +387,6 @@ class RobustTrajectoryProblem:
             raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and {uncertainty.n_q} "
                              f"initial-state bounds, the system needs n_p = {system.n_p} and "
                              f"n_q = {system.n_q}")
-        if uncertainty.signals is not None:
-            raise ValueError("uncertainty: bounded signals are not constraints of the NLP yet; "
-                             "plan with the constant set and check the plan with "
-                             "Uncertainty(signals=...).output_tubes(..., system=...)")
         if uncertainty.initial_state_set is not None:
             raise ValueError("uncertainty: RobustTrajectoryProblem takes one set over gamma "
                              "(ellipsoid, box or superquadric), not a product of two")
@@ -752,7 +760,7 @@ class RobustTrajectoryProblem:
         warm = {**cold, **WARM_START_OPTIONS, **(options or {})}  # the user's options win
         solver, setup_s = self._built(robust, warm if multipliers is not None else cold)
         began = time.perf_counter()
-        repairing = robust and self.sensitivity_stride > 1
+        repairing = robust and (self.sensitivity_stride > 1 or self.uncertainty.signals is not None)
         offsets = (self._check_grid(guess)[0] if repairing
                    else np.zeros((rows, self.n_steps)))
         counter = self._iterations(guess.size, rows * self.n_steps, rows * self.n_steps)
@@ -803,6 +811,16 @@ class RobustTrajectoryProblem:
         return (np.maximum(fine - np.array(radii(c)), 0.0),
                 bool(np.any(loose - fine < -0.1 * epsilon)))
 
+    def _signal_arguments(self, trajectory, **output) -> dict:
+        """What the tubes of an uncertainty with bounded signals need besides the
+        sensitivities (the closed loop, the trajectory, the output function); nothing
+        without signals."""
+        if self.uncertainty.signals is None:
+            return {}
+        if output:
+            return dict(system=self.system, trajectory=trajectory, **output)
+        return dict(system=self.system)
+
     def evaluate(self, reference) -> dict:
         """Propagate ``reference`` (a PolynomialReference or free coefficients) and evaluate
         every constraint with the exact tubes of eq. (17): the fields ``cost``,
@@ -815,12 +833,14 @@ class RobustTrajectoryProblem:
         outputs, tubes, tight, loose = [], [], [], []
         for constraint in self._outputs:
             output = output_sensitivity(trajectory, constraint.function)
-            alpha = self.uncertainty.output_tubes(output)
+            alpha = self.uncertainty.output_tubes(output, **self._signal_arguments(
+                trajectory, output_function=constraint.function))
             outputs.append(output.y)
             tubes.append(alpha)
             tight += constraint.bounds.slacks(output.y.T, alpha.T)
             loose += constraint.bounds.slacks(output.y.T, np.zeros_like(alpha.T))
-        input_tubes = self.uncertainty.input_tubes(trajectory)
+        input_tubes = self.uncertainty.input_tubes(trajectory,
+                                                   **self._signal_arguments(trajectory))
         if self._inputs is not None:
             tight += self._inputs.slacks(trajectory.u.T, input_tubes.T)
             loose += self._inputs.slacks(trajectory.u.T, np.zeros_like(input_tubes.T))

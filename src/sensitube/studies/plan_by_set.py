@@ -9,12 +9,12 @@ ellipsoid's tubes (eq. 17). With the scenario key ``by_set = true`` it also
   :func:`sensitube.planning.set_radius.kept_set_radius_casadi` (smooth, within
   :math:`\varepsilon` above the exact one) and the fine-grid repair checks it with the
   set's exact radius (:meth:`Uncertainty.output_tubes`);
-* evaluates the ellipsoid and superquadric plans with the **bounded-signal residual
-  tube**: W_residual taken as a signal :math:`|w_j(t)| \le b_j`
-  (:class:`~sensitube.BoundedSignal`, ``Uncertainty(signals=...)``) instead of a
-  constant, the other quantities in the ellipsoid. This plan is *evaluated*, not
-  solved: the signal radius :math:`\sum_j b_j \sum_{s<k}|c_k\Phi(k,s+1)B_{j,s}|` is not
-  yet a constraint of the NLP (its O(N^2) pulse sums would have to be built in CasADi).
+* solves it with the **bounded-signal residual tube**: W_residual taken as a signal
+  :math:`|w_j(t)| \le b_j` (:class:`~sensitube.BoundedSignal`, ``Uncertainty(signals=...)``)
+  instead of a constant, the other quantities in the ellipsoid. The NLP keeps the
+  ellipsoid's radius; the signal radius :math:`\sum_j b_j \sum_{s<k}|c_k\Phi(k,s+1)B_{j,s}|`
+  enters through the planner's repair offsets (see :mod:`sensitube.planning.problem`,
+  "Bounded signals"), and the ellipsoid and superquadric plans are checked against it.
 
 For each it reports ``cost`` (the energy, J), ``clearance_m`` (smallest propeller
 clearance of the nominal flight), ``min_margin_m`` (clearance minus that set's tube)
@@ -39,7 +39,11 @@ from ..robots.tilthex import model as tilthex
 from .plan import (count_violations, evaluate_plan, perturbed_distances, propeller_distances,
                    trajectory_problem)
 
-__all__ = ["residual_signal", "signal_margins", "plans_by_set"]
+__all__ = ["SIGNAL_REPAIR_ROUNDS", "residual_signal", "signal_margins", "plans_by_set"]
+
+#: Re-solves the bounded-signal plan may take for its fixed point (the signal radius is
+#: not differentiated in the NLP; each round adds its shortfall to the offsets).
+SIGNAL_REPAIR_ROUNDS = 8
 
 
 def residual_signal(uncertainty: Uncertainty) -> Uncertainty | None:
@@ -109,10 +113,13 @@ def plans_by_set(scenario: dict, problem, system, uncertainty: Uncertainty, robu
     by_set["superquadric"]["p"] = p
     signal = residual_signal(uncertainty)
     if signal is not None:
+        checked = {f"{name}_plan": signal_margins(problem, plan, signal, system, dt)
+                   for name, (plan, _) in plans.items()}
+        planner = trajectory_problem(problem, signal, system)
+        planner.max_repair_rounds = SIGNAL_REPAIR_ROUNDS
+        plan = planner.solve(robust=True, start=robust, options=options)
+        evaluation = evaluate_plan(problem, plan.reference, signal, dt, system=system)
         by_set["bounded_signal_residual"] = {
-            "solved": False,
-            "note": "W_residual as a bounded signal; the plans above evaluated with that tube "
-                    "(the NLP does not take the signal radius yet)",
-            **{f"{name}_plan": signal_margins(problem, plan, signal, system, dt)
-               for name, (plan, _) in plans.items()}}
+            "solved": True, "repair_rounds": plan.repair_rounds,
+            **_entry(plan, evaluation, monte_carlo(plan, evaluation)), **checked}
     return by_set
