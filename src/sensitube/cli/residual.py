@@ -9,7 +9,7 @@ the tubes of mass + W_residual + initial position (Fig. 3a), without W_residual
 (``sensitube.BoundedSignal``). The tubes' mass bound defaults to 161.5 g, the plant
 equivalent of -150 g in the controller; ``[controller]`` sets the gains of the truth's
 loop and of the tubes alike. The paper does not give its trajectories, its initial-state bound
-or its observer gain; ours are below (``residual_study.DEFAULT_*``).
+or its observer gain; ours are below (``sensitube.studies.residual.DEFAULT_*``).
 
 ``--samples N`` sets the number of calibration flights per ``[[calibration]]``
 trajectory; ``--seed`` the seed.
