@@ -1,4 +1,5 @@
-r"""Momentum-based residual observer for the Tilthex (paper Sect. V-B, ref. [17]).
+r"""Momentum-based residual observer (paper Sect. V-B, ref. [17]): the Tilthex in closed
+form, any rigid body through :func:`rigid_body_momentum`.
 
 The model of eq. (24) is :math:`M(q)\dot\nu + h(q, \nu) = F(q)\,u + W_{residual}` with
 the twist :math:`\nu = (\dot p, \omega)` (world-frame velocity, body-frame angular
@@ -66,7 +67,8 @@ from ..core._checks import as_finite_array, as_positive_float
 from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.model import NOMINAL_MODEL, TilthexModel
 
-__all__ = ["momentum_terms", "estimate_residual", "first_order_filter"]
+__all__ = ["momentum_terms", "rigid_body_momentum", "estimate_residual",
+           "estimate_rigid_body_residual", "first_order_filter"]
 
 
 @lru_cache(maxsize=8)
@@ -84,6 +86,36 @@ def _momentum_function(model: TilthexModel) -> ca.Function:
              - tilthex.bias_wrench(q, p, model=model) + m_dot_nu)
     return ca.Function("momentum_terms", [q, u, p], [momentum, sigma], ["q", "u", "p"],
                        ["p_g", "sigma"])
+
+
+def rigid_body_momentum(robot, n_u: int, n_p: int) -> ca.Function:
+    r"""``(q, u, p) -> (p_g, sigma)`` for any robot with :math:`(M, h, F)`
+    (:meth:`sensitube.robots.base.Robot.rigid_body_terms`): the generalised momentum
+    :math:`p_g = M(q)\nu` and :math:`\sigma = F u - h + \dot M\nu` of the derivation above,
+    with :math:`\nu` the robot's ``twist_rows`` of ``q``.
+
+    :math:`\dot M\nu` is the derivative of :math:`M(q)\bar\nu` along the plant's flow
+    :math:`\dot q = f(q, u, p)` (:meth:`Robot.plant_dynamics`) at :math:`\bar\nu = \nu`,
+    a forward-mode directional derivative (``ca.jtimes``): no closed form of
+    :math:`\dot M` is needed. For the Tilthex it equals the closed form of
+    :func:`momentum_terms` on SO(3) (tested), so the observer of :func:`estimate_residual`
+    runs on any rigid body with these terms.
+    """
+    terms = getattr(robot, "rigid_body_terms", None)
+    n_q = robot.make_system(compile=False).n_q
+    q, u, p = ca.SX.sym("q", n_q), ca.SX.sym("u", n_u), ca.SX.sym("p", n_p)
+    rigid = terms(q, p) if terms is not None else None
+    if rigid is None:
+        raise ValueError(f"robot: {getattr(robot, 'name', robot)!r} gives no (M, h, F) terms "
+                         "(rigid_body_terms), so it has no momentum observer")
+    M, h, F = rigid
+    nu = q[robot.twist_rows]
+    frozen = ca.SX.sym("nu", nu.numel())
+    m_dot_nu = ca.substitute(ca.jtimes(ca.mtimes(M, frozen), q, robot.plant_dynamics(q, u, p)),
+                             frozen, nu)
+    sigma = ca.mtimes(F, u) - h + m_dot_nu
+    return ca.Function("rigid_body_momentum", [q, u, p], [ca.mtimes(M, nu), sigma],
+                       ["q", "u", "p"], ["p_g", "sigma"])
 
 
 def _tilthex_states(q) -> np.ndarray:
@@ -167,7 +199,37 @@ def estimate_residual(q, u, dt: float, gain: float, p=None, *,
     states = _tilthex_states(q)
     if states.shape[-2] < 2:
         raise ValueError(f"q needs at least 2 grid times, got {states.shape[-2]}")
-    momentum, sigma = momentum_terms(states, u, p, model=model)
+    return _observe(*momentum_terms(states, u, p, model=model), dt, gain)
+
+
+def estimate_rigid_body_residual(terms: ca.Function, q, u, p, dt: float,
+                                 gain: float) -> np.ndarray:
+    r"""The observer of :func:`estimate_residual` for any robot: ``terms`` is
+    :func:`rigid_body_momentum` of the robot, ``q (..., N+1, n_q)`` the measured states,
+    ``u (..., N+1, n_u)`` the commanded inputs, ``p`` the observer's nominal parameters.
+    Returns the estimate of :math:`W` ``(..., N+1, n_nu)`` in the frames of the robot's
+    :math:`(M, h, F)` (joint torques for an arm); :math:`r(0) = 0`."""
+    dt = as_positive_float("dt", dt)
+    gain = as_positive_float("gain", gain)
+    q, u = as_finite_array("q", q), as_finite_array("u", u)
+    p = as_finite_array("p", p).reshape(-1)
+    if q.ndim < 2 or q.shape[-2] < 2 or q.shape[-1] != terms.size1_in(0):
+        raise ValueError(f"q must have shape (N+1, {terms.size1_in(0)}) with N >= 1, or a "
+                         f"batch of those, got {q.shape}")
+    if u.shape != q.shape[:-1] + (terms.size1_in(1),):
+        raise ValueError(f"u must have shape {q.shape[:-1] + (terms.size1_in(1),)}, got {u.shape}")
+    if p.size != terms.size1_in(2):
+        raise ValueError(f"p must have {terms.size1_in(2)} entries, got {p.size}")
+    lead, count = q.shape[:-1], int(np.prod(q.shape[:-1]))
+    momentum, sigma = terms.map(count)(q.reshape(count, -1).T, u.reshape(count, -1).T, p)
+    rows = terms.size1_out(0)
+    return _observe(np.array(momentum).T.reshape(lead + (rows,)),
+                    np.array(sigma).T.reshape(lead + (rows,)), dt, gain)
+
+
+def _observe(momentum: np.ndarray, sigma: np.ndarray, dt: float, gain: float) -> np.ndarray:
+    """The discrete observer of the module docstring from :math:`p_g` and :math:`\sigma`
+    on the grid ``(..., N+1, rows)``."""
     increments = (np.diff(momentum, axis=-2)
                   - 0.5 * dt * (sigma[..., :-1, :] + sigma[..., 1:, :]))
     a = float(np.exp(-gain * dt))

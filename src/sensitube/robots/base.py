@@ -69,12 +69,15 @@ class Robot(Protocol):
         The controller gains :meth:`make_system` uses.
     input_unit : str
         The unit of the inputs ``u`` (e.g. ``"rad^2/s^2"``, ``"N m"``).
+    twist_rows : slice
+        The state rows of the (quasi-)velocity nu of :meth:`rigid_body_terms`.
     """
 
     name: str
     pose_size: int
     position_rows: slice | None
     velocity_rows: slice
+    twist_rows: slice
     uncertainty_preset: dict
     uncertainty_units: dict
     default_cases: tuple
@@ -133,6 +136,11 @@ class Robot(Protocol):
     def rigid_body_terms(self, q, p):
         r"""``(M, h, F)`` of :math:`M\dot\nu + h = F u + W` at ``(q, p)`` (CasADi), or
         ``None`` where the robot does not provide them."""
+        ...
+
+    def plant_dynamics(self, q, u, p):
+        """The plant's state derivative :math:`f(q, u, p)` (CasADi), the ``dynamics`` of
+        :meth:`make_system`'s closed loop."""
         ...
 
 

@@ -631,6 +631,7 @@ class QuadrotorRobot:
     pose_size = 4
     position_rows = POSITION_ROWS
     velocity_rows = slice(12, 15)
+    twist_rows = slice(12, 18)  # (p dot, omega)
     uncertainty_preset = UNCERTAINTY_PRESET
     uncertainty_units = UNCERTAINTY_UNITS
     default_cases = DEFAULT_CASES
@@ -678,3 +679,7 @@ class QuadrotorRobot:
 
     def rigid_body_terms(self, q, p):
         return None
+
+    def plant_dynamics(self, q, u, p):
+        """:func:`dynamics` of the nominal model."""
+        return dynamics(q, u, p)

@@ -792,6 +792,15 @@ class URDFArm:
         return slice(self.robot.n_joints, 2 * self.robot.n_joints)
 
     @property
+    def twist_rows(self) -> slice:
+        r"""The joint velocities: :math:`\nu = \dot\theta`."""
+        return self.velocity_rows
+
+    def plant_dynamics(self, q, u, p):
+        """The arm's forward dynamics (:meth:`URDFRobot.dynamics`)."""
+        return self.robot.dynamics(q, u, p)
+
+    @property
     def default_cases(self) -> tuple:
         return self.cases
 

@@ -47,6 +47,7 @@ class TilthexRobot:
     pose_size = 6
     position_rows = model.STATE_SLICES["position"]
     velocity_rows = model.STATE_SLICES["velocity"]
+    twist_rows = slice(12, 18)  # (p dot, omega)
     uncertainty_preset = PRESET
     uncertainty_units = UNITS
     default_cases = DEFAULT_CASES
@@ -97,4 +98,8 @@ class TilthexRobot:
         and :func:`model.input_wrench_matrix` (twist :math:`\\nu = (\\dot p, \\omega)`)."""
         return (model.mass_matrix(q, p), model.bias_wrench(q, p),
                 model.input_wrench_matrix(q, p))
+
+    def plant_dynamics(self, q, u, p):
+        """:func:`model.dynamics` (eqs. 19-22, 24)."""
+        return model.dynamics(q, u, p)
 
