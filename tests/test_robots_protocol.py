@@ -66,12 +66,16 @@ def test_uncertainty_keywords_are_the_preset_names(robot):
 
 def test_rigid_body_terms_explain_the_dynamics():
     """M nu_dot + h = F u along the plant (Tilthex, twist (v, w); UR5, joint rates) at a
-    random state and input; the quadrotor provides none."""
+    random state and input (the quadrotor's with its CoM offset)."""
     rng = np.random.default_rng(3)
-    for name, nu_rows in (("tilthex", np.r_[12:18]), ("ur5", np.r_[6:12])):
+    for name, nu_rows in (("tilthex", np.r_[12:18]), ("quadrotor", np.r_[12:18]),
+                          ("ur5", np.r_[6:12])):
         robot = get_robot(name)
         system = robot.make_system(compile=False)
         p = robot.nominal_parameters() * (1 + 0.05 * rng.standard_normal(system.n_p))
+        com = {"tilthex": slice(1, 4), "quadrotor": slice(4, 7)}.get(name)
+        if com is not None:  # a CoM offset, so that the coupling terms of M and h count
+            p[com] = [0.01, -0.015, 0.02]
         q = robot.initial_state(robot.default_cases[0]["goal"])
         q = q + np.concatenate([np.zeros(q.size - nu_rows.size), 0.3 * rng.standard_normal(nu_rows.size)])
         u = np.mean(robot.input_bounds(), axis=0) + 0.1 * rng.standard_normal(system.n_u)
@@ -79,13 +83,15 @@ def test_rigid_body_terms_explain_the_dynamics():
         if name == "tilthex":
             from sensitube.robots.tilthex import model
             qdot = model.dynamics(sq, su, sp)
+        elif name == "quadrotor":
+            from sensitube.robots import quadrotor
+            qdot = quadrotor.dynamics(sq, su, sp)
         else:
             qdot = robot.robot.dynamics(sq, su, sp)
         M, h, F = robot.rigid_body_terms(sq, sp)
         residual = ca.Function("r", [sq, su, sp], [ca.mtimes(M, qdot[nu_rows.tolist()]) + h
                                                     - ca.mtimes(F, su)])
         assert np.max(np.abs(np.array(residual(q, u, p)))) < 1e-8 * max(1.0, np.abs(u).max())
-    assert get_robot("quadrotor").rigid_body_terms(ca.SX.sym("q", 18), ca.SX.sym("p", 16)) is None
 
 
 def test_tilthex_reference_output_is_the_rest_to_rest_reference():

@@ -98,7 +98,7 @@ import numpy as np
 
 from ..core.system import ClosedLoopSystem
 from .base import check_uncertainty_names
-from .rigid_body import as_column as _column, split_state as _split_state
+from .rigid_body import as_column as _column, newton_euler_terms, split_state as _split_state
 from .so3 import gram_defect as _gram_defect, skew as _skew, vee as _vee
 
 __all__ = [
@@ -336,6 +336,19 @@ def dynamics(q, u, p, *, model: QuadrotorModel = NOMINAL_MODEL):
     acceleration = ca.mtimes(R, force / m + ca.cross(r_c, dw))
     dR = ca.mtimes(R, _skew(w) - 0.5 * model.orthonormalisation_gain * _gram_defect(R))
     return ca.vertcat(v, ca.reshape(dR, 9, 1), acceleration, dw)
+
+
+def rigid_body_terms(q, p, *, model: QuadrotorModel = NOMINAL_MODEL):
+    r"""``(M, h, F)`` of :math:`M\dot\nu + h = F u + W` with :math:`\nu = (\dot p, \omega)`:
+    :func:`sensitube.robots.rigid_body.newton_euler_terms` with the inertia about the
+    rotor-plane centre, and :math:`F = \mathrm{blockdiag}(R, I)\,[e_3 A_{0,:};\ A_{1:4,:}]`
+    (thrust along body z, moments of :func:`allocation`)."""
+    _, R, _, w = _split_state(q)
+    m, J, r_c, *_ = _split_parameters(p)
+    M, h = newton_euler_terms(R, w, m, r_c, _inertia_about_centre(m, J, r_c), model.gravity)
+    A = allocation(p)
+    F = ca.vertcat(ca.mtimes(R, ca.mtimes(_E3, A[0, :])), A[1:4, :])
+    return M, h, F
 
 
 def _commanded(q, xi, r, p, gains: QuadrotorGains, gravity: float):
@@ -678,7 +691,8 @@ class QuadrotorRobot:
         return q[POSITION_ROWS]
 
     def rigid_body_terms(self, q, p):
-        return None
+        """``(M, h, F)``: :func:`rigid_body_terms` of the nominal model."""
+        return rigid_body_terms(q, p)
 
     def plant_dynamics(self, q, u, p):
         """:func:`dynamics` of the nominal model."""

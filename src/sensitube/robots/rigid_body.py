@@ -10,7 +10,9 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-__all__ = ["N_STATES", "as_column", "split_state"]
+from .so3 import skew
+
+__all__ = ["N_STATES", "as_column", "split_state", "newton_euler_terms"]
 
 #: Entries of the state ``(p, vec(R), v, omega)``.
 N_STATES = 18
@@ -34,3 +36,27 @@ def split_state(q):
     """``(p, R (3x3), v, omega)`` of a state ``q`` (18 entries, CasADi or numbers)."""
     q = as_column(q, N_STATES, "q")
     return q[0:3], ca.reshape(q[3:12], 3, 3), q[12:15], q[15:18]
+
+
+_E3 = ca.DM([0.0, 0.0, 1.0])
+
+
+def newton_euler_terms(R, w, m, r_c, I_O, gravity: float):
+    r"""``(M, h)`` of :math:`M(q)\dot\nu + h(q, \nu) = W_{in}` for a rigid body with twist
+    :math:`\nu = (\dot p, \omega)` (world velocity of the body origin, body angular
+    velocity), mass ``m``, CoM at ``r_c`` (body frame) and inertia ``I_O`` about the body
+    origin (eqs. 19-20 in these frames; :mod:`sensitube.robots.tilthex.model` derives them):
+
+    .. math::
+
+        M = \begin{bmatrix} m I & -m R [r_c]_\times \\ m [r_c]_\times R^T & I_O \end{bmatrix},
+        \qquad
+        h = \begin{bmatrix} m R\,\omega\times(\omega\times r_c) + m g e_3 \\
+            \omega \times I_O \omega + m g\, r_c \times R^T e_3 \end{bmatrix}.
+    """
+    S = skew(r_c)
+    top = ca.horzcat(m * ca.DM.eye(3), -m * ca.mtimes(R, S))
+    bottom = ca.horzcat(m * ca.mtimes(S, R.T), I_O)
+    force = m * ca.mtimes(R, ca.cross(w, ca.cross(w, r_c))) + m * gravity * _E3
+    moment = ca.cross(w, ca.mtimes(I_O, w)) + m * gravity * ca.cross(r_c, ca.mtimes(R.T, _E3))
+    return ca.vertcat(top, bottom), ca.vertcat(force, moment)

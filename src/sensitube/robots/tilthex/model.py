@@ -106,7 +106,7 @@ import numpy as np
 
 from .reference import REFERENCE_SIZE, rpy_to_rotation
 from ...core.system import ClosedLoopSystem
-from ..rigid_body import as_column as _as_casadi, split_state as _split_state
+from ..rigid_body import as_column as _as_casadi, newton_euler_terms, split_state as _split_state
 from ..so3 import gram_defect as _gram_defect, skew as _skew, vee as _vee
 
 __all__ = [
@@ -416,13 +416,10 @@ def mass_matrix(q, p, *, model: TilthexModel = NOMINAL_MODEL):
     :math:`M = \begin{bmatrix} m I & -m R [r_c]_\times \\ m [r_c]_\times R^T & I_O \end{bmatrix}`,
     the Hessian of the kinetic energy in :math:`\nu`.
     """
-    _, R, _, _ = _split_state(q)
+    _, R, _, w = _split_state(q)
     m, r_c, *_ = _split_parameters(p)
     _, I_O = _inertia_matrices(model, m, r_c)
-    S = _skew(r_c)
-    top = ca.horzcat(m * ca.DM.eye(3), -m * ca.mtimes(R, S))
-    bottom = ca.horzcat(m * ca.mtimes(S, R.T), I_O)
-    return ca.vertcat(top, bottom)
+    return newton_euler_terms(R, w, m, r_c, I_O, model.gravity)[0]
 
 
 def bias_wrench(q, p, *, model: TilthexModel = NOMINAL_MODEL):
@@ -434,10 +431,7 @@ def bias_wrench(q, p, *, model: TilthexModel = NOMINAL_MODEL):
     _, R, _, w = _split_state(q)
     m, r_c, *_ = _split_parameters(p)
     _, I_O = _inertia_matrices(model, m, r_c)
-    g = model.gravity
-    force = m * ca.mtimes(R, ca.cross(w, ca.cross(w, r_c))) + m * g * _E3
-    moment = ca.cross(w, ca.mtimes(I_O, w)) + m * g * ca.cross(r_c, ca.mtimes(R.T, _E3))
-    return ca.vertcat(force, moment)
+    return newton_euler_terms(R, w, m, r_c, I_O, model.gravity)[1]
 
 
 def dynamics(q, u, p, *, model: TilthexModel = NOMINAL_MODEL):
