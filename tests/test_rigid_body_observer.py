@@ -29,8 +29,21 @@ def test_the_generic_terms_are_the_tilthex_closed_form_on_so3():
 
 
 def test_a_robot_without_rigid_body_terms_is_named():
-    with pytest.raises(ValueError, match="quadrotor"):
-        rigid_body_momentum(get_robot("quadrotor"), 4, 16)
+    import sensitube as st
+    from conftest import msd_control, msd_dynamics, msd_integrator
+
+    class Spring:  # a robot of the protocol that gives no (M, h, F)
+        name, twist_rows = "spring", slice(1, 2)
+
+        def make_system(self, compile=None):
+            return st.ClosedLoopSystem(msd_dynamics, msd_control, n_q=2, n_u=1, n_p=3, n_r=3,
+                                       controller_dynamics=msd_integrator, n_xi=1)
+
+        def rigid_body_terms(self, q, p):
+            return None
+
+    with pytest.raises(ValueError, match="'spring' gives no"):
+        rigid_body_momentum(Spring(), 1, 3)
 
 
 def test_the_observer_follows_the_filtered_payload_torque_of_an_arm():
