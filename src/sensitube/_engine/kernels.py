@@ -23,12 +23,14 @@ import numpy as np
 
 from . import toolchain
 from .cache import load_library
-from .emitter import batch_tubes_source, sensitivity_source, simulation_source
+from .emitter import (batch_tubes_source, column_blocks, sensitivity_source, simulation_source,
+                      template)
+from .errors import KernelUnavailable
 from .program import StageProgram
 from .toolchain import CASADI_FLAGS, kernel_flags, lanes
 
 __all__ = ["BatchTubeKernel", "Seeds", "SensitivityKernel", "SimulationKernel", "compiled",
-           "pool"]
+           "pool", "tube_spec"]
 
 
 def compiled(function: ca.Function) -> ca.Function:
@@ -98,6 +100,37 @@ class Seeds:
         self.pointers = _checked(self.S0, self.pseed) + _checked(self.indices, dtype=np.int32)
 
 
+class _TubesJob(ctypes.Structure):
+    """The arguments of ``sensitube_tubes`` as the kernels' ``tubes_job_t``."""
+
+    _fields_ = [*((name, ctypes.c_void_p) for name in ("x0", "S0", "RR", "p", "pseed0")),
+                ("dt", ctypes.c_double), ("N", ctypes.c_int), ("ncols", ctypes.c_int),
+                ("spec", ctypes.c_void_p), ("part", ctypes.c_int),
+                *((name, ctypes.c_void_p) for name in ("X", "U", "R", "T"))]
+
+
+_PAIR: list = []
+_PAIR_LOCK = threading.Lock()
+
+
+def _pair():
+    """``sensitube_pair`` of the helper-thread library (``templates/worker.c.in``), built
+    on first use; ``None`` when it cannot be built (then a tube run stays on one thread)."""
+    with _PAIR_LOCK:
+        if not _PAIR:
+            try:
+                library = load_library("sensitube_worker", template("worker"), kernel_flags(),
+                                       libraries=("-pthread",))
+            except KernelUnavailable:
+                library = None
+            pair = None if library is None else library.sensitube_pair
+            if pair is not None:
+                pair.restype = ctypes.c_int
+                pair.argtypes = [ctypes.c_void_p] * 5
+            _PAIR.append(pair)
+        return _PAIR[0]
+
+
 class SensitivityKernel:
     """``propagate`` in one C call: the nominal, ``columns`` tracked sensitivity
     columns (the first ``parameter_columns`` of them parameters) and the inputs."""
@@ -116,34 +149,65 @@ class SensitivityKernel:
         tubes = self._library.sensitube_tubes
         tubes.restype = ctypes.c_int
         tubes.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int, ctypes.c_int,
-                                                  ctypes.c_int] + [ctypes.c_void_p] * 4
+                                                  ctypes.c_void_p, ctypes.c_int] + \
+            [ctypes.c_void_p] * 4
         self._tubes = tubes
+        radii = self._library.sensitube_tube_radii
+        radii.restype = None
+        radii.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int, ctypes.c_void_p]
+        self._radii = radii
+        self._tubes_job = ctypes.cast(self._library.sensitube_tubes_job, ctypes.c_void_p)
+        #: Whether a tube run can be split in two halves of its column blocks.
+        full, tail = column_blocks(columns, lanes())
+        self.halves = full + (tail > 0) >= 2
 
     def _check_seeds(self, seeds: Seeds) -> None:
         if seeds.columns != self.columns or seeds.parameter_columns != self.parameter_columns:
             raise ValueError("these seeds are for another kernel")
 
-    def tubes(self, x0, stages, p, dt, n_steps, seeds: Seeds, norms, X, U, T) -> int:
-        r"""The nominal into ``X (N+1, n_x)``, ``U (N+1, n_u)`` and the tube sums into
-        ``T (N+1, n_q + n_u, 2)``, storing no sensitivity.
+    def tubes(self, x0, stages, p, dt, n_steps, seeds: Seeds, spec, X, U, R,
+              threads: int | None = 1) -> int:
+        r"""The nominal into ``X (N+1, n_x)``, ``U (N+1, n_u)`` and the tube radii into
+        ``R (N+1, n_q + n_u)`` (state rows, then input rows), storing no sensitivity.
 
-        ``T[k, i, g]`` sums over the tracked columns of group ``g`` (0: parameters, 1:
-        initial states) of the seed-scaled row ``i`` (state rows, then input rows) its
-        squares when ``norms[g] == 2`` and its magnitudes when ``norms[g] == 1``: for
-        semi-axes as ``seeds.scales``, :math:`\sum_m G_{im}^2 a_m^2 = (G W G^T)_{ii}` (eq. 17
-        squared) and :math:`\sum_m |G_{im}| a_m` (a box's support function). Returns as
-        :meth:`run`."""
+        Each row of the seed-scaled sensitivities is reduced to two sums over its
+        tracked columns, group 0 the parameters and group 1 the initial states: of
+        squares when ``spec[g] == 2``, of magnitudes when ``spec[g] == 1``. For semi-axes
+        as ``seeds.scales`` these are :math:`\sum_m G_{im}^2 a_m^2 = (G W G^T)_{ii}`
+        (eq. 17 squared) and :math:`\sum_m |G_{im}|\,a_m` (a box's support function).
+        ``spec`` (see :func:`tube_spec`) says how the two sums make the radius.
+
+        Each sum is that of the first half of the column blocks plus that of the second
+        (:func:`~sensitube._engine.emitter.tube_halves`). With ``threads`` > 1 (``None``:
+        ``SENSITUBE_THREADS``, else the CPU count) and two halves, the halves run at
+        once, on this thread and one of the pool's, each with its own copy of the nominal
+        (the same arithmetic, so the radii are bitwise those of one thread). Never ask
+        for threads from a pool thread (it would wait on the pool). Returns as
+        :meth:`run`, the first bad step of either half."""
         self._check_seeds(seeds)
-        norm = _norms(norms)
+        spec = _spec(spec)
         steps, program = int(n_steps) + 1, self.program
         for name, array, shape in (("X", X, (steps, program.n_x)), ("U", U, (steps, program.n_u)),
-                                   ("T", T, (steps, self.n_q + program.n_u, 2))):
+                                   ("R", R, (steps, self.n_q + program.n_u))):
             if array.shape != shape:
                 raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
-        x0, stages, p, X, U, T = _checked(x0, stages, p, X, U, T)
+        x0, stages, p, X, U, R = _checked(x0, stages, p, X, U, R)
         S0, pseed, _ = seeds.pointers
-        return self._tubes(x0, S0, stages, p, pseed, float(dt), int(n_steps),
-                           seeds.parameter_columns, seeds.columns, norm, X, U, T)
+        head = (x0, S0, stages, p, pseed, float(dt), int(n_steps), seeds.columns, spec)
+        pair = _pair() if self.halves and toolchain.threads(threads) > 1 else None
+        if pair is None:
+            return self._tubes(*head, 0, X, U, R, None)
+        halves = np.empty((2, steps * (self.n_q + program.n_u) * 2))
+        first, second = _checked(halves[0], halves[1])
+        # The first half (the larger, or as large) here, the second on the helper thread.
+        jobs = (_TubesJob(*head, 1, X, U, None, first), _TubesJob(*head, 2, None, None, None, second))
+        other = ctypes.c_int()
+        bad = (pair(self._tubes_job, ctypes.byref(jobs[0]), self._tubes_job,
+                    ctypes.byref(jobs[1]), ctypes.byref(other)), other.value)
+        if -2 in bad:
+            return -2
+        self._radii(first, second, spec, steps * (self.n_q + program.n_u), R)
+        return min((b for b in bad if b >= 0), default=-1)
 
     def run(self, x0, stages, p, dt, n_steps, seeds: Seeds, block, offsets) -> int:
         """Fill the float64 ``block`` with ``X, U, Pi, Psi, Pi_xi, Psi_xi, Theta, Phi``
@@ -158,20 +222,32 @@ class SensitivityKernel:
                          *(base + 8 * int(offset) for offset in offsets))
 
 
-#: The four valid ``norms`` as int32 arrays (kept alive) and their addresses.
-_NORMS = {(a, b): np.array([a, b], dtype=np.int32) for a in (1, 2) for b in (1, 2)}
-_NORM_POINTERS = {key: _checked(array, dtype=np.int32)[0] for key, array in _NORMS.items()}
+def tube_spec(norm_p: int, norm_q: int, joint: bool, root_p: bool, root_q: bool) -> tuple:
+    """How the tube kernels make a row's radius from its two sums over the parameter
+    columns (``p``) and the initial-state columns (``q``): sums of squares (norm 2) or of
+    magnitudes (norm 1); one set over all columns (``joint``) takes the radius of the
+    sum of both (its root when ``root_p``), a product set adds the radii of its parts
+    (each sum, or its root when ``root_p`` / ``root_q``)."""
+    spec = (int(norm_p), int(norm_q), int(bool(joint)), int(bool(root_p)), int(bool(root_q)))
+    if spec[0] not in (1, 2) or spec[1] not in (1, 2):
+        raise ValueError(f"tube norms must be 1 or 2, got {norm_p!r} and {norm_q!r}")
+    return spec
 
 
-def _norms(norms) -> int:
-    """The address of ``norms`` (two of 1 or 2) as an int32 array for the kernels."""
-    pointer = _NORM_POINTERS.get(norms) if isinstance(norms, tuple) else None
-    if pointer is None:
-        try:
-            pointer = _NORM_POINTERS[tuple(int(n) for n in np.asarray(norms).reshape(-1))]
-        except (KeyError, TypeError, ValueError):
-            raise ValueError(f"norms must be two of 1 or 2, got {norms!r}") from None
-    return pointer
+#: The int32 arrays of the specs in use (kept alive) and their addresses.
+_SPECS: dict[tuple, tuple[np.ndarray, int]] = {}
+
+
+def _spec(spec: tuple) -> int:
+    """The address of ``spec`` (from :func:`tube_spec`) as an int32 array for the kernels."""
+    known = _SPECS.get(spec)
+    if known is None:
+        checked = tube_spec(*spec)
+        if checked != spec:
+            raise ValueError(f"not a tube spec: {spec!r} (see tube_spec)")
+        array = np.array(spec, dtype=np.int32)
+        known = _SPECS[spec] = (array, _checked(array, dtype=np.int32)[0])
+    return known[1]
 
 
 def _output(name: str, array, shape: tuple) -> np.ndarray:
@@ -221,25 +297,23 @@ class BatchTubeKernel:
             [ctypes.c_void_p] * 5
         self._run = run
 
-    def tubes(self, x0, stages, P, dt, n_steps, seeds: Seeds, norms, X, U, T,
-              threads=None, finish=None) -> np.ndarray:
+    def tubes(self, x0, stages, P, dt, n_steps, seeds: Seeds, spec, X, U, R,
+              threads=None) -> np.ndarray:
         r"""For runs ``b`` at ``x0 (B, n_x)``, parameters ``P (B, n_p)`` (plant and
         controller) and stage references ``stages[b] (N, 3 n_r)``: the nominal into
-        ``X (B, N+1, n_x)`` and ``U (B, N+1, n_u)``, the tube sums into
-        ``T (B, N+1, n_q + n_u, 2)`` (as :meth:`SensitivityKernel.tubes`). Returns
-        ``bad (B,)``: each run's first grid step with a non-finite value, or -1.
-        ``finish(first, last)``, when given, is called for the runs ``first .. last - 1``
-        in the thread that computed them, right after them (their outputs still warm)."""
+        ``X (B, N+1, n_x)`` and ``U (B, N+1, n_u)``, the tube radii into
+        ``R (B, N+1, n_q + n_u)`` (as :meth:`SensitivityKernel.tubes`). Returns
+        ``bad (B,)``: each run's first grid step with a non-finite value, or -1."""
         if seeds.columns != self.columns or seeds.parameter_columns != self.parameter_columns:
             raise ValueError("these seeds are for another kernel")
-        norm = _norms(norms)
+        spec = _spec(spec)
         batch, steps, program = x0.shape[0], int(n_steps) + 1, self.program
         if len(stages) != batch:
             raise ValueError(f"stages must hold {batch} references, got {len(stages)}")
         for name, array, shape in (("x0", x0, (batch, program.n_x)), ("P", P, (batch, program.n_p)),
                                    ("X", X, (batch, steps, program.n_x)),
                                    ("U", U, (batch, steps, program.n_u)),
-                                   ("T", T, (batch, steps, self.n_q + program.n_u, 2))):
+                                   ("R", R, (batch, steps, self.n_q + program.n_u))):
             if array.shape != shape:
                 raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
         for array in stages:
@@ -253,15 +327,13 @@ class BatchTubeKernel:
         bad = np.full(batch, -1, dtype=np.int32)
         pointers = _checked(x0) + _checked(references, dtype=np.uintp) + _checked(P)
         S0, pseed, _ = seeds.pointers
-        outputs = [norm] + _checked(X, U, T) + _checked(bad, dtype=np.int32)
+        outputs = [spec] + _checked(X, U, R) + _checked(bad, dtype=np.int32)
         groups = -(-batch // self.lanes)
 
         def run(first, last):
             if self._run(*pointers, S0, pseed, float(dt), int(n_steps), batch, first, last,
                          *outputs) == -2:
                 raise MemoryError("tubes: the kernel could not allocate its work space")
-            if finish is not None:
-                finish(first * self.lanes, min(last * self.lanes, batch))
 
         ranges = _split(groups, threads)
         if len(ranges) <= 1:

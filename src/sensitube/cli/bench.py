@@ -7,8 +7,12 @@ RK4. It reports (``--json`` prints exactly these keys):
 ``propagate_tubes_ms``
     Median over ``--runs`` (>= 30, after one warm-up) of :meth:`ClosedLoopSystem.tubes`:
     the propagation of the 25 uncertain columns with the state and input tubes reduced
-    inside the kernel. The reference is evaluated at the RK4 stage times once, before the
-    clock, as a planner or an MPC holds it (:meth:`ClosedLoopSystem.reference_stages`).
+    inside the kernel, its column blocks in two halves on two threads (the caller's and
+    a helper, when there are two CPUs). The reference is evaluated at the RK4 stage
+    times once, before the clock, as a planner or an MPC holds it
+    (:meth:`ClosedLoopSystem.reference_stages`).
+``propagate_tubes_one_thread_ms``
+    The same with ``threads=1``: the whole run on the caller's thread.
 ``propagate_then_tubes_ms``
     The same figure the two-step way: :meth:`ClosedLoopSystem.propagate` (all
     sensitivities stored), then :meth:`Uncertainty.state_tubes` and
@@ -68,8 +72,8 @@ import numpy as np
 #: The keys of ``--json``, in order.
 KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s",
         "propagate_then_tubes_ms", "propagate_batch_per_s", "peak_memory_mb",
-        "casadi_vm_propagate_tubes_ms", "casadi_c_propagate_ms", "plan_warm_solve_s", "robots",
-        "machine")
+        "casadi_vm_propagate_tubes_ms", "casadi_c_propagate_ms", "plan_warm_solve_s",
+        "propagate_tubes_one_thread_ms", "robots", "machine")
 #: Parameter points of ``propagate_batch_per_s``; horizons of ``peak_memory_mb``.
 BATCH, MEMORY_HORIZONS = 256, (300, 10_000)
 #: The robots besides the Tilthex whose propagation ``robots`` times.
@@ -259,6 +263,8 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
 
     propagate_tubes_ms = 1e3 * median(
         lambda: system.tubes(q0, p, stages, DT, n_steps, uncertainty), runs)
+    one_thread_ms = 1e3 * median(
+        lambda: system.tubes(q0, p, stages, DT, n_steps, uncertainty, threads=1), runs)
     propagate_then_tubes_ms = 1e3 * median(propagate_then_tubes, runs)
     points = p + uncertainty.sample(np.random.default_rng(SEED), BATCH)[0]
     batch_s = median(lambda: system.tubes(q0, points, stages, DT, n_steps, uncertainty), 5)
@@ -272,14 +278,17 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
                             3)
     plan_solve_s, plan_warm_solve_s, plan_note, warm_note = _plan_solve_s(not plan)
     others = {name: _robot_figures(name, runs) for name in OTHER_ROBOTS} if robots else None
-    figures = dict(propagate_tubes_ms=propagate_tubes_ms, build_s=build_s,
+    figures = dict(propagate_tubes_ms=propagate_tubes_ms,
+                   propagate_tubes_one_thread_ms=one_thread_ms, build_s=build_s,
                    monte_carlo_1500_s=monte_carlo_s, plan_solve_s=plan_solve_s,
                    propagate_then_tubes_ms=propagate_then_tubes_ms,
                    propagate_batch_per_s=BATCH / batch_s, peak_memory_mb=memory,
                    casadi_vm_propagate_tubes_ms=vm_ms, casadi_c_propagate_ms=c_ms,
                    plan_warm_solve_s=plan_warm_solve_s, robots=others,
                    machine=machine(system))
-    notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns, tubes in the kernel",
+    notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns, tubes in the "
+                                   "kernel, two halves on two threads",
+             "propagate_tubes_one_thread_ms": f"median of {runs} runs, threads=1",
              "propagate_then_tubes_ms": f"median of {runs} runs: propagate, then numpy tubes",
              "propagate_batch_per_s": f"B = {BATCH} parameter points, median of 5 calls",
              "casadi_vm_propagate_tubes_ms": "median of 5" if baselines else "--baselines",
@@ -303,9 +312,9 @@ def run(args: argparse.Namespace) -> int:
         text = ("null" if value is None else json.dumps(value) if isinstance(value, dict)
                 else f"{value:.4g}")
         note = notes.get(key, "")
-        print(f"{key:20s} {text:>10s}   {note}")
+        print(f"{key:30s} {text:>10s}   {note}")
     for name, values in (figures["robots"] or {}).items():
-        print(f"{name + ' propagate_tubes_ms':20s} {values['propagate_tubes_ms']:>10.4g}   "
+        print(f"{name + ' propagate_tubes_ms':30s} {values['propagate_tubes_ms']:>10.4g}   "
               f"{values['n_uncertain']} tracked columns, build {values['build_s']:.3g} s")
     for key, value in figures["machine"].items():
         print(f"  {key}: {value}")

@@ -74,6 +74,7 @@ from .._engine.kernels import (
     SensitivityKernel,
     SimulationKernel,
     pool,
+    tube_spec,
 )
 from .._engine.program import StageProgram
 from ._checks import (
@@ -175,15 +176,14 @@ class Tubes:
 
 
 #: How the tube kernel reduces a row for each set kind: sums of squares (2) or of
-#: magnitudes (1), and the radius of such a sum.
-_ROW_NORMS = {"ellipsoid": (2, np.sqrt), "box": (1, None)}
+#: magnitudes (1), and whether the radius is the root of such a sum.
+_ROW_NORMS = {"ellipsoid": (2, True), "box": (1, False)}
 
 
 def _kernel_tube_plan(uncertainty):
-    r"""``(norms, combine)`` for the tube kernel, or ``None`` for a set it does not reduce.
-
-    ``combine(sums (..., rows, 2), radii (..., rows))`` writes the radii: one set over
-    all of :math:`\gamma` takes the radius of the sum of both column groups (parameters,
+    r"""The :func:`~sensitube._engine.kernels.tube_spec` of ``uncertainty`` for the tube
+    kernel, or ``None`` for a set it does not reduce: one set over all of
+    :math:`\gamma` takes the radius of the sum of both column groups (parameters,
     initial states); a product set adds the radii of its parts (eq. 17 per part for
     ellipsoids)."""
     first = uncertainty.set
@@ -191,18 +191,7 @@ def _kernel_tube_plan(uncertainty):
     if first not in _ROW_NORMS or second not in _ROW_NORMS:
         return None
     (norm_p, root_p), (norm_q, root_q) = _ROW_NORMS[first], _ROW_NORMS[second]
-    if uncertainty.initial_state_set is None:
-        def combine(sums, radii):
-            np.add(sums[..., 0], sums[..., 1], out=radii)
-            if root_p is not None:
-                root_p(radii, out=radii)
-        return (norm_p, norm_p), combine
-
-    def combine_parts(sums, radii):
-        part_p, part_q = sums[..., 0], sums[..., 1]
-        radii[...] = (part_p if root_p is None else root_p(part_p)) + (
-            part_q if root_q is None else root_q(part_q))
-    return (norm_p, norm_q), combine_parts
+    return tube_spec(norm_p, norm_q, uncertainty.initial_state_set is None, root_p, root_q)
 
 
 #: What a run costs in the batched tube kernel relative to a call of the single-run
@@ -751,10 +740,13 @@ class ClosedLoopSystem:
         :math:`O(N)` nominal and radii, instead of :math:`O(N n_q n_\gamma)`.
         Superquadric sets, and systems evaluated through CasADi, go through
         :meth:`propagate` and the set's radius (the same numbers, more memory).
-        A batch runs whole groups of trajectories (8 with AVX-512) in the SIMD lanes
-        of a batched kernel (the nominal part once per group, one vector of runs per
-        column), with the single-run kernel's arithmetic lane by lane, so the batch is
-        bitwise its runs one at a time whatever its size, order or threads.
+        One run splits its column blocks in two halves that run on two threads
+        (``threads`` > 1), each with its own copy of the nominal; the radii are bitwise
+        those of one thread. A batch runs whole groups of trajectories (8 with AVX-512)
+        in the SIMD lanes of a batched kernel (the nominal part once per group, one
+        vector of runs per column), with the single-run kernel's arithmetic lane by lane,
+        so the batch is bitwise its runs one at a time whatever its size, order or
+        threads.
 
         Parameters
         ----------
@@ -806,13 +798,10 @@ class ClosedLoopSystem:
             self._over_batch(through_propagate, batch, threads if kernel is not None else 1,
                              batched)
         else:
-            norms, combine = plan
-            sums = np.empty((batch, steps, n_q + n_u, 2))
-
-            def in_kernel(b):
+            def in_kernel(b, halves_threads=1):  # threads for the halves of one run
                 x0 = np.concatenate([Q0[b], np.zeros(self.n_xi)])
-                bad = kernel.tubes(x0, stages[b], P[b], dt, n_steps, seeds, norms, X[b], U[b],
-                                   sums[b])
+                bad = kernel.tubes(x0, stages[b], P[b], dt, n_steps, seeds, plan, X[b], U[b],
+                                   radii[b], halves_threads)
                 if bad == -2:
                     raise MemoryError("tubes: the kernel could not allocate its work space")
                 if bad >= 0:  # the full propagation names what went wrong there
@@ -825,17 +814,11 @@ class ClosedLoopSystem:
             lanes_kernel = self._batch_tube_kernel(seeds.columns, seeds.parameter_columns) \
                 if batch > 1 and seeds.columns else None
             grouped = 0 if lanes_kernel is None else _grouped_runs(batch, lanes_kernel.lanes)
-
-            def radii_of(first, last):  # elementwise: any split gives the same radii
-                with np.errstate(over="ignore", invalid="ignore"):
-                    combine(sums[first:last], radii[first:last])
-
             if grouped:
                 x0 = np.hstack([Q0[:grouped], np.zeros((grouped, self.n_xi))])
-                # Each thread reduces its runs' radii as soon as they are computed.
                 bad = lanes_kernel.tubes(x0, stages[:grouped], P[:grouped], dt, n_steps, seeds,
-                                         norms, X[:grouped], U[:grouped], sums[:grouped],
-                                         threads, finish=radii_of)
+                                         plan, X[:grouped], U[:grouped], radii[:grouped],
+                                         threads)
                 diverged = np.flatnonzero(bad >= 0)
                 if diverged.size:  # the first diverging run, named as in_kernel does
                     self._over_batch(in_kernel, int(diverged[0]) + 1, 1, True,
@@ -844,9 +827,8 @@ class ClosedLoopSystem:
                                           int(diverged[0]))
             if batched:
                 self._over_batch(in_kernel, batch, threads, batched, start=grouped)
-            else:  # one run: no chunks, no threads
-                in_kernel(0)
-            radii_of(grouped, batch)
+            else:  # one run: its two halves of columns over two threads
+                in_kernel(0, threads)
             # Radii are >= 0: max < inf is the finiteness test (a NaN fails it too).
             if not radii.max() < np.inf:  # a sum overflowed: the set's radius rescales
                 for b in np.flatnonzero(~np.isfinite(radii).all(axis=(1, 2))):
