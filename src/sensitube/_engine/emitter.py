@@ -502,21 +502,21 @@ class _Emitter:
         seeds = sorted({self._names[source][1] for source in read
                         if self._names[source][0] == "seed"})
         for n in seeds:  # the stage's input S + h K (one rounding), formed as it is read
-            lines.append(f"const {kind} s{n} = " + (f"ST_TFMA(hK, TAIL(Kp, {n}), TAIL(Sb, {n}));"
-                                                    if where == "tail" else
-                                                    f"ST_FMA(hK, Kp[{n} * NV + j], Sb[{n} * NV + j]);"))
+            lines.append(f"const {kind} s{n} = " + (
+                f"ST_TFMA(hK, TAIL(Kp, {n}), TAIL(Sb, {n}));" if where == "tail"
+                else f"ST_FMA(hK, Kp[{n} * NV + j], Sb[{n} * NV + j]);"))
         for k, edges in live.items():
             lines.append(f"const {kind} t{k} = {self._dot(edges, zeros, fma, fnma, where)};")
         if self._phase == "stage":
             n_x = self.program.n_x
             for row in range(n_x + self.program.n_u):
-                guard, target, index = ("", "dS", row) if row < n_x else ("if (u) ", "du", row - n_x)
                 value = self._ref(rows[row], where) if row in rows else zero
                 if row < n_x:  # into dS, or the RK4 step of S in the last stage
-                    lines.append(f"ST_{'TAIL_' if where == 'tail' else ''}ROW({index}, {value});")
+                    lines.append(f"ST_{'TAIL_' if where == 'tail' else ''}ROW({row}, {value});")
                     continue
-                ref = f"TAIL({target}, {index})" if where == "tail" else f"{target}[{index} * NV + j]"
-                lines.append(f"{guard}{ref} = {value};")
+                index = row - n_x
+                ref = f"TAIL(du, {index})" if where == "tail" else f"du[{index} * NV + j]"
+                lines.append(f"if (u) {ref} = {value};")
         return lines
 
     def _emit_outputs(self) -> None:

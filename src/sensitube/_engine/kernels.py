@@ -180,10 +180,10 @@ class SensitivityKernel:
         Each sum is that of the first half of the column blocks plus that of the second
         (:func:`~sensitube._engine.emitter.tube_halves`). With ``threads`` > 1 (``None``:
         ``SENSITUBE_THREADS``, else the CPU count) and two halves, the halves run at
-        once, on this thread and one of the pool's, each with its own copy of the nominal
-        (the same arithmetic, so the radii are bitwise those of one thread). Never ask
-        for threads from a pool thread (it would wait on the pool). Returns as
-        :meth:`run`, the first bad step of either half."""
+        once, the first on this thread and the second on the helper thread of
+        ``templates/worker.c.in`` (when another caller holds it, both here), each with its
+        own copy of the nominal: the same arithmetic, so the radii are bitwise those of
+        one thread. Returns as :meth:`run`, the first bad step of either half."""
         self._check_seeds(seeds)
         spec = _spec(spec)
         steps, program = int(n_steps) + 1, self.program
@@ -200,7 +200,8 @@ class SensitivityKernel:
         halves = np.empty((2, steps * (self.n_q + program.n_u) * 2))
         first, second = _checked(halves[0], halves[1])
         # The first half (the larger, or as large) here, the second on the helper thread.
-        jobs = (_TubesJob(*head, 1, X, U, None, first), _TubesJob(*head, 2, None, None, None, second))
+        jobs = (_TubesJob(*head, 1, X, U, None, first),
+                _TubesJob(*head, 2, None, None, None, second))
         other = ctypes.c_int()
         bad = (pair(self._tubes_job, ctypes.byref(jobs[0]), self._tubes_job,
                     ctypes.byref(jobs[1]), ctypes.byref(other)), other.value)
