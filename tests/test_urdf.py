@@ -272,3 +272,53 @@ def test_bad_inputs_are_named(tmp_path):
     assert bare.parameter_names == ()
     with pytest.raises(ValueError, match="payload=True"):
         bare.uncertainty(payload_mass=0.1)
+
+
+SLIDER_ARM = """<robot name="slider_arm">
+  <link name="base"/>
+  <link name="carriage"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="2.0"/>
+    <inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="arm"><inertial><origin xyz="0.2 0 0" rpy="0 0 0"/><mass value="1.0"/>
+    <inertia ixx="0.001" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <joint name="lift" type="prismatic"><parent link="base"/><child link="carriage"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="0" upper="1" effort="200" velocity="1"/></joint>
+  <joint name="swing" type="revolute"><parent link="carriage"/><child link="arm"/>
+    <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="20" velocity="3"/></joint>
+</robot>
+"""
+
+
+def test_a_prismatic_joint_is_named_when_adam_cannot_build_it(tmp_path):
+    """adam-robotics 0.5.0 gives a prismatic joint a 12-row motion subspace, so no model
+    with one builds: the error names the file and the prismatic joint. Should a release
+    build it, the slider's input holds the weight of both bodies, (2 + 1) kg x g, in N,
+    and the link's the torque m g l = 1 kg x g x 0.2 m in N m."""
+    path = tmp_path / "slider_arm.urdf"
+    path.write_text(SLIDER_ARM)
+    try:
+        _, robot = urdf.make_urdf_system(path, payload=False, friction=False,
+                                         link_masses=False, compile=False)
+    except ValueError as error:
+        assert "slider_arm.urdf" in str(error) and "['lift']" in str(error)
+        assert "prismatic" in str(error)
+        return
+    assert robot.joint_types == ("prismatic", "revolute")
+    assert robot.input_units == ("N", "N m")
+    _, h, _ = robot.numeric_terms(np.array([0.3, 0.0]), np.zeros(2), robot.nominal_parameters())
+    np.testing.assert_allclose(np.abs(np.ravel(h)), [3.0 * robot.gravity, 0.2 * robot.gravity],
+                               rtol=1e-9)
+
+
+def test_input_and_residual_units_follow_the_joint_types(ur5):
+    """N m for revolute joints, N for prismatic ones (before: N m for every joint)."""
+    import dataclasses
+
+    _, robot = ur5
+    assert robot.joint_types == ("revolute",) * 6 and set(robot.input_units) == {"N m"}
+    assert urdf.URDFArm(robot=robot).input_unit == "N m"
+    slider = dataclasses.replace(robot, joint_types=("prismatic",) + ("revolute",) * 5)
+    arm = urdf.URDFArm(robot=slider)
+    assert arm.residual_units == ("N",) + ("N m",) * 5
+    assert arm.input_unit == "N, " + ", ".join(["N m"] * 5)
+    only = urdf.URDFArm(robot=dataclasses.replace(robot, joint_types=("prismatic",) * 6))
+    assert only.input_unit == "N"

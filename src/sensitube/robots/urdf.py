@@ -64,7 +64,10 @@ adam 0.5 can build: the tests check the UR5 and the Unitree Z1 of example-robot-
 (the UR3, UR10, xArm7, Kinova Gen2 and SO-100 build too). :func:`make_urdf_system`
 evaluates the model once at :math:`\theta = 0` and turns any failure into a
 ``ValueError`` naming the file (adam 0.5.0 fails on example-robot-data's
-``panda.urdf``).
+``panda.urdf``). adam-robotics 0.5.0 (the latest release) cannot build any prismatic
+joint: its motion subspace for one has 12 rows instead of 6 (``StdJoint.motion_subspace``),
+so the error then names the prismatic joints. The code is ready for them otherwise: a
+prismatic joint's input and residual are forces in N (:attr:`URDFRobot.input_units`).
 
 Cost
 ----
@@ -241,6 +244,9 @@ class URDFRobot:
         The layout of ``p`` and its nominal value.
     position_limits, velocity_limits, effort_limits :
         ``(n,)`` arrays from the URDF (``inf`` where it gives none).
+    joint_types :
+        The URDF type of each joint (``"revolute"``, ``"continuous"`` or
+        ``"prismatic"``): its input is a torque (N m) or a force (N).
     """
 
     path: Path
@@ -254,6 +260,7 @@ class URDFRobot:
     velocity_limits: np.ndarray
     effort_limits: np.ndarray
     gravity: float
+    joint_types: tuple[str, ...]
     _kinematics: object = field(repr=False)
     _links: dict = field(repr=False)
     _blocks: dict = field(repr=False)
@@ -267,12 +274,18 @@ class URDFRobot:
     def state_names(self) -> tuple[str, ...]:
         return self.joints + tuple(f"d_{name}" for name in self.joints)
 
+    @property
+    def input_units(self) -> tuple[str, ...]:
+        """The unit of each joint's input: N for a prismatic joint, N m otherwise."""
+        return tuple("N" if kind == "prismatic" else "N m" for kind in self.joint_types)
+
     def nominal_parameters(self) -> np.ndarray:
         """The nominal ``p`` (a copy)."""
         return self.nominal.copy()
 
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(tau_min, tau_max)`` from the URDF effort limits (N m)."""
+        """``(tau_min, tau_max)`` from the URDF effort limits (N m, N for a prismatic
+        joint)."""
         return -self.effort_limits.copy(), self.effort_limits.copy()
 
     def rest_state(self, joint_positions) -> np.ndarray:
@@ -625,9 +638,12 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
     except Exception as error:
         from importlib.metadata import version
 
+        prismatic = [name for name in joints if actuated[name].type == "prismatic"]
+        known = (f"; its prismatic joints {prismatic} are a known cause (adam's motion "
+                 f"subspace of a prismatic joint has 12 rows instead of 6)" if prismatic else "")
         raise ValueError(f"path: adam-robotics {version('adam-robotics')} cannot build "
                          f"the rigid-body terms of {path} ({type(error).__name__}: "
-                         f"{str(error).splitlines()[0] if str(error) else ''})") from None
+                         f"{str(error).splitlines()[0] if str(error) else ''}){known}") from None
     eigenvalues = np.linalg.eigvalsh(0.5 * (M0 + M0.T))
     if not np.all(np.isfinite(M0)) or eigenvalues[0] <= 0:
         raise ValueError(f"path: the mass matrix of {path.name} at theta = 0 is not positive "
@@ -674,6 +690,7 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
         parameter_names=tuple(names), nominal=np.array(nominal, dtype=float),
         position_limits=(lower, upper), velocity_limits=limits("velocity", np.inf),
         effort_limits=limits("effort", np.inf), gravity=float(gravity),
+        joint_types=tuple(actuated[name].type for name in joints),
         _kinematics=kinematics, _links=links, _blocks=blocks,
     )
     return closed_loop(robot, gains, compile=compile), robot
@@ -776,7 +793,6 @@ class URDFArm:
     preset: dict = field(default_factory=lambda: dict(UNCERTAINTY_PRESET))
     position_rows = None
     uncertainty_units = UNCERTAINTY_UNITS
-    input_unit = "N m"
 
     @classmethod
     def from_urdf(cls, path, joints=None, root: str | None = None, tip: str | None = None, *,
@@ -850,7 +866,14 @@ class URDFArm:
 
     @property
     def residual_units(self) -> tuple[str, ...]:
-        return ("N m",) * self.robot.n_joints
+        """N m for the torque residual of a revolute joint, N for a prismatic one's force."""
+        return self.robot.input_units
+
+    @property
+    def input_unit(self) -> str:
+        """``"N m"``, ``"N"`` when every joint is prismatic, or both in joint order."""
+        units = self.robot.input_units
+        return units[0] if len(set(units)) == 1 else ", ".join(units)
 
     def uncertainty(self, **bounds):
         return self.robot.uncertainty(**check_uncertainty_names(
