@@ -102,6 +102,35 @@ def test_the_memory_estimate_covers_what_a_run_holds():
     assert held <= estimate <= 4 * held
 
 
+def test_the_memory_estimate_follows_the_robot():
+    """Each robot's own sizes (before, every robot was estimated with the Tilthex's):
+    the Tilthex's are unchanged, and a UR5 run (the nominal with every sensitivity, a
+    few perturbed runs whole) is within the UR5's estimate, and not far below it."""
+    from sensitube.cli.common import TILTHEX_SIZES, study_sizes
+    from sensitube.core.campaign import Perturbations, simulate_batches
+    from sensitube.robots import get_robot
+
+    assert study_sizes(get_robot("tilthex")) == TILTHEX_SIZES
+    pytest.importorskip("adam", reason="the urdf extra (adam-robotics) is not installed")
+    arm = get_robot("ur5")
+    sizes = study_sizes(arm)
+    assert (sizes.n_x, sizes.n_u, sizes.n_q) == (18, 6, 12)
+    system, p = arm.make_system(compile=False), arm.nominal_parameters()
+    case = arm.default_cases[0]
+    q0, reference = arm.initial_state(case["start"]), arm.reference(case["start"],
+                                                                    case["goal"], 0.2)
+    nominal = system.propagate(q0, p, reference, 0.02, 10)
+    held = sum(getattr(nominal, name).nbytes for name in
+               ("t", "q", "xi", "u", "Pi", "Psi", "Theta", "Phi", "Pi_xi", "Psi_xi")
+               if getattr(nominal, name) is not None)
+    runs = Perturbations.around(q0, p, np.zeros((5, q0.size)), np.zeros((5, p.size)))
+    q, u = simulate_batches(system, runs, reference, 0.02, 10)
+    held += q.nbytes + u.nbytes
+    estimate = memory_estimate(10, 5, sizes=sizes)
+    assert held <= estimate <= 4 * held
+    assert estimate < memory_estimate(10, 5)  # a smaller closed loop than the Tilthex's
+
+
 def test_a_diverging_case_is_named_in_one_line(tmp_path, capsys):
     # A mass fraction of 5 lets some plant masses go negative: the closed loop diverges.
     error = one_line_error(capsys, ["validate"], tmp_path, TINY.replace("duration = 0.2", "duration = 1.0")

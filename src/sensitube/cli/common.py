@@ -8,6 +8,7 @@ import os
 import sys
 import tomllib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from .._engine import environment
@@ -18,7 +19,7 @@ from ..studies.scenario import ScenarioError, resolve, source_of
 __all__ = ["CONTROLLER", "ROBOT", "add_robot_option", "add_scheduler_option", "robot_from",
            "add_output_options", "add_campaign_options", "default_out",
            "report_summary", "memory_estimate", "available_memory",
-           "check_memory"]
+           "check_memory", "StudySizes", "study_sizes", "TILTHEX_SIZES"]
 
 #: The ``[controller]`` table of every Tilthex verb:
 #: :class:`sensitube.studies.config.ControllerConfig`.
@@ -113,22 +114,51 @@ def report_summary(args: argparse.Namespace, summary: dict,
     return 0
 
 
-def memory_estimate(n_steps: int, runs_held: int, trajectories_held: int = 1) -> int:
-    """Bytes a Tilthex study holds, to within a small factor: ``runs_held`` perturbed runs
-    kept whole (the kernel's state ``x``, the input ``u`` and the state ``q`` copied out
-    of ``x``, and as much again for what the study derives from them: deviations, the
+@dataclass(frozen=True)
+class StudySizes:
+    """The sizes :func:`memory_estimate` needs: the closed loop's state ``n_x`` (plant
+    and controller), inputs ``n_u``, plant state ``n_q``, and the sensitivity columns a
+    study may track, ``n_columns``."""
+
+    n_x: int
+    n_u: int
+    n_q: int
+    n_columns: int
+
+
+#: The Tilthex's sizes, its 6 residual-wrench columns included (``sensitube plan``).
+TILTHEX_SIZES = StudySizes(
+    n_x=tilthex.N_STATES + tilthex.N_CONTROLLER_STATES, n_u=tilthex.N_INPUTS, n_q=tilthex.N_STATES,
+    n_columns=tilthex.N_PARAMETERS + tilthex.N_RESIDUAL_WRENCH + tilthex.N_STATES
+    + tilthex.N_CONTROLLER_STATES)
+
+
+def study_sizes(robot) -> StudySizes:
+    """The :class:`StudySizes` of ``robot``'s closed loop (built with CasADi, not
+    compiled: well under a second for the robots here): every parameter, a residual
+    input per input or the 6 of a wrench (whichever is more) and every state as
+    columns, an upper bound for every study."""
+    system = robot.make_system(compile=False)
+    return StudySizes(n_x=system.n_x, n_u=system.n_u, n_q=system.n_q,
+                      n_columns=system.n_p + max(6, system.n_u) + system.n_x)
+
+
+def memory_estimate(n_steps: int, runs_held: int, trajectories_held: int = 1,
+                    sizes: StudySizes = TILTHEX_SIZES) -> int:
+    """Bytes a study holds, to within a small factor: ``runs_held`` perturbed runs kept
+    whole (the kernel's state ``x``, the input ``u`` and the state ``q`` copied out of
+    ``x``, and as much again for what the study derives from them: deviations, the
     lines of a figure) and ``trajectories_held`` nominal trajectories with their
-    sensitivities (state and input rows against parameters, initial state and
-    controller state, and as much again for the tubes computed from them), all float64
-    on ``N + 1`` grid times. A campaign reduced batch by batch
-    (:func:`sensitube.core.campaign.reduce_batches`) holds ``batch_size`` runs, not all.
+    sensitivities (state and input rows against ``n_columns`` columns, and as much
+    again for the tubes computed from them), all float64 on ``N + 1`` grid times, for
+    a closed loop of ``sizes`` (default: the Tilthex's). A campaign reduced batch by
+    batch (:func:`sensitube.core.campaign.reduce_batches`) holds ``batch_size`` runs,
+    not all.
 
     Measured: ``sensitube validate`` with one case of 200 samples (218 runs) at
     N = 20 000 peaks at 3.33 GB (``/usr/bin/time -v``); this gives 3.86 GB."""
-    n_x = tilthex.N_STATES + tilthex.N_CONTROLLER_STATES
-    n_columns = tilthex.N_PARAMETERS + tilthex.N_RESIDUAL_WRENCH + n_x
-    per_run = 2 * (n_x + tilthex.N_INPUTS + tilthex.N_STATES)
-    per_trajectory = 2 * (n_x + tilthex.N_INPUTS) * (n_columns + 1)
+    per_run = 2 * (sizes.n_x + sizes.n_u + sizes.n_q)
+    per_trajectory = 2 * (sizes.n_x + sizes.n_u) * (sizes.n_columns + 1)
     return 8 * (n_steps + 1) * (runs_held * per_run + trajectories_held * per_trajectory)
 
 
@@ -149,12 +179,14 @@ def available_memory() -> int | None:
 
 
 def check_memory(path, keys: str, n_steps: int, runs_held: int, trajectories_held: int = 1,
-                 available: int | None = None) -> int:
-    """Refuse a scenario whose :func:`memory_estimate` exceeds the ``available`` memory
-    (default :func:`available_memory`) with a :class:`~sensitube.studies.scenario.ScenarioError`
-    naming the file, the ``keys`` that set the size and the estimate; returns the
-    estimate. Called by each verb, before any work."""
-    estimate = memory_estimate(n_steps, runs_held, trajectories_held)
+                 available: int | None = None, robot=None) -> int:
+    """Refuse a scenario whose :func:`memory_estimate` (for ``robot``'s sizes, default the
+    Tilthex's) exceeds the ``available`` memory (default :func:`available_memory`) with a
+    :class:`~sensitube.studies.scenario.ScenarioError` naming the file, the ``keys`` that
+    set the size and the estimate; returns the estimate. Called by each verb, before
+    any work."""
+    sizes = TILTHEX_SIZES if robot is None else study_sizes(robot)
+    estimate = memory_estimate(n_steps, runs_held, trajectories_held, sizes)
     available = available_memory() if available is None else available
     if available is not None and estimate > available:
         raise ScenarioError(f"{source_of(path)}: keys {keys}: the run would hold about "

@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
         "calibration_repeats": args.samples, "seed": args.seed,
         "robot": None if args.robot is None else {"name": args.robot}}, robot=robot)
     check_memory(args.scenario, "'calibration_repeats', 'duration', 'hold', 'dt'",
-                 config.n_steps, 2 * len(config.calibration) * config.calibration_repeats)
+                 config.n_steps, 2 * len(config.calibration) * config.calibration_repeats,
+                 robot=robot)
     from ..studies.residual import run_residual
 
     result = run_residual(config, robot, args.out, quiet=args.quiet, scheduler=args.scheduler)

@@ -25,7 +25,7 @@ def run(args: argparse.Namespace, robot, table: dict) -> int:
     config = RobotPlanConfig.load(args.scenario, {"samples": args.samples, "seed": args.seed,
                                                   "robot": table}, robot=robot)
     check_memory(args.scenario, "'samples', 'duration', 'dt'", config.n_steps,
-                 2 * config.samples, trajectories_held=4)
+                 2 * config.samples, trajectories_held=4, robot=robot)
     from ..studies.robot_plan import run_robot_plan
 
     result = run_robot_plan(config, robot, args.out, quiet=args.quiet, scheduler=args.scheduler)

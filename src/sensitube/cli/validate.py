@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         config = config.replace(uncertainty=config.uncertainty.replace(set=args.set))
     check_memory(args.scenario, "'samples', 'duration', 'dt'", config.n_steps,  # per batch
                  held_runs(config.samples, config.batch_size, config.n_steps,
-                           6 * len(config.worst_case_times)))
+                           6 * len(config.worst_case_times)), robot=robot)
     from ..studies.validation import run_validation
 
     result = run_validation(config, robot, args.out, quiet=args.quiet, scheduler=args.scheduler)
