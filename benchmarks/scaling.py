@@ -1,11 +1,12 @@
 """How ``propagate_tubes_ms`` scales: against the number of uncertain quantities and the
-horizon (issue 15, item 4), on the Tilthex (and the UR5's horizon with ``--ur5``).
+horizon (issue 15, item 4), on the Tilthex (and the UR5 with ``--ur5``).
 
 * Uncertain quantities n_gamma: the Tilthex's 22 parameters (bounds of
   ``physical_uncertainty``) and its 18 initial states (0.01 in each: m, rotation-matrix
   entries, m/s, rad/s), the first n_gamma of these 40 tracked; 300 steps of 0.01 s. One
   kernel per column count (compiled once, cached). The Tilthex has 40 quantities: the
-  curve stops there.
+  curve stops there. The UR5's: its 16 parameters (default bounds) and 12 initial states
+  (0.002 rad, 0.01 rad/s), up to all 28.
 * Horizon N: 100 to 10 000 steps of 0.01 s of the same rest-to-rest move (the move takes
   the first 3 s, the robot then holds the goal), the 25 columns of ``sensitube bench``.
 
@@ -40,6 +41,8 @@ import sensitube as st  # noqa: E402
 
 DT, DURATION = 0.01, 3.0
 QUANTITIES = (5, 10, 15, 20, 25, 30, 35, 40)
+#: The UR5's: its 16 parameters and 12 states are 28 (one kernel each, minutes to build).
+UR5_QUANTITIES = (5, 10, 15, 20, 25, 28)
 HORIZONS = (100, 300, 1000, 3000, 10_000)
 START, GOAL = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0), (1.5, 0.8, 1.6, 0.3, -0.2, 0.6)
 
@@ -136,36 +139,54 @@ def ur5(runs: int) -> dict:
     began = time.perf_counter()
     system.tubes(q0, p, reference, DT, 10, uncertainty)
     build_s = time.perf_counter() - began
+    # n_gamma: the 16 parameters of the default bounds, then the 12 initial states (the
+    # default's 0.002 rad on the joint angles, 0.01 rad/s on the joint rates)
+    n_steps = int(round(DURATION / DT))
+    stages = system.reference_stages(reference, DT, n_steps)
+    rates = np.full(system.n_q - robot.n_joints, 0.01)
+    all_bounds = np.concatenate([uncertainty.parameter_bounds,
+                                 uncertainty.initial_state_bounds[:robot.n_joints], rates])
+    assert all_bounds.size == system.n_gamma and np.all(all_bounds > 0)
+    points = []
+    for count in UR5_QUANTITIES:
+        kept = np.where(np.arange(all_bounds.size) < count, all_bounds, 0.0)
+        bounds = st.Uncertainty(kept[: system.n_p], kept[system.n_p:])
+        points.append((dict(n_gamma=count), calls(system, bounds, q0, p, stages, n_steps),
+                       max(5, runs // 4)))
+    by_quantities = curve(points)
     points = []
     for n_steps in HORIZONS:
         stages = system.reference_stages(reference, DT, n_steps)
         points.append((dict(n_steps=n_steps), calls(system, uncertainty, q0, p, stages, n_steps),
                        max(3, int(runs * 100 / n_steps))))
     by_horizon = curve(points)
-    for point in by_horizon:
+    for point in by_quantities + by_horizon:
         print(json.dumps(point), flush=True)
-    return dict(robot="ur5", by_horizon=by_horizon, build_s=build_s,
+    return dict(robot="ur5", by_quantities=by_quantities, by_horizon=by_horizon, build_s=build_s,
                 horizon_quantities=int(np.count_nonzero(uncertainty.semi_axes)))
 
 
 def plot(results: list[dict], path: Path, load: float) -> None:
-    """Left: time against n_gamma (linear axes, with the affine fit); right: against N
-    (log-log, slope = fitted exponent)."""
-    figure, (left, right) = plt.subplots(1, 2, figsize=(11.5, 4.5))
+    """One panel per robot against n_gamma (linear axes, with the affine fit), and one
+    against N for all (log-log, slope = fitted exponent)."""
+    counted = [result for result in results if result.get("by_quantities")]
+    figure, axes = plt.subplots(1, len(counted) + 1, figsize=(5.2 * (len(counted) + 1), 4.6))
+    right = axes[-1]
     styles = {"tubes_ms": ("tubes in the kernel (ClosedLoopSystem.tubes)", "-o"),
               "propagate_then_tubes_ms": ("propagate, then numpy tubes", "--s")}
     colours = {"tilthex": "C0", "ur5": "C3"}
     for result in results:
         colour = colours[result["robot"]]
+        left = axes[counted.index(result)] if result in counted else None
         for key, (label, style) in styles.items():
             alpha = 1.0 if key == "tubes_ms" else 0.55
-            series = result.get("by_quantities")
-            if series:
+            if left is not None:
+                series = result["by_quantities"]
                 sizes = np.array([point["n_gamma"] for point in series])
                 times = [point[key] for point in series]
                 fit = result["by_quantities_affine_ms"][key]
                 left.plot(sizes, times, style, color=colour, alpha=alpha,
-                          label=f"{result['robot']}: {label}; fit {fit['fixed']:.2f} ms + "
+                          label=f"{label}; fit {fit['fixed']:.2f} ms + "
                                 f"{1e3 * fit['per_unit']:.0f} us x n_gamma")
                 left.plot(sizes, fit["fixed"] + fit["per_unit"] * sizes, ":", color=colour,
                           alpha=alpha, linewidth=1)
@@ -175,12 +196,13 @@ def plot(results: list[dict], path: Path, load: float) -> None:
             right.loglog(sizes, times, style, color=colour, alpha=alpha,
                          label=f"{result['robot']}: {label}, slope "
                                f"{result['by_horizon_exponent'][key]:.2f}")
-    left.set_xlabel("uncertain quantities $n_\\gamma$ (tracked columns)")
-    left.set_ylabel("propagate + state and input tubes, ms (median)")
-    left.set_title("Tilthex, N = 300 steps of 0.01 s (steps: 8 columns per AVX-512 vector)",
-                   fontsize=10)
-    left.set_xticks(QUANTITIES)
-    left.set_ylim(0.0, 1.35 * max(line.get_ydata().max() for line in left.get_lines()))
+        if left is not None:
+            left.set_xlabel("uncertain quantities $n_\\gamma$ (tracked columns)")
+            left.set_ylabel("propagate + state and input tubes, ms (median)")
+            left.set_title(f"{result['robot']}, N = 300 steps of 0.01 s (steps: 8 columns "
+                           "per AVX-512 vector)", fontsize=10)
+            left.set_xticks([point["n_gamma"] for point in result["by_quantities"]])
+            left.set_ylim(0.0, 1.45 * max(line.get_ydata().max() for line in left.get_lines()))
     right.set_xlabel("horizon N (RK4 steps of 0.01 s)")
     right.set_ylabel("propagate + state and input tubes, ms (median)")
     quantities = ", ".join(f"{r['robot']} {r['horizon_quantities']}" for r in results)
@@ -189,7 +211,7 @@ def plot(results: list[dict], path: Path, load: float) -> None:
     for ticks in (right.xaxis, right.yaxis):
         ticks.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
         ticks.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    for axis in (left, right):
+    for axis in axes:
         axis.grid(True, which="both", alpha=0.3)
         axis.legend(fontsize=7.5, loc="upper left")
     figure.suptitle(f"Cost of propagate + tubes, 2-core shared machine (load {load:.1f} at "
@@ -205,7 +227,7 @@ def main() -> int:
     parser.add_argument("out_dir", type=Path)
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--ur5", action="store_true",
-                        help="also the UR5's horizon curve (its first build compiles for minutes)")
+                        help="also the UR5's curves (each of its kernels compiles for minutes)")
     args = parser.parse_args()
     if args.replot:
         summary = json.loads((args.out_dir / "scaling.json").read_text())
