@@ -136,3 +136,4 @@ def test_bench_times_each_robot_with_its_uncertain_quantities():
     figures = _robot_figures("quadrotor", 3)
     assert figures["n_uncertain"] == 16 + 3   # every parameter and the initial position
     assert figures["propagate_tubes_ms"] > 0 and figures["build_s"] > 0
+    assert figures["propagate_then_tubes_ms"] > 0  # the two-step path, as a figure too

@@ -47,8 +47,10 @@ RK4. It reports (``--json`` prints exactly these keys):
 ``robots``
     For each other robot (:data:`OTHER_ROBOTS`, :func:`sensitube.robots.get_robot`) on its
     first default validation case with its uncertainty preset, ``T = 3 s``,
-    ``dt = 0.01 s``: ``propagate_tubes_ms`` as above (median of ``--runs``),
-    ``n_uncertain`` (its tracked columns) and ``build_s``; ``null`` with ``--no-robots``.
+    ``dt = 0.01 s``: ``propagate_tubes_ms`` and ``propagate_then_tubes_ms`` as above
+    (medians of ``--runs``; before, the robots' ``propagate_tubes_ms`` was the two-step
+    figure), ``n_uncertain`` (its tracked columns) and ``build_s``; ``null`` with
+    ``--no-robots``.
     The UR5's first build compiles a large kernel (minutes, then cached).
 ``machine``
     CPU, cores, versions, compiler, SIMD width, how the engine evaluated, and the date.
@@ -224,13 +226,18 @@ def _robot_figures(name: str, runs: int) -> dict:
     columns = dict(parameters=uncertainty.parameter_bounds > 0,
                    initial_states=uncertainty.initial_state_bounds > 0)
 
-    def propagate_and_tubes():
+    def propagate_then_tubes():
         nominal = system.propagate(q0, p, stages, DT, n_steps, **columns)
         return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
 
-    propagate_and_tubes()
+    def tubes():
+        return system.tubes(q0, p, stages, DT, n_steps, uncertainty)
+
+    propagate_then_tubes()
+    tubes()
     build_s = time.perf_counter() - began
-    return {"propagate_tubes_ms": 1e3 * median(propagate_and_tubes, runs),
+    return {"propagate_tubes_ms": 1e3 * median(tubes, runs),
+            "propagate_then_tubes_ms": 1e3 * median(propagate_then_tubes, runs),
             "n_uncertain": int(np.count_nonzero(uncertainty.semi_axes)), "build_s": build_s}
 
 
