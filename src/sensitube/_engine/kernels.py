@@ -146,6 +146,11 @@ class SensitivityKernel:
         run.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int, ctypes.c_void_p,
                                                 ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 8
         self._run = run
+        columns_run = self._library.sensitube_propagate_columns
+        columns_run.restype = ctypes.c_int
+        columns_run.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int,
+                                                        ctypes.c_int] + [ctypes.c_void_p] * 4
+        self._run_columns = columns_run
         tubes = self._library.sensitube_tubes
         tubes.restype = ctypes.c_int
         tubes.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_double, ctypes.c_int, ctypes.c_int,
@@ -221,6 +226,23 @@ class SensitivityKernel:
         return self._run(x0, S0, stages, p, pseed, float(dt), int(n_steps), indices,
                          seeds.parameter_columns, seeds.columns,
                          *(base + 8 * int(offset) for offset in offsets))
+
+
+    def run_columns(self, x0, stages, p, dt, n_steps, seeds: Seeds, X, U, dX, dU) -> int:
+        """The nominal into ``X (N+1, n_x)`` and ``U (N+1, n_u)``, and the tracked
+        sensitivity columns alone, in their order, into ``dX (N+1, n_x, columns)`` and
+        ``dU (N+1, n_u, columns)``. Returns as :meth:`run`."""
+        self._check_seeds(seeds)
+        steps, program, c = int(n_steps) + 1, self.program, self.columns
+        for name, array, shape in (("X", X, (steps, program.n_x)), ("U", U, (steps, program.n_u)),
+                                   ("dX", dX, (steps, program.n_x, c)),
+                                   ("dU", dU, (steps, program.n_u, c))):
+            if array.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+        x0, stages, p, X, U, dX, dU = _checked(x0, stages, p, X, U, dX, dU)
+        S0, pseed, _ = seeds.pointers
+        return self._run_columns(x0, S0, stages, p, pseed, float(dt), int(n_steps), c,
+                                 X, U, dX, dU)
 
 
 def tube_spec(norm_p: int, norm_q: int, joint: bool, root_p: bool, root_q: bool) -> tuple:

@@ -22,7 +22,26 @@ with :math:`1/p + 1/q = 1`. :class:`ProductSet` stacks sets over consecutive blo
 :math:`\Delta\gamma` (e.g. a box of parameters and an ellipsoid of initial states); its
 radius is the sum of the blocks' radii.
 
-Each set gives ``radius`` (numpy, any leading axes), ``radius_casadi`` (a CasADi
+Second order: with Hessians :math:`H_i = \partial^2 y_i / \partial\gamma^2` the deviation
+along :math:`n` gains :math:`\tfrac12 \Delta\gamma^T H_n \Delta\gamma`,
+:math:`H_n = \sum_i n_i H_i`, and ``second_order_radius`` bounds its magnitude over the
+set: :math:`\max_{\|\sigma\| \le 1} \tfrac12 |\sigma^T A \sigma| \le \tfrac12 \kappa(A)`,
+:math:`A = D H_n D` (symmetrised), with the ``quadratic_bound`` :math:`\kappa`
+
+=====================  =========================================================================  ==========================
+set                    :math:`\kappa(A) \ge \max_{\|\sigma\| \le 1} |\sigma^T A \sigma|`          ``euclidean_extent`` e
+=====================  =========================================================================  ==========================
+:class:`Ellipsoid`     :math:`\rho(A)` (exact)                                                    :math:`1`
+:class:`Box`           :math:`\min(\sum_{ij} |A_{ij}|,\ m\rho(A))`                                :math:`\sqrt m`
+:class:`Superquadric`  :math:`\min(\sum_{ij} |A_{ij}|,\ m^{1-2/p}\rho(A))`                        :math:`m^{1/2-1/p}`
+:class:`ProductSet`    :math:`\sum_b \kappa_b(A_{bb})` + the blocks' coupling (see the class)     :math:`(\sum_b e_b^2)^{1/2}`
+=====================  =========================================================================  ==========================
+
+where :math:`\rho(A) = \max_i |\lambda_i(A)|` is the spectral radius, ``m`` counts the
+non-zero semi-axes and ``e`` is the largest :math:`\|\sigma\|_2` in the unit ball.
+
+Each set gives ``radius`` (numpy, any leading axes), ``second_order_radius`` and
+``quadratic_bound`` (the bounds above, any leading axes), ``radius_casadi`` (a CasADi
 expression for the planner), ``worst_case`` (the extreme point), ``sample`` (uniform in
 the set), ``norm`` (the gauge :math:`\|D^{-1}\Delta\gamma\|`) and
 ``project_normalised`` (the Euclidean projection onto the unit ball in the normalised
@@ -59,6 +78,26 @@ def _check_rng(rng) -> np.random.Generator:
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     return rng
+
+
+def _spectral_radius(A: np.ndarray) -> np.ndarray:
+    """:math:`\\rho(A) = \\max_i |\\lambda_i(A)|` of symmetric ``A (..., m, m)``, batched; 0 for m = 0."""
+    if A.shape[-1] == 0:
+        return np.zeros(A.shape[:-2])
+    eigenvalues = np.linalg.eigvalsh(A)  # ascending
+    return np.maximum(-eigenvalues[..., 0], eigenvalues[..., -1])
+
+
+def _spectral_norm(B: np.ndarray) -> np.ndarray:
+    """The largest singular value :math:`\\|B\\|_2` of ``B (..., r, c)``, batched; 0 if empty."""
+    if 0 in B.shape[-2:]:
+        return np.zeros(B.shape[:-2])
+    return np.linalg.svd(B, compute_uv=False)[..., 0]
+
+
+def _entrywise(A: np.ndarray) -> np.ndarray:
+    """:math:`\\sum_{ij} |A_{ij}|` over the last two axes."""
+    return np.abs(A).sum(axis=(-2, -1))
 
 
 class UncertaintySet(ABC):
@@ -135,6 +174,26 @@ class UncertaintySet(ABC):
             raise ValueError(f"epsilon must be a finite number >= 0, got {epsilon!r}")
         return epsilon
 
+    def _check_hessian(self, H) -> np.ndarray:
+        H = as_finite_array("H", H)
+        m = self.size
+        if H.ndim < 3 or H.shape[-2:] != (m, m):
+            raise ValueError(f"H must have shape (..., rows, {m}, {m}) (one {m} x {m} Hessian per "
+                             f"row, m = {m} semi-axes of the {type(self).__name__}), "
+                             f"got {H.shape}")
+        return H
+
+    def _active_block(self, A: np.ndarray) -> np.ndarray:
+        """``A`` with the rows and columns of zero semi-axes set to 0 (σ_j plays no role there)."""
+        active = self.semi_axes > 0
+        if active.all():
+            return A
+        return np.where(active[:, None] & active[None, :], A, 0.0)
+
+    @property
+    def _active_count(self) -> int:
+        return int(np.count_nonzero(self.semi_axes > 0))
+
     # ------------------------------------------------------------------ interface
     @abstractmethod
     def radius(self, G, n=None) -> np.ndarray:
@@ -151,6 +210,79 @@ class UncertaintySet(ABC):
         -------
         array (..., rows) for ``n=None``, (...,) for one direction, (..., k) for a stack.
         """
+
+    def second_order_radius(self, H, n=None) -> np.ndarray:
+        r"""Bound on the second-order term :math:`\max_{\Delta\gamma} \tfrac12 |\Delta\gamma^T H_n \Delta\gamma|`.
+
+        A quantity :math:`y(\gamma + \Delta\gamma) = y + G\Delta\gamma + \tfrac12
+        [\Delta\gamma^T H_i \Delta\gamma]_i + \dots` deviates along :math:`n` by
+        :math:`n^T G\Delta\gamma` (bounded by :meth:`radius`) plus the second-order term
+        :math:`\tfrac12 \Delta\gamma^T H_n \Delta\gamma`, :math:`H_n = \sum_i n_i H_i`. With
+        :math:`\Delta\gamma = D\sigma` that term is :math:`\tfrac12 \sigma^T A \sigma`,
+        :math:`A = D H_n D`, whose value only depends on the symmetric part of ``A``, so
+
+        .. math::  \beta(n) = \tfrac12 \kappa\big(\tfrac12 (A + A^T)\big)
+                   \ge \max_{\|\sigma\| \le 1} \tfrac12 |\sigma^T D H_n D \sigma|
+
+        for any ``H`` (symmetric or not), with :math:`\kappa` the set's
+        :meth:`quadratic_bound`: exact for the :class:`Ellipsoid`, an upper bound for the
+        other sets. A zero semi-axis removes its row and column of :math:`H_n`.
+
+        Parameters
+        ----------
+        H : array (..., rows, m, m)
+            Hessians, ``H[..., i, :, :]`` :math:`= \partial^2 y_i / \partial\gamma^2` of row
+            ``i`` (leading axes broadcast), symmetric in the last two axes.
+        n : array (rows,) or (k, rows), optional
+            Direction(s); ``None`` gives one bound per row (:math:`n = e_i`).
+
+        Returns
+        -------
+        array (..., rows) for ``n=None``, (...,) for one direction, (..., k) for a stack.
+        """
+        H = self._check_hessian(H)
+        rows, m = H.shape[-3], self.size
+        single = False
+        if n is not None:
+            n = as_finite_array("n", n)
+            if n.ndim not in (1, 2) or n.shape[-1] != rows:
+                raise ValueError(f"n must have shape ({rows},) or (k, {rows}), got {n.shape}")
+            single = n.ndim == 1
+            # H_n = sum_i n_i H_i as one matrix product over the flattened Hessians
+            flat = H.reshape(H.shape[:-2] + (m * m,))
+            H = (np.atleast_2d(n) @ flat).reshape(H.shape[:-3] + (-1, m, m))
+        a = self.semi_axes
+        A = H * a[:, None] * a[None, :]
+        A = 0.5 * (A + np.swapaxes(A, -1, -2))
+        bound = 0.5 * self._quadratic_bound(self._active_block(A))
+        return bound[..., 0] if single else bound
+
+    def quadratic_bound(self, A) -> np.ndarray:
+        r"""An upper bound :math:`\kappa(A) \ge \max_{\|\sigma\| \le 1} |\sigma^T A \sigma|`
+        over the unit ball of the set's norm, in the normalised coordinates σ.
+
+        ``A (..., m, m)`` (leading axes broadcast) is symmetrised, :math:`(A + A^T)/2`
+        (the quadratic form only sees that part), and σ is 0 along zero semi-axes
+        (:math:`\Delta\gamma = D\sigma` does not see it there), so their rows and columns
+        of ``A`` do not count. Returns ``(...,)``; see each class for its bound.
+        """
+        A = as_finite_array("A", A)
+        m = self.size
+        if A.ndim < 2 or A.shape[-2:] != (m, m):
+            raise ValueError(f"A must have shape (..., {m}, {m}) (m = {m} semi-axes of the "
+                             f"{type(self).__name__}), got {A.shape}")
+        A = 0.5 * (A + np.swapaxes(A, -1, -2))
+        return self._quadratic_bound(self._active_block(A))
+
+    @abstractmethod
+    def _quadratic_bound(self, A: np.ndarray) -> np.ndarray:
+        """:meth:`quadratic_bound` for a checked, symmetric ``A`` that is 0 on zero semi-axes."""
+
+    @property
+    @abstractmethod
+    def euclidean_extent(self) -> float:
+        r"""The largest Euclidean length :math:`\max_{\|\sigma\| \le 1} \|\sigma\|_2` in the
+        unit ball, σ restricted to the non-zero semi-axes (0 if there is none)."""
 
     @abstractmethod
     def radius_casadi(self, G, n=None, epsilon: float = 0.0):
@@ -211,6 +343,9 @@ class Ellipsoid(UncertaintySet):
     :meth:`legacy_radius` is the reading of [11] (:func:`sensitube.legacy_tube_radius`).
     The right model for a correlated estimate (a covariance's confidence region, here
     axis-aligned) or when a smooth tube is wanted.
+
+    Second order, :meth:`quadratic_bound` is exact: :math:`\max_{\|\sigma\|_2 \le 1}
+    |\sigma^T A\sigma| = \rho(A)`, the spectral radius (Rayleigh quotient).
     """
 
     def __init__(self, semi_axes):
@@ -252,6 +387,19 @@ class Ellipsoid(UncertaintySet):
         length = np.linalg.norm(sigma, axis=-1, keepdims=True)
         return sigma / np.maximum(length, 1.0)
 
+    @property
+    def euclidean_extent(self) -> float:
+        """1, the unit ball's radius (0 if every semi-axis is 0)."""
+        return 1.0 if self._active_count else 0.0
+
+    def _quadratic_bound(self, A: np.ndarray) -> np.ndarray:
+        r"""Exact: :math:`\max_{\|\sigma\|_2 \le 1} |\sigma^T A \sigma| = \rho(A)`.
+
+        By the Rayleigh quotient :math:`\lambda_{min} \|\sigma\|^2 \le \sigma^T A\sigma \le
+        \lambda_{max} \|\sigma\|^2`, attained at the unit eigenvector of the eigenvalue of
+        largest magnitude. (Zero rows/columns of ``A`` add zero eigenvalues only.)"""
+        return _spectral_radius(A)
+
 
 class Box(UncertaintySet):
     r"""The hyperbox :math:`\{\Delta\gamma : |\Delta\gamma_j| \le a_j\}` (the :math:`\ell_\infty` ball).
@@ -261,6 +409,10 @@ class Box(UncertaintySet):
     The right model for independent intervals, e.g. datasheet tolerances. The radius is
     not differentiable where a term :math:`n^T G_j` crosses zero (the extreme vertex
     switches); :meth:`radius_casadi` with ``epsilon > 0`` smooths each term.
+
+    Second order, :meth:`quadratic_bound` is :math:`\min(\sum_{ij} |A_{ij}|,\ m\,\rho(A))`
+    (:math:`|\sigma_j| \le 1` and :math:`\|\sigma\|_2^2 \le m`, ``m`` non-zero half-widths),
+    exact for a rank-one :math:`A = s s^T`.
     """
 
     def __init__(self, half_widths):
@@ -303,6 +455,23 @@ class Box(UncertaintySet):
         """Clipping to ``[-1, 1]`` (exact for the cube)."""
         return np.clip(self._check_delta("sigma", sigma), -1.0, 1.0)
 
+    @property
+    def euclidean_extent(self) -> float:
+        """:math:`\\sqrt{m}`, the length of a vertex, ``m`` the number of non-zero half-widths."""
+        return math.sqrt(self._active_count)
+
+    def _quadratic_bound(self, A: np.ndarray) -> np.ndarray:
+        r""":math:`\min(\sum_{ij} |A_{ij}|,\ m\,\rho(A))` over the cube :math:`|\sigma_j| \le 1`.
+
+        Both bound :math:`|\sigma^T A \sigma|`: :math:`\le \sum_{ij} |A_{ij}||\sigma_i||\sigma_j|
+        \le \sum_{ij} |A_{ij}|`, and :math:`\le \rho(A)\|\sigma\|_2^2 \le m\,\rho(A)` with
+        ``m`` the non-zero half-widths (``A`` is 0 elsewhere). The first is exact when
+        :math:`A = s s^T` (at the vertex :math:`\mathrm{sign}(s)`), or more generally when
+        :math:`\mathrm{sign}(A_{ij}) = \mathrm{sign}(s_i s_j)`; the second when a vertex
+        is an eigenvector of the extreme eigenvalue. The exact maximum is NP-hard in
+        general (a MAX-CUT-like problem)."""
+        return np.minimum(_entrywise(A), self._active_count * _spectral_radius(A))
+
 
 def _as_exponent(p) -> float:
     try:
@@ -331,7 +500,9 @@ class Superquadric(UncertaintySet):
     :math:`q > 1` the radius is continuously differentiable wherever it is non-zero
     (its second derivative blows up where a term :math:`n^T G_j` vanishes, for p > 2),
     and :meth:`radius_casadi` with ``epsilon > 0`` is smooth everywhere: the smooth
-    planner constraint for a box-like set.
+    planner constraint for a box-like set. Second order, :meth:`quadratic_bound` is
+    :math:`\min(\sum_{ij} |A_{ij}|,\ m^{1-2/p}\rho(A))` (:math:`|\sigma_j| \le 1` and
+    Hölder, :math:`\|\sigma\|_2 \le m^{1/2-1/p}\|\sigma\|_p`).
 
     Samples use the construction of Barthe, Guédon, Mendelson and Naor, "A probabilistic
     approach to the geometry of the :math:`\ell_p^n`-ball", Ann. Probab. 33(2), 2005:
@@ -437,6 +608,24 @@ class Superquadric(UncertaintySet):
         projected[outside] = np.sign(sigma[outside]) * magnitudes(high)
         return projected
 
+    @property
+    def euclidean_extent(self) -> float:
+        r""":math:`m^{1/2 - 1/p}` (Hölder, attained at :math:`\sigma_j = \pm m^{-1/p}`), ``m`` the
+        number of non-zero semi-axes."""
+        m = self._active_count
+        return m ** (0.5 - 1.0 / self.p) if m else 0.0
+
+    def _quadratic_bound(self, A: np.ndarray) -> np.ndarray:
+        r""":math:`\min(\sum_{ij} |A_{ij}|,\ m^{1-2/p}\rho(A))` over :math:`\|\sigma\|_p \le 1`.
+
+        :math:`|\sigma_j| \le \|\sigma\|_p \le 1` gives the first term as for the
+        :class:`Box`; Hölder, :math:`\|\sigma\|_2 \le m^{1/2-1/p}\|\sigma\|_p`, gives
+        :math:`|\sigma^T A\sigma| \le \rho(A)\|\sigma\|_2^2 \le m^{1-2/p}\rho(A)`. For
+        ``p = 2`` this is the ellipsoid's exact :math:`\rho(A)`; it grows to the box's bound
+        as :math:`p \to \infty`."""
+        m = self._active_count
+        return np.minimum(_entrywise(A), m ** (1.0 - 2.0 / self.p) * _spectral_radius(A))
+
     def __repr__(self) -> str:
         return f"Superquadric({self.semi_axes.tolist()}, p={self.p:g})"
 
@@ -449,6 +638,9 @@ class ProductSet(UncertaintySet):
     add, :math:`\alpha(n) = \sum_b \alpha_b(n)` over the column blocks of ``G``; the
     extreme point and the samples are those of the blocks, stacked; the gauge is the
     largest block gauge, and the Euclidean projection is the blocks' projections.
+    Second order, :meth:`quadratic_bound` adds the blocks' bounds and bounds each coupling
+    :math:`2\sigma_b^T A_{bc}\sigma_c` by :math:`2\min(\|A_{bc}\|_2 e_b e_c,\ \sum_{ij}
+    |(A_{bc})_{ij}|)`, :math:`e_b` the block's :attr:`euclidean_extent`.
     """
 
     def __init__(self, *parts: UncertaintySet):
@@ -496,6 +688,33 @@ class ProductSet(UncertaintySet):
         sigma = self._check_delta("sigma", sigma)
         return np.concatenate([part.project_normalised(sigma[..., block])
                                for part, block in self._blocks()], axis=-1)
+
+    @property
+    def euclidean_extent(self) -> float:
+        r""":math:`(\sum_b e_b^2)^{1/2}`: the blocks reach their extents :math:`e_b` independently."""
+        return math.sqrt(sum(part.euclidean_extent**2 for part in self.parts))
+
+    def _quadratic_bound(self, A: np.ndarray) -> np.ndarray:
+        r"""The blocks' bounds plus their coupling:
+        :math:`\sum_b \kappa_b(A_{bb}) + 2\sum_{b<c} \min(\|A_{bc}\|_2 e_b e_c,\
+        \sum_{ij} |(A_{bc})_{ij}|)`.
+
+        :math:`\sigma^T A\sigma = \sum_b \sigma_b^T A_{bb}\sigma_b + 2\sum_{b<c}
+        \sigma_b^T A_{bc} \sigma_c` with each :math:`\sigma_b` free in its own ball:
+        :math:`|\sigma_b^T A_{bb}\sigma_b| \le \kappa_b(A_{bb})` (the block's
+        :meth:`quadratic_bound`), and :math:`|\sigma_b^T A_{bc}\sigma_c|` is at most
+        :math:`\|A_{bc}\|_2 \|\sigma_b\|_2 \|\sigma_c\|_2 \le \|A_{bc}\|_2 e_b e_c`
+        (:attr:`euclidean_extent`), and at most :math:`\sum_{ij} |(A_{bc})_{ij}|` as every
+        block's ball lies in the cube :math:`|\sigma_j| \le 1`."""
+        blocks = self._blocks()
+        total = sum(part._quadratic_bound(A[..., block, block]) for part, block in blocks)
+        for index, (part, block) in enumerate(blocks):
+            for other, other_block in blocks[index + 1:]:
+                coupling = A[..., block, other_block]
+                extents = part.euclidean_extent * other.euclidean_extent
+                total = total + 2.0 * np.minimum(_spectral_norm(coupling) * extents,
+                                                 _entrywise(coupling))
+        return total
 
     def __repr__(self) -> str:
         return f"ProductSet({', '.join(map(repr, self.parts))})"

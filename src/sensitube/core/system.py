@@ -85,6 +85,7 @@ from ._checks import (
     as_vector,
     check_names,
 )
+from .second_order import VariationalLoop
 from .trajectory import Trajectory
 from .uncertainty import Uncertainty
 
@@ -205,6 +206,13 @@ def _grouped_runs(batch: int, lanes: int) -> int:
     one at a time (the results are the same either way)."""
     whole, rest = divmod(batch, lanes)
     return batch if rest > _BATCHED_RUN_COST * lanes else whole * lanes
+
+
+def _order(order) -> int:
+    """The order of the sensitivities or tubes asked for: 1 or 2 (a ValueError otherwise)."""
+    if isinstance(order, bool) or order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order!r}")
+    return int(order)
 
 
 def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -347,6 +355,12 @@ class ClosedLoopSystem:
                                        ["x", "r", "p", "p_n"], ["xdot"])
         #: ``h(x, r, p_n) -> u``: the control law.
         self.control_law = ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"], ["u"])
+        u_in = kind.sym("u", self.n_u)
+        #: ``f(q, u, p) -> dq/dt``: the robot alone (eq. 1), for the variational loop of
+        #: the second-order sensitivities (:mod:`sensitube.core.second_order`).
+        self.plant = ca.Function("plant", [q, u_in, p],
+                                 [_column("dynamics", _call(dynamics, q, u_in, p), self.n_q, kind)],
+                                 ["q", "u", "p"], ["qdot"])
         self._kind = kind
 
     def _size_error(self, dynamics, control, controller_dynamics, error: Exception):
@@ -471,7 +485,7 @@ class ClosedLoopSystem:
     _TRANSIENT = ("step_function", "sensitivity_step_function", "input_function",
                   "_control_jacobian", "_variational", "_program", "_simulation_kernel",
                   "_sensitivity_kernels", "_batch_tube_kernels", "_seeds", "_tube_layouts",
-                  "_kernel_error")
+                  "_kernel_error", "_variational_loops", "_tangent_propagations")
 
     def __getstate__(self):
         """Picklable (for dask): sizes, names and the traced ``closed_loop`` and
@@ -668,7 +682,7 @@ class ClosedLoopSystem:
         return indices
 
     def propagate(self, q0, p, reference, dt: float, n_steps: int, *, parameters=None,
-                  initial_states=None, threads: int | None = None):
+                  initial_states=None, threads: int | None = None, order: int = 1):
         """Integrate the nominal closed loop and all its sensitivities (eqs. 5, 8-12).
 
         Parameters
@@ -693,12 +707,23 @@ class ClosedLoopSystem:
             ``initial_states=bounds_q0 > 0`` make a tube computation cheaper.
         threads : int, optional, keyword-only
             Threads for a batch (default ``SENSITUBE_THREADS``, else the CPU count).
+        order : {1, 2}, keyword-only
+            ``1`` (default): the first-order sensitivities. ``2``: also the second-order
+            ones, exact for the RK4 scheme, through the variational loop of
+            :mod:`sensitube.core.second_order` (the same kernels or CasADi fallback); its
+            cost is that of a first-order propagation of a loop with ``1 + m`` times the
+            states, ``m`` the tracked columns, so select them with ``parameters`` and
+            ``initial_states``.
 
         Returns
         -------
         Trajectory, or a list of B of them for a batch
             With ``Pi (N+1, n_q, n_p)``, ``Psi (N+1, n_q, n_q)``, ``Theta (N+1, n_u, n_p)``,
             ``Phi (N+1, n_u, n_q)``, ``Pi_xi``, ``Psi_xi``; ``Pi(0) = 0``, ``Psi(0) = I``.
+            With ``order=2`` also ``state_hessian (N+1, n_q, m, m)`` (d2q/dgamma2 over
+            the ``m`` tracked columns of gamma = (p, q0), their indices
+            ``hessian_columns``), ``xi_hessian`` and ``input_hessian`` (d2u/dgamma2),
+            symmetric (see :class:`Trajectory`).
             A batch (any of ``q0``, ``p``, ``reference`` batched; the others shared) runs
             its trajectories in one call over threads, each bitwise the trajectory of
             the unbatched call.
@@ -709,22 +734,30 @@ class ClosedLoopSystem:
             When the state, the input or a tracked sensitivity becomes non-finite; it
             names the step and which of them (and, for a batch, the first such sample).
         """
+        order = _order(order)
         dt, n_steps = self._check_horizon(dt, n_steps)
         Q0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps)
         columns_p = self._selection("parameters", parameters, self.n_p)
         columns_q = self._selection("initial_states", initial_states, self.n_q)
-        kernel = self._kernel_for(columns_p, columns_q)
+        if order == 2:
+            loop = self._variational_loop(columns_p, columns_q)
+            kernel = loop.closed_loop._kernel_for(columns_p, columns_q)
 
-        def one(b):
-            return self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
-                                       columns_p, columns_q)
+            def one(b):
+                return self._propagate_second_order(loop, Q0[b], P[b], stages[b], dt, n_steps)
+        else:
+            kernel = self._kernel_for(columns_p, columns_q)
+
+            def one(b):
+                return self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                                           columns_p, columns_q)
 
         results = self._over_batch(one, Q0.shape[0], threads if kernel is not None else 1,
                                    batched)
         return results if batched else results[0]
 
     def tubes(self, q0, p, reference, dt: float, n_steps: int, uncertainty, *,
-              threads: int | None = None) -> "Tubes":
+              threads: int | None = None, order: int = 1) -> "Tubes":
         r"""The nominal closed loop and its state and input tubes, without storing a
         sensitivity: ``Uncertainty.state_tubes`` and ``input_tubes`` of :meth:`propagate`.
 
@@ -748,6 +781,10 @@ class ClosedLoopSystem:
         so the batch is bitwise its runs one at a time whatever its size, order or
         threads.
 
+        With ``order=2`` the tubes are second order (``Uncertainty.state_tubes(...,
+        order=2)``): each run is propagated with ``order=2`` over the columns with
+        non-zero bounds and reduced by the set's radius and second-order bound.
+
         Parameters
         ----------
         q0, p, reference, dt, n_steps, threads
@@ -755,6 +792,8 @@ class ClosedLoopSystem:
         uncertainty : Uncertainty
             The bounds and the set of :math:`\gamma = (p, q_0)`; only the columns with
             non-zero bounds are propagated.
+        order : {1, 2}, keyword-only
+            First-order tubes (default) or second-order ones.
 
         Returns
         -------
@@ -775,11 +814,16 @@ class ClosedLoopSystem:
             raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and "
                              f"{uncertainty.n_q} initial-state bounds, but the system has "
                              f"n_p = {self.n_p} and n_q = {self.n_q}")
+        order = _order(order)
         dt, n_steps = self._check_horizon(dt, n_steps)
         Q0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps)
         columns_p, columns_q, seeds = self._tube_columns(uncertainty)
-        plan = _kernel_tube_plan(uncertainty)
-        kernel = self._kernel_for(columns_p, columns_q)
+        plan = _kernel_tube_plan(uncertainty) if order == 1 else None
+        if order == 2:
+            loop = self._variational_loop(columns_p, columns_q)
+            kernel = loop.closed_loop._kernel_for(columns_p, columns_q)
+        else:
+            kernel = self._kernel_for(columns_p, columns_q)
         batch, steps, n_q, n_u = Q0.shape[0], n_steps + 1, self.n_q, self.n_u
         X = np.empty((batch, steps, self.n_x))
         U = np.empty((batch, steps, n_u))
@@ -787,12 +831,16 @@ class ClosedLoopSystem:
         state, inputs = radii[..., :n_q], radii[..., n_q:]
 
         def through_propagate(b):
-            trajectory = self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
-                                             columns_p, columns_q)
+            if order == 2:
+                trajectory = self._propagate_second_order(loop, Q0[b], P[b], stages[b], dt,
+                                                          n_steps)
+            else:
+                trajectory = self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                                                 columns_p, columns_q)
             X[b] = np.concatenate([trajectory.q, trajectory.xi], axis=1)
             U[b] = trajectory.u
-            state[b] = uncertainty.state_tubes(trajectory)
-            inputs[b] = uncertainty.input_tubes(trajectory)
+            state[b] = uncertainty.state_tubes(trajectory, order=order)
+            inputs[b] = uncertainty.input_tubes(trajectory, order=order)
 
         if kernel is None or plan is None:
             self._over_batch(through_propagate, batch, threads if kernel is not None else 1,
@@ -946,6 +994,109 @@ class ClosedLoopSystem:
             state_names=self.state_names, input_names=self.input_names,
             parameter_names=self.parameter_names, reference_stages=stages, **fields,
         )
+
+    def _variational_loop(self, columns_p, columns_q):
+        """The :class:`~sensitube.core.second_order.VariationalLoop` of these tracked
+        columns, with its own :class:`ClosedLoopSystem` as ``closed_loop`` (kept per
+        layout; its kernels are built and cached like any system's)."""
+        loops = self.__dict__.setdefault("_variational_loops", {})
+        key = (columns_p.tobytes(), columns_q.tobytes())
+        if key not in loops:
+            with _KERNEL_LOCK:
+                if key not in loops:
+                    loop = VariationalLoop(self, columns_p, columns_q)
+                    loop.closed_loop = ClosedLoopSystem(
+                        loop.dynamics, loop.control, loop.n_q, loop.n_u, self.n_p, self.n_r,
+                        controller_dynamics=loop.controller_dynamics if self.n_xi else None,
+                        n_xi=loop.n_xi, compile=self.compile)
+                    loops[key] = loop
+        return loops[key]
+
+    def _propagate_second_order(self, loop, q0, p, stages, dt, n_steps) -> Trajectory:
+        """One run of ``propagate(order=2)``: the variational loop's nominal and its
+        tracked columns, unpacked (:meth:`VariationalLoop.unpack`)."""
+        p = np.ascontiguousarray(p)
+        columns = loop.closed_loop._propagate_columns(
+            loop.initial_state(q0), p, stages, dt, n_steps, loop.columns_p, loop.columns_q)
+        return Trajectory(
+            t=dt * np.arange(n_steps + 1), p=p, p_controller=p,
+            state_names=self.state_names, input_names=self.input_names,
+            parameter_names=self.parameter_names, reference_stages=stages,
+            **loop.unpack(*columns),
+        )
+
+    def _propagate_columns(self, q0, p, stages, dt, n_steps, columns_p, columns_q):
+        """The nominal ``X (N+1, n_x)``, ``U (N+1, n_u)`` and the tracked sensitivity
+        columns alone, in their order (parameters, then initial states), ``dX (N+1, n_x,
+        c)`` and ``dU (N+1, n_u, c)``: through the kernels, or CasADi's forward mode."""
+        x0 = np.concatenate([q0, np.zeros(self.n_xi)])
+        p = np.ascontiguousarray(p, dtype=float)
+        kernel = self._kernel_for(columns_p, columns_q)
+        seeds = self._seeds_for(columns_p, columns_q)
+        if kernel is not None:
+            steps, c = n_steps + 1, seeds.columns
+            X, U = np.empty((steps, self.n_x)), np.empty((steps, self.n_u))
+            dX, dU = np.empty((steps, self.n_x, c)), np.empty((steps, self.n_u, c))
+            bad = kernel.run_columns(x0, stages, p, dt, n_steps, seeds, X, U, dX, dU)
+            if bad == -2:
+                raise MemoryError("propagate: the kernel could not allocate its work space")
+            if bad >= 0:  # rows up to the bad step are written: name what went wrong there
+                self._check_divergence({"state": X[None, : bad + 1],
+                                        "state sensitivity": dX[None, : bad + 1],
+                                        "input": U[None, : bad + 1],
+                                        "input sensitivity": dU[None, : bad + 1]}, dt)
+                raise DivergenceError(bad, bad * dt)
+            return X, U, dX, dU
+        propagation = self._tangent_propagation(n_steps, seeds.columns)
+        with np.errstate(invalid="ignore", over="ignore"):
+            X, U, dX, dU = (np.array(value) for value in propagation(
+                x0, seeds.S0, seeds.pseed, stages.T, p, dt))
+        c = seeds.columns
+        X = np.vstack([x0, X.T])
+        dX = np.concatenate([seeds.S0[None], dX.reshape(self.n_x, n_steps, c).transpose(1, 0, 2)])
+        U, dU = U.T, dU.reshape(self.n_u, n_steps + 1, c).transpose(1, 0, 2)
+        self._check_divergence({"state": X[None], "state sensitivity": dX[None],
+                                "input": U[None], "input sensitivity": dU[None]}, dt)
+        return X, U, dX, dU
+
+    def _tangent_propagation(self, n_steps: int, columns: int) -> ca.Function:
+        """``(x0, S0, Pseed, RR, p, dt) -> (X, U, dX, dU)``: the CasADi evaluation of
+        :meth:`_propagate_columns`, RK4 of the closed loop and of ``columns`` tangents
+        ``dS/dt = F_x S + F_p Pseed`` (forward mode), the inputs and ``h_x S`` on the grid."""
+        cache = self.__dict__.setdefault("_tangent_propagations", {})
+        key = (n_steps, columns)
+        if key in cache:
+            return cache[key]
+        kind = self._kind
+        x, r, p, p_n = self._symbols()
+        S, Pseed = kind.sym("S", self.n_x, columns), kind.sym("Pseed", self.n_p, columns)
+        rhs = self.closed_loop(x, r, p, p_n)  # only the plant's parameters are differentiated
+        dS = ca.jtimes(rhs, x, S)
+        if self.n_p:
+            dS = dS + ca.jtimes(rhs, p, Pseed)
+        tangents = ca.Function("tangents", [x, S, Pseed, r, p, p_n], [rhs, dS])
+        rr, refs, p_s, _, dt = self._stage_symbols()
+        x_s, S_s = kind.sym("x", self.n_x), kind.sym("S", self.n_x, columns)
+        P_s = kind.sym("Pseed", self.n_p, columns)
+        x_next, S_next = self._rk4(lambda state, ref: list(tangents(state[0], state[1], P_s,
+                                                                    ref, p_s, p_s)),
+                                   [x_s, S_s], refs, dt)
+        step = self._finish(ca.Function("rk4_tangent_step", [x_s, S_s, P_s, rr, p_s, dt],
+                                        [x_next, S_next]))
+        u = self.control_law(x, r, p)
+        law = self._finish(ca.Function("law_tangents", [x, S, r, p], [u, ca.jtimes(u, x, S)]))
+        steps = step.mapaccum("tangent_steps", n_steps, [0, 1], [0, 1])
+        x0, S0 = ca.MX.sym("x0", self.n_x), ca.MX.sym("S0", self.n_x, columns)
+        seed, RR = ca.MX.sym("Pseed", self.n_p, columns), ca.MX.sym("RR", 3 * self.n_r, n_steps)
+        p_m, dt_m = ca.MX.sym("p", self.n_p), ca.MX.sym("dt")
+        X, dX = steps(x0, S0, seed, RR, p_m, dt_m)
+        grid_x = ca.horzcat(x0, X)
+        grid_S = ca.horzcat(S0, dX)
+        grid_r = ca.horzcat(RR[: self.n_r, :], RR[2 * self.n_r :, -1])
+        U, dU = law.map(n_steps + 1)(grid_x, grid_S, grid_r, p_m)
+        cache[key] = ca.Function("tangent_propagation", [x0, S0, seed, RR, p_m, dt_m],
+                                 [X, U, dX, dU])
+        return cache[key]
 
     def _propagate_kernel(self, kernel, x0, p, stages, dt, n_steps, columns_p,
                           columns_q) -> dict:

@@ -16,7 +16,7 @@ __all__ = ["Trajectory", "OutputSensitivity", "output_sensitivity"]
 
 @dataclass(frozen=True)
 class Trajectory:
-    """The closed loop along a grid ``t (N+1,)``, with optional sensitivities.
+    r"""The closed loop along a grid ``t (N+1,)``, with optional sensitivities.
 
     Attributes
     ----------
@@ -28,6 +28,13 @@ class Trajectory:
     Theta, Phi : ``du/dp (N+1, n_u, n_p)`` (eq. 5) and ``du/dq0 (N+1, n_u, n_q)`` (eq. 9).
     Pi_xi, Psi_xi : the controller-state sensitivities (eqs. 5 and 11).
         The sensitivities are ``None`` for trajectories from ``simulate``.
+    state_hessian, xi_hessian, input_hessian : second-order sensitivities
+        :math:`\partial^2 q/\partial\gamma_a\partial\gamma_b` ``(N+1, n_q, m, m)``, likewise
+        for :math:`\xi` and :math:`u`, over the ``m`` tracked columns of
+        :math:`\gamma = (p, q_0)` whose indices are ``hessian_columns (m,)`` (parameters
+        ``0 .. n_p-1``, then initial states); symmetric in the last two axes; memory
+        :math:`O(n_x m^2)` per step. Set by ``propagate(..., order=2)``, else ``None``.
+        :meth:`hessian` expands a block to all of γ.
     reference_stages : ``(N, 3 n_r)`` stage references the trajectory was propagated
         with (see ``ClosedLoopSystem.reference_stages``; set by ``propagate``), which
         the per-step linearisation of :mod:`sensitube.core.signals` needs.
@@ -45,6 +52,10 @@ class Trajectory:
     Phi: np.ndarray | None = None
     Pi_xi: np.ndarray | None = None
     Psi_xi: np.ndarray | None = None
+    state_hessian: np.ndarray | None = None
+    xi_hessian: np.ndarray | None = None
+    input_hessian: np.ndarray | None = None
+    hessian_columns: np.ndarray | None = None
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
     parameter_names: tuple[str, ...] = ()
@@ -63,6 +74,33 @@ class Trajectory:
     def has_sensitivities(self) -> bool:
         return self.Pi is not None
 
+    @property
+    def order(self) -> int:
+        """The order of the sensitivities it carries: 0 (``simulate``), 1 or 2."""
+        if not self.has_sensitivities:
+            return 0
+        return 2 if self.state_hessian is not None else 1
+
+    def hessian(self, name: str = "state") -> np.ndarray:
+        """The second-order sensitivities ``name`` (``"state"``, ``"xi"`` or ``"input"``)
+        over all of γ, ``(N+1, rows, n_gamma, n_gamma)``, zero in the untracked columns."""
+        self.require_second_order("Trajectory.hessian")
+        compact = {"state": self.state_hessian, "xi": self.xi_hessian,
+                   "input": self.input_hessian}[name]
+        n_gamma = self.Pi.shape[-1] + self.Psi.shape[-1]
+        full = np.zeros(compact.shape[:2] + (n_gamma, n_gamma))
+        columns = self.hessian_columns
+        full[:, :, columns[:, None], columns[None, :]] = compact
+        return full
+
+    def require_second_order(self, purpose: str) -> None:
+        """A ValueError unless the trajectory carries second-order sensitivities."""
+        self.require_sensitivities(purpose)
+        if self.state_hessian is None:
+            raise ValueError(
+                f"{purpose} with order=2 needs a trajectory with second-order sensitivities: "
+                "use system.propagate(..., order=2)")
+
     def require_sensitivities(self, purpose: str) -> None:
         if not self.has_sensitivities:
             raise ValueError(
@@ -77,23 +115,62 @@ class OutputSensitivity:
 
     ``Pi_y = df_y/dq Pi + df_y/dp`` (eq. 6) and ``Psi_y = df_y/dq Psi`` (eq. 27 with
     Γ = [Π Ψ]); shapes ``y (N+1, n_y)``, ``Pi_y (N+1, n_y, n_p)``, ``Psi_y (N+1, n_y, n_q)``.
+    On a trajectory of ``propagate(..., order=2)`` also ``hessian (N+1, n_y, m, m)``,
+    :math:`\partial^2 y/\partial\gamma_a\partial\gamma_b` over the trajectory's
+    ``hessian_columns`` (the chain rule twice: :math:`f_{y,q} \partial^2 q/\partial\gamma^2
+    + Z^T f_{y,zz} Z` with :math:`z = (q, p)`, :math:`Z = \partial z/\partial\gamma`).
     """
 
     y: np.ndarray
     Pi_y: np.ndarray | None
     Psi_y: np.ndarray | None
+    hessian: np.ndarray | None = None
+    hessian_columns: np.ndarray | None = None
 
 
-def output_function(output: Callable, n_q: int, n_p: int) -> ca.Function:
-    """``(q, p) -> (y, dy/dq, dy/dp)`` from a CasADi-traceable ``output(q, p)``."""
+def _output_expression(output: Callable, n_q: int, n_p: int):
     q, p = ca.SX.sym("q", n_q), ca.SX.sym("p", n_p)
     y = output(q, p)
     if isinstance(y, (list, tuple)):
         y = ca.vertcat(*y)
     if not isinstance(y, (ca.SX, ca.DM)):
         raise TypeError(f"output must return a CasADi column vector, got {type(y).__name__}")
-    y = ca.vec(ca.SX(y))
+    return q, p, ca.vec(ca.SX(y))
+
+
+def output_function(output: Callable, n_q: int, n_p: int) -> ca.Function:
+    """``(q, p) -> (y, dy/dq, dy/dp)`` from a CasADi-traceable ``output(q, p)``."""
+    q, p, y = _output_expression(output, n_q, n_p)
     return ca.Function("output", [q, p], [y, ca.jacobian(y, q), ca.jacobian(y, p)])
+
+
+def _output_second_derivatives(output: Callable, n_q: int, n_p: int) -> ca.Function:
+    """``(q, p) -> d/dz vec(dy/dz)`` ``(n_y (n_q + n_p), n_q + n_p)``, ``z = (q, p)``."""
+    q, p, y = _output_expression(output, n_q, n_p)
+    z = ca.vertcat(q, p)
+    return ca.Function("output_hessian", [q, p], [ca.jacobian(ca.vec(ca.jacobian(y, z).T), z)])
+
+
+def _second_order_output(trajectory: Trajectory, output: Callable, dy_dq: np.ndarray,
+                         n_y: int) -> np.ndarray:
+    r""":math:`\partial^2 y/\partial\gamma^2 = f_{y,q}\,\partial^2 q/\partial\gamma^2 +
+    Z^T f_{y,zz} Z` ``(N+1, n_y, m, m)`` over ``trajectory.hessian_columns``."""
+    q = np.asarray(trajectory.q)
+    steps, n_q = q.shape
+    n_p = np.asarray(trajectory.p).shape[-1]
+    columns = trajectory.hessian_columns
+    # Z = dz/dgamma over the tracked columns: (dq/dgamma; dp/dgamma).
+    Z = np.zeros((steps, n_q + n_p, columns.size))
+    Z[:, :n_q] = np.concatenate([trajectory.Pi, trajectory.Psi], axis=-1)[..., columns]
+    parameters = np.flatnonzero(columns < n_p)
+    Z[:, n_q + columns[parameters], parameters] = 1.0
+    second = _output_second_derivatives(output, n_q, n_p).map(steps)
+    P = np.broadcast_to(np.asarray(trajectory.p), (steps, n_p))
+    F = np.array(second(q.T, P.T)).reshape(n_y, n_q + n_p, steps, n_q + n_p)
+    F = F.transpose(2, 0, 1, 3)  # (N+1, n_y, z, z)
+    hessian = np.einsum("kza,kizw,kwb->kiab", Z, F, Z, optimize=True)
+    hessian += np.einsum("kiq,kqab->kiab", dy_dq, trajectory.state_hessian, optimize=True)
+    return 0.5 * (hessian + hessian.transpose(0, 1, 3, 2))
 
 
 def output_sensitivity(trajectory: Trajectory, output: Callable) -> OutputSensitivity:
@@ -122,8 +199,11 @@ def output_sensitivity(trajectory: Trajectory, output: Callable) -> OutputSensit
         return OutputSensitivity(y.reshape(lead + (n_y,)), None, None)
     dy_dq = np.array(dy_dq).reshape(n_y, count, n_q).transpose(1, 0, 2)
     dy_dp = np.array(dy_dp).reshape(n_y, count, n_p).transpose(1, 0, 2)
+    second = trajectory.state_hessian is not None
     return OutputSensitivity(
         y=y,
         Pi_y=dy_dq @ trajectory.Pi + dy_dp,
         Psi_y=dy_dq @ trajectory.Psi,
+        hessian=_second_order_output(trajectory, output, dy_dq, n_y) if second else None,
+        hessian_columns=trajectory.hessian_columns if second else None,
     )

@@ -38,6 +38,21 @@ def _set_kind(name: str, kind) -> str:
     return kind
 
 
+def _order(order) -> int:
+    if isinstance(order, bool) or order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order!r}")
+    return int(order)
+
+
+def _second_order(order, trajectory: Trajectory, method: str, field: str):
+    """``None`` for ``order=1``; for ``order=2`` the ``(H, columns)`` of ``trajectory``
+    (a ValueError that says how to get them when it has none)."""
+    if _order(order) == 1:
+        return None
+    trajectory.require_second_order(f"Uncertainty.{method}")
+    return getattr(trajectory, field), trajectory.hessian_columns
+
+
 def _read_only_copy(array: np.ndarray) -> np.ndarray:
     copy = np.array(array, dtype=float)
     copy.setflags(write=False)
@@ -133,21 +148,24 @@ class Uncertainty:
         for name in ("parameter_bounds", "initial_state_bounds"):
             self.__dict__[name] = _read_only_copy(self.__dict__[name])
 
-    def _make_set(self, full: bool):
+    def _kind_set(self, kind: str, semi_axes: np.ndarray):
+        if kind == "ellipsoid":
+            return Ellipsoid(semi_axes)
+        if kind == "box":
+            return Box(semi_axes)
+        return Superquadric(semi_axes, self.p)
 
-        def make(kind: str, semi_axes: np.ndarray):
-            if kind == "ellipsoid":
-                return Ellipsoid(semi_axes)
-            if kind == "box":
-                return Box(semi_axes)
-            return Superquadric(semi_axes, self.p)
-
+    def _make_set(self, full: bool, columns: np.ndarray | None = None):
+        """:attr:`uncertainty_set` (``full``) or :attr:`tube_set`, or that set over the
+        columns ``columns`` of γ alone (sorted, parameters first)."""
+        semi_axes = self.semi_axes if columns is None else self.semi_axes[columns]
+        parameters = self.n_p if columns is None else int(np.count_nonzero(columns < self.n_p))
         if not full and not self.include_initial_state:
-            return make(self.set, self.parameter_bounds)
+            return self._kind_set(self.set, semi_axes[:parameters])
         if self.initial_state_set is None:
-            return make(self.set, self.semi_axes)
-        return ProductSet(make(self.set, self.parameter_bounds),
-                          make(self.initial_state_set, self.initial_state_bounds))
+            return self._kind_set(self.set, semi_axes)
+        return ProductSet(self._kind_set(self.set, semi_axes[:parameters]),
+                          self._kind_set(self.initial_state_set, semi_axes[parameters:]))
 
     @property
     def n_p(self) -> int:
@@ -199,13 +217,21 @@ class Uncertainty:
         return np.concatenate([d_p, d_q0], axis=-1) if self.include_initial_state else d_p
 
     def _tubes(self, G: np.ndarray, directions, radius: Radius | None,
-               signal_radius: Callable[[], np.ndarray] | None = None) -> np.ndarray:
+               signal_radius: Callable[[], np.ndarray] | None = None,
+               second_order: tuple | None = None) -> np.ndarray:
         """Every tube of this class: the support function of :attr:`tube_set` mapped by
         the sensitivities ``G`` of the constant quantities (or an explicit ellipsoid
-        ``radius`` formula of ``(G, W, n)``), plus ``signal_radius()``, the bounded
-        signals' radius of the same rows, when :attr:`signals` is set."""
+        ``radius`` formula of ``(G, W, n)``), plus, for ``second_order = (H, columns)``,
+        the set's bound on the second-order term (:meth:`_second_order_radius`), plus
+        ``signal_radius()``, the bounded signals' radius of the same rows, when
+        :attr:`signals` is set."""
+        if second_order is not None and radius is not None:
+            raise ValueError("radius= takes a first-order formula; with order=2 leave it out "
+                             "(the set's own radius is used)")
         if radius is None:
             constant = self.tube_set.radius(G, directions)
+            if second_order is not None:
+                constant = constant + self._second_order_radius(*second_order, directions)
         elif self.set != "ellipsoid" or self.initial_state_set is not None:
             raise ValueError(f"radius= takes a formula of the ellipsoid's W, but set = "
                              f"{self.set!r}: leave radius out to use the set's own radius")
@@ -214,6 +240,29 @@ class Uncertainty:
         if self.signals is None:
             return constant
         return constant + signal_radius()
+
+    def _second_order_radius(self, H: np.ndarray, columns: np.ndarray, directions) -> np.ndarray:
+        r"""The bound on the second-order term of the tubes,
+        :math:`\tfrac12 \max_{\Delta\gamma} |\Delta\gamma^T H_n \Delta\gamma|` over
+        :attr:`tube_set` (:meth:`UncertaintySet.second_order_radius`), from the
+        second-order sensitivities ``H (..., rows, m, m)`` over the γ columns
+        ``columns (m,)`` (those of the trajectory); a ValueError when a quantity with a
+        non-zero bound in the tubes has no second-order sensitivity."""
+        bounded = np.flatnonzero(self.semi_axes > 0)
+        if not self.include_initial_state:
+            keep = columns < self.n_p
+            columns, H = columns[keep], H[..., keep, :][..., keep]
+            bounded = bounded[bounded < self.n_p]
+        missing = np.setdiff1d(bounded, columns)
+        if missing.size:
+            raise ValueError(
+                f"the trajectory's second-order sensitivities leave out the γ columns "
+                f"{missing.tolist()}, which have non-zero bounds: propagate with order=2 and "
+                f"parameters=, initial_states= covering them (e.g. parameter_bounds > 0)")
+        order = np.argsort(columns, kind="stable")
+        if np.any(order != np.arange(columns.size)):
+            columns, H = columns[order], H[..., order, :][..., order]
+        return self._make_set(False, columns).second_order_radius(H, directions)
 
     def _require_system(self, system, method: str):
         if self.signals is not None and system is None:
@@ -231,8 +280,13 @@ class Uncertainty:
         return self._join(trajectory.Theta, trajectory.Phi)
 
     def state_tubes(self, trajectory: Trajectory, directions=None,
-                    radius: Radius | None = None, *, system=None) -> np.ndarray:
+                    radius: Radius | None = None, *, system=None, order: int = 1) -> np.ndarray:
         """State tube radii ``(N+1, n_q)`` (eq. 18), or along ``directions``.
+
+        ``order=2`` adds to the first-order radius the set's bound on the second-order
+        term, :math:`\\tfrac12\\max|\\Delta\\gamma^T H_n \\Delta\\gamma|` with
+        :math:`H_n = \\sum_i n_i\\,\\partial^2 q_i/\\partial\\gamma^2` (docs/second_order.md);
+        it needs a trajectory of ``propagate(..., order=2)`` (a ValueError says so).
 
         By default the radius of :attr:`tube_set` (eq. 17 for the ellipsoid). For the
         ellipsoid, ``radius`` may pick another formula of ``(G, W, n)``:
@@ -243,8 +297,10 @@ class Uncertainty:
         directions at every time (result ``(N+1, D)``).
         """
         self._require_system(system, "state_tubes")
+        second = _second_order(order, trajectory, "state_tubes", "state_hessian")
         return self._tubes(self.gamma(trajectory), directions, radius,
-                           lambda: self._signal_state_radius(system, trajectory, directions))
+                           lambda: self._signal_state_radius(system, trajectory, directions),
+                           second)
 
     def _signal_state_radius(self, system, trajectory: Trajectory, directions) -> np.ndarray:
         if directions is None:
@@ -257,17 +313,23 @@ class Uncertainty:
         return self.signals.radius(system, trajectory, C)
 
     def input_tubes(self, trajectory: Trajectory, radius: Radius | None = None, *,
-                    system=None) -> np.ndarray:
+                    system=None, order: int = 1) -> np.ndarray:
         """Input tube radii ``(N+1, n_u)`` from :math:`[\\Theta\\ \\Phi]`, plus
-        :meth:`BoundedSignal.input_radius` with :attr:`signals` (``system`` required)."""
+        :meth:`BoundedSignal.input_radius` with :attr:`signals` (``system`` required);
+        ``order=2`` as in :meth:`state_tubes`, with :math:`\\partial^2 u/\\partial\\gamma^2`."""
         self._require_system(system, "input_tubes")
+        second = _second_order(order, trajectory, "input_tubes", "input_hessian")
         return self._tubes(self.input_gamma(trajectory), None, radius,
-                           lambda: self.signals.input_radius(system, trajectory))
+                           lambda: self.signals.input_radius(system, trajectory), second)
 
     def output_tubes(self, output: OutputSensitivity, radius: Radius | None = None, *,
                      system=None, trajectory: Trajectory | None = None,
-                     output_function: Callable | None = None) -> np.ndarray:
+                     output_function: Callable | None = None, order: int = 1) -> np.ndarray:
         """Output tube radii ``(N+1, n_y)`` from :math:`[\\Pi_y\\ \\Psi_y]` (eqs. 6, 27).
+
+        ``order=2`` as in :meth:`state_tubes`, with the output's second-order
+        sensitivities (``output.hessian``, from :func:`~sensitube.output_sensitivity` of a
+        trajectory of ``propagate(..., order=2)``).
 
         With :attr:`signals`, :meth:`BoundedSignal.output_radius` is added; it needs
         ``system``, the ``trajectory`` the output was evaluated on and the traceable
@@ -279,9 +341,16 @@ class Uncertainty:
         if self.signals is not None and (trajectory is None or output_function is None):
             raise ValueError("Uncertainty.output_tubes: trajectory and output_function must "
                              "be given when signals are set")
+        second = None
+        if _order(order) == 2:
+            if output.hessian is None:
+                raise ValueError("output_tubes with order=2 needs the output's second-order "
+                                 "sensitivities: evaluate output_sensitivity on a trajectory "
+                                 "of system.propagate(..., order=2)")
+            second = (output.hessian, output.hessian_columns)
         return self._tubes(self._join(output.Pi_y, output.Psi_y), None, radius,
                            lambda: self.signals.output_radius(system, trajectory,
-                                                              output_function))
+                                                              output_function), second)
 
     def sample(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
         """``count`` perturbations uniform in :attr:`uncertainty_set` (the γ-ellipsoid by
