@@ -454,13 +454,15 @@ def test_bench_prints_exactly_its_keys(capsys):
                              "plan_solve_s", "propagate_then_tubes_ms", "propagate_batch_per_s",
                              "peak_memory_mb", "casadi_vm_propagate_tubes_ms",
                              "casadi_c_propagate_ms", "plan_warm_solve_s",
-                             "propagate_tubes_one_thread_ms", "robots", "machine"]
+                             "propagate_tubes_one_thread_ms", "propagate_tubes_order2_ms",
+                             "robots", "machine"]
     assert figures["robots"] is None  # --no-robots
     assert figures["plan_solve_s"] is None  # --no-plan
     assert figures["plan_warm_solve_s"] is None
     assert figures["casadi_vm_propagate_tubes_ms"] is None  # no --baselines
     for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "propagate_then_tubes_ms",
-                "propagate_batch_per_s", "propagate_tubes_one_thread_ms"):
+                "propagate_batch_per_s", "propagate_tubes_one_thread_ms",
+                "propagate_tubes_order2_ms"):
         assert figures[key] > 0  # figures, not pass/fail criteria
     memory = figures["peak_memory_mb"]
     # the tube kernel stores no sensitivity: far less memory at a long horizon

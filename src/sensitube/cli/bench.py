@@ -13,6 +13,12 @@ RK4. It reports (``--json`` prints exactly these keys):
     (:meth:`ClosedLoopSystem.reference_stages`).
 ``propagate_tubes_one_thread_ms``
     The same with ``threads=1``: the whole run on the caller's thread.
+``propagate_tubes_order2_ms``
+    :meth:`ClosedLoopSystem.tubes` with ``order=2``: the second-order sensitivities of
+    the 25 columns (the variational loop of :mod:`sensitube.core.second_order` through
+    its kernel) and the second-order state and input tubes; median of
+    :data:`ORDER2_RUNS` calls. Compare it with ``casadi_c_propagate_ms`` of the same run
+    (``--baselines``). Its first build compiles for about a minute and a half.
 ``propagate_then_tubes_ms``
     The same figure the two-step way: :meth:`ClosedLoopSystem.propagate` (all
     sensitivities stored), then :meth:`Uncertainty.state_tubes` and
@@ -75,12 +81,14 @@ import numpy as np
 KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s",
         "propagate_then_tubes_ms", "propagate_batch_per_s", "peak_memory_mb",
         "casadi_vm_propagate_tubes_ms", "casadi_c_propagate_ms", "plan_warm_solve_s",
-        "propagate_tubes_one_thread_ms", "robots", "machine")
+        "propagate_tubes_one_thread_ms", "propagate_tubes_order2_ms", "robots", "machine")
 #: Parameter points of ``propagate_batch_per_s``; horizons of ``peak_memory_mb``.
 BATCH, MEMORY_HORIZONS = 256, (300, 10_000)
 #: The robots besides the Tilthex whose propagation ``robots`` times.
 OTHER_ROBOTS = ("quadrotor", "ur5")
 DURATION, DT, SAMPLES, SEED = 3.0, 0.01, 1500, 2024
+#: Timed calls of ``propagate_tubes_order2_ms`` (each about 0.2 s).
+ORDER2_RUNS = 20
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -273,6 +281,8 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
     one_thread_ms = 1e3 * median(
         lambda: system.tubes(q0, p, stages, DT, n_steps, uncertainty, threads=1), runs)
     propagate_then_tubes_ms = 1e3 * median(propagate_then_tubes, runs)
+    order2_ms = 1e3 * median(
+        lambda: system.tubes(q0, p, stages, DT, n_steps, uncertainty, order=2), ORDER2_RUNS)
     points = p + uncertainty.sample(np.random.default_rng(SEED), BATCH)[0]
     batch_s = median(lambda: system.tubes(q0, points, stages, DT, n_steps, uncertainty), 5)
     memory = _memory(system, uncertainty, q0, p, reference, columns)
@@ -287,6 +297,7 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
     others = {name: _robot_figures(name, runs) for name in OTHER_ROBOTS} if robots else None
     figures = dict(propagate_tubes_ms=propagate_tubes_ms,
                    propagate_tubes_one_thread_ms=one_thread_ms, build_s=build_s,
+                   propagate_tubes_order2_ms=order2_ms,
                    monte_carlo_1500_s=monte_carlo_s, plan_solve_s=plan_solve_s,
                    propagate_then_tubes_ms=propagate_then_tubes_ms,
                    propagate_batch_per_s=BATCH / batch_s, peak_memory_mb=memory,
@@ -296,6 +307,7 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
     notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns, tubes in the "
                                    "kernel, two halves on two threads",
              "propagate_tubes_one_thread_ms": f"median of {runs} runs, threads=1",
+             "propagate_tubes_order2_ms": f"median of {ORDER2_RUNS} runs, second-order tubes",
              "propagate_then_tubes_ms": f"median of {runs} runs: propagate, then numpy tubes",
              "propagate_batch_per_s": f"B = {BATCH} parameter points, median of 5 calls",
              "casadi_vm_propagate_tubes_ms": "median of 5" if baselines else "--baselines",
