@@ -282,3 +282,22 @@ def test_other_sets_and_products_use_their_own_bound(msd_both, kind):
     term = uncertainty.tube_set.second_order_radius(trajectory.hessian("state"))
     np.testing.assert_allclose(second, uncertainty.state_tubes(trajectory) + term, rtol=1e-12,
                                atol=1e-15)
+
+
+def test_a_variational_loop_over_the_kernel_limit_goes_through_casadi(monkeypatch, capsys):
+    import sensitube.core.system as system_module
+
+    system = st.ClosedLoopSystem(msd_dynamics, msd_control, n_q=2, n_u=1, n_p=3, n_r=3,
+                                 controller_dynamics=msd_integrator, n_xi=1)
+    if not system.uses_kernels:
+        pytest.skip("no C compiler: the kernel path is not available")
+    q0, p = np.array([0.1, -0.2]), np.array([1.0, 4.0, 0.6])
+    compiled = system.propagate(q0, p, sine_reference, DT, N_STEPS, order=2)
+    monkeypatch.setattr(system_module, "MAX_VARIATIONAL_INSTRUCTIONS", 10)
+    small = st.ClosedLoopSystem(msd_dynamics, msd_control, n_q=2, n_u=1, n_p=3, n_r=3,
+                                controller_dynamics=msd_integrator, n_xi=1)
+    through_casadi = small.propagate(q0, p, sine_reference, DT, N_STEPS, order=2)
+    loop = next(iter(small._variational_loops.values()))
+    assert loop.closed_loop.compile is False and not loop.closed_loop.uses_kernels
+    np.testing.assert_allclose(through_casadi.state_hessian, compiled.state_hessian,
+                               rtol=1e-9, atol=1e-12)

@@ -91,6 +91,13 @@ from .uncertainty import Uncertainty
 
 __all__ = ["ClosedLoopSystem", "DivergenceError", "Tubes", "stage_times"]
 
+#: The largest variational loop (second-order sensitivities) compiled into a kernel,
+#: in instructions, estimated as the closed loop's times ``1 + columns``: the Tilthex's
+#: (25 columns, about 40 000 estimated, 24 513 in fact) compiles in about 90 s; the UR5's
+#: (22 columns, about 172 000 estimated, 79 176 in fact) did not finish in 5 minutes with
+#: gcc using 6 GB, and goes through CasADi instead (17 s for 100 steps here).
+MAX_VARIATIONAL_INSTRUCTIONS = 60_000
+
 #: Serialises building and loading kernels (dask workers call from several threads).
 _KERNEL_LOCK = threading.RLock()
 
@@ -1008,9 +1015,28 @@ class ClosedLoopSystem:
                     loop.closed_loop = ClosedLoopSystem(
                         loop.dynamics, loop.control, loop.n_q, loop.n_u, self.n_p, self.n_r,
                         controller_dynamics=loop.controller_dynamics if self.n_xi else None,
-                        n_xi=loop.n_xi, compile=self.compile)
+                        n_xi=loop.n_xi, compile=self._variational_compile(loop.m))
                     loops[key] = loop
         return loops[key]
+
+    def _variational_compile(self, columns: int):
+        """``compile`` for the variational loop of ``columns`` tracked columns: this
+        system's, except that a loop whose kernel would exceed
+        :data:`MAX_VARIATIONAL_INSTRUCTIONS` (estimated as this program's size times
+        ``1 + columns``) goes through CasADi, with one warning line, unless the kernels
+        are required (``compile=True``)."""
+        program = self._kernel_program() if self.compile is not False else None
+        if program is None or self.compile:
+            return self.compile
+        estimate = len(program.values) * (1 + columns)
+        if estimate <= MAX_VARIATIONAL_INSTRUCTIONS:
+            return self.compile
+        errors.warn_once(
+            f"second-order sensitivities through CasADi's virtual machine (slow): the "
+            f"variational loop of {columns} columns would be a kernel of about {estimate} "
+            f"instructions, over the limit of {MAX_VARIATIONAL_INSTRUCTIONS} that compiles in "
+            f"reasonable time and memory (compile=True forces it)")
+        return False
 
     def _propagate_second_order(self, loop, q0, p, stages, dt, n_steps) -> Trajectory:
         """One run of ``propagate(order=2)``: the variational loop's nominal and its
