@@ -35,8 +35,10 @@ relative (the reference is given to five digits). The differences of model:
   and the orthonormalisation term (:math:`k_R = 2`) pulls it back only slowly; that
   stretches the thrust axis and the gravity in body coordinates, and the z sensitivities
   are small (INDI rejects a mass or thrust error through the measured acceleration), so
-  that small absolute change is a large fraction of them. With RK4 (or sub-steps) the two
-  states converge to the same loop.
+  that small absolute change is a large fraction of them. With one RK4 step per period
+  the two states give the same loop (z = 0.498520, dz/dm = -0.008621 on both, within
+  1e-6 relative), which is also 7 % from the Euler loop in dz/dm: clss-py's numbers are
+  those of its Euler scheme.
 - **One k_f.** clss-py has one thrust coefficient for the four rotors; here each rotor
   has its own (``k_f1..k_f4``, likewise ``k_tau``), so clss-py's dx/dk_f is the sum of
   the four columns of Pi.
