@@ -51,6 +51,12 @@ def clss_parameters():
     return np.array([0.5, 0.1, 0.1, 0.1, 0, 0, 0] + [6.7e-5] * 4 + [1e-6] * 4 + [0.155])
 
 
+def cross(a, b):
+    """a x b for 3-vectors (np.cross is ten times slower on them)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def skew(v):
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
@@ -67,7 +73,7 @@ def wrench_map(p, about):
     k_f, k_tau = p[7:11], p[11:15]
     columns = []
     for i in range(4):
-        moment = np.cross(centres[i] - about, k_f[i] * E3) - spins[i] * k_tau[i] * E3
+        moment = cross(centres[i] - about, k_f[i] * E3) - spins[i] * k_tau[i] * E3
         columns.append(np.concatenate([[k_f[i]], moment]))
     return np.array(columns).T
 
@@ -78,9 +84,9 @@ def accelerations(R, w, u, p):
     fixes the plant off SO(3), where an Euler step of vec(R) leaves it)."""
     m, J, r_c = p[0], np.diag(p[1:4]), p[4:7]
     wrench = wrench_map(p, r_c) @ u
-    w_dot = np.linalg.solve(J, wrench[1:] - np.cross(w, J @ w))
+    w_dot = np.linalg.solve(J, wrench[1:] - cross(w, J @ w))
     com_acceleration = wrench[0] * E3 / m - G * R.T @ E3
-    return R @ (com_acceleration - np.cross(w_dot, r_c) - np.cross(w, np.cross(w, r_c))), w_dot
+    return R @ (com_acceleration - cross(w_dot, r_c) - cross(w, cross(w, r_c))), w_dot
 
 
 def rotation_of(angles):
@@ -122,7 +128,7 @@ def sensor(q, u, p, attitude):
 
 def hover(p_n):
     m, r_c = p_n[0], p_n[4:7]
-    return np.linalg.solve(wrench_map(p_n, np.zeros(3)), m * G * np.concatenate([[1.0], np.cross(r_c, E3)]))
+    return np.linalg.solve(wrench_map(p_n, np.zeros(3)), m * G * np.concatenate([[1.0], cross(r_c, E3)]))
 
 
 def indi(q, xi, r, p_n, attitude, gains=GAINS):
@@ -137,9 +143,9 @@ def indi(q, xi, r, p_n, attitude, gains=GAINS):
     nu = r[6:9] + kp * (r[0:3] - pos) + kd * (r[3:6] - v)
     force = last[0] * b3 + m * (nu - xi[0:3])
     z = force / np.linalg.norm(force)
-    y = np.cross(z, [math.cos(r[9]), math.sin(r[9]), 0.0])
+    y = cross(z, [math.cos(r[9]), math.sin(r[9]), 0.0])
     y /= np.linalg.norm(y)
-    R_d = np.column_stack([np.cross(y, z), y, z])
+    R_d = np.column_stack([cross(y, z), y, z])
     E = R_d.T @ R - R.T @ R_d
     e_R = 0.5 * np.array([E[2, 1], E[0, 2], E[1, 0]])
     moment = last[1:] + J_O @ (-kR * e_R - kw * w - xi[3:6])
@@ -370,12 +376,14 @@ def test_example_prints_the_numbers_of_the_numpy_loop(tmp_path):
 
 
 # --------------------------------------------------------------------------- once the core lands
-def _columns_relative_error(exact, differences):
-    """max over columns of |exact - differences| / max |differences| of that column."""
+def _columns_relative_error(exact, differences, floor):
+    """max over columns of |exact - differences| / max |differences| of that column; a
+    column below ``floor`` (a sensitivity that is zero, e.g. to J_xx in a planar move,
+    where both are round-off) must agree to ``floor`` instead."""
     scale = np.abs(differences).reshape(-1, differences.shape[-1]).max(axis=0)
     error = np.abs(exact - differences).reshape(-1, differences.shape[-1]).max(axis=0)
-    used = scale > 0
-    assert not np.any(error[~used] > 1e-12)
+    used = scale > floor
+    assert np.all(error[~used] < floor), error[~used]
     return np.max(error[used] / scale[used])
 
 
@@ -402,14 +410,15 @@ def test_closed_loop_system_matches_the_numpy_loop(case):
     np.testing.assert_allclose(trajectory.q, qs, rtol=0, atol=1e-9 * max(1.0, np.abs(qs).max()))
     np.testing.assert_allclose(trajectory.xi, xis, rtol=1e-9, atol=1e-9 * np.abs(xis).max())
     np.testing.assert_allclose(trajectory.u[:N_STEPS], us, rtol=1e-9)
-    steps = np.maximum(1e-6 * np.abs(p), 1e-7)  # r_c is 0: an absolute step of 0.1 um
+    steps = np.where(p != 0, 1e-6 * np.abs(p), 1e-7)  # r_c is 0: an absolute 0.1 um
     Pi, Theta = np.zeros_like(trajectory.Pi), np.zeros_like(trajectory.Theta)
     for j in range(p.size):
         d_q, _, d_u, _ = central(run, p, np.eye(p.size)[j], steps[j])
         Pi[:, :, j], Theta[:N_STEPS, :, j] = d_q, d_u
-    assert _columns_relative_error(trajectory.Pi, Pi) < 1e-6
-    assert _columns_relative_error(trajectory.Theta[:N_STEPS], Theta[:N_STEPS]) < 1e-6
+    assert _columns_relative_error(trajectory.Pi, Pi, 1e-8) < 1e-6  # m or rad per unit of p
+    # inputs are 1e4 rad^2/s^2
+    assert _columns_relative_error(trajectory.Theta[:N_STEPS], Theta[:N_STEPS], 1e-6) < 1e-6
     position = [0, 2]  # initial x and z
     Psi = np.stack([central(lambda q: run(p, q), q0, np.eye(q0.size)[i], 1e-6)[0]
                     for i in position], axis=-1)
-    assert _columns_relative_error(trajectory.Psi[:, :, position], Psi) < 1e-6
+    assert _columns_relative_error(trajectory.Psi[:, :, position], Psi, 1e-8) < 1e-6
