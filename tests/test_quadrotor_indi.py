@@ -128,7 +128,8 @@ def sensor(q, u, p, attitude):
 
 def hover(p_n):
     m, r_c = p_n[0], p_n[4:7]
-    return np.linalg.solve(wrench_map(p_n, np.zeros(3)), m * G * np.concatenate([[1.0], cross(r_c, E3)]))
+    weight = m * G * np.concatenate([[1.0], cross(r_c, E3)])
+    return np.linalg.solve(wrench_map(p_n, np.zeros(3)), weight)
 
 
 def indi(q, xi, r, p_n, attitude, gains=GAINS):
@@ -187,7 +188,8 @@ def simulate(p, q0, references, p_n, attitude="euler", integrator="euler", subst
     for r in references:
         u = indi(q, xi, r, p_n, attitude)
         y = sensor(q, u, p, attitude)
-        q, xi = step(q, u, p, attitude, integrator, substeps, dt), np.concatenate([y, u - hover(p_n)])
+        q = step(q, u, p, attitude, integrator, substeps, dt)
+        xi = np.concatenate([y, u - hover(p_n)])
         qs.append(q), xis.append(xi), us.append(u), ys.append(y)
     return np.array(qs), np.array(xis), np.array(us), np.array(ys)
 
@@ -235,7 +237,7 @@ def test_vec_r_state_gives_the_documented_differences():
 
 # --------------------------------------------------------------------------- callables vs numpy
 def random_rotation(rng):
-    a, b, c, d = rng.normal(size=4) / 1.0
+    a, b, c, d = rng.normal(size=4)
     n = math.sqrt(a * a + b * b + c * c + d * d)
     w, x, y, z = a / n, b / n, c / n, d / n
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -336,6 +338,8 @@ def test_indi_robot_conforms_and_selects_its_settings():
     default = qi.with_controller(quad.QuadrotorRobot(), "indi")
     assert (default.sample_period, default.integrator, default.substeps) == (0.02, "euler", 1)
     assert default.gains == qi.CLSS_PY_GAINS
+    for name, value in vars(qi.INDIGains.double_poles(**qi.INDI_POLES)).items():
+        assert value == pytest.approx(getattr(qi.CLSS_PY_GAINS, name), rel=1e-15), name
     back = robot.with_controller("geometric", position_pole=2.0, attitude_pole=6.0)
     assert type(back) is quad.QuadrotorRobot and back.gains == quad.QuadrotorGains()
     assert robot.initial_state((0, 0, 1, 0)).shape == (18,)

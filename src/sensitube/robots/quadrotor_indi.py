@@ -67,7 +67,12 @@ gravity is never modelled (it is in :math:`a_0`). No reference attitude rates ar
 fed forward (the entries ``wx_r..dwz_r`` of the reference are ignored): INDI corrects
 the attitude from the measured angular acceleration. With an exact model, and to first
 order, each channel is a double integrator driven by :math:`\nu`, so
-:meth:`INDIGains.double_poles` places the closed-loop poles.
+:meth:`INDIGains.double_poles` places the closed-loop poles. Without that feed-forward
+the attitude lags the commanded thrust direction by about :math:`2/\lambda_a`: on the
+quadrotor's default validation moves (1.1-1.6 m in 3 s, 50 Hz, Euler, nominal
+parameters) the position error reaches 6 cm with clss-py's gains (double poles
+:data:`INDI_POLES`, :math:`\sqrt5` and :math:`\sqrt{150}` rad/s) and 21 cm with double
+poles at the studies' default 2 and 6 rad/s.
 
 clss-py's published loop, and the Euler-angle state
 ---------------------------------------------------
@@ -105,7 +110,6 @@ from .quadrotor import (
     N_PARAMETERS,
     REFERENCE_SIZE,
     STATE_NAMES,
-    FlatReference,
     QuadrotorModel,
     QuadrotorRobot,
     allocation,
@@ -125,6 +129,7 @@ __all__ = [
     "DEFAULT_SAMPLE_PERIOD",
     "EULER_STATE_NAMES",
     "INDIGains",
+    "INDI_POLES",
     "INDI_SETTINGS",
     "INTEGRATORS",
     "MEASUREMENT_NAMES",
@@ -174,6 +179,10 @@ CONTROLLER_KINDS = ("geometric", "indi")
 #: ``sample_period`` (s, > 0; the study's ``dt`` must equal it), ``integrator`` (one of
 #: :data:`INTEGRATORS`) and ``substeps`` (plant steps per period, >= 1).
 INDI_SETTINGS = {"sample_period": DEFAULT_SAMPLE_PERIOD, "integrator": "euler", "substeps": 1}
+#: The double poles (rad/s) of clss-py's gains, the natural defaults of a ``[controller]``
+#: table with ``kind = "indi"`` (:meth:`INDIGains.double_poles` of them is
+#: :data:`CLSS_PY_GAINS`).
+INDI_POLES = {"position_pole": math.sqrt(5.0), "attitude_pole": math.sqrt(150.0)}
 
 _E3 = ca.DM([0.0, 0.0, 1.0])
 
