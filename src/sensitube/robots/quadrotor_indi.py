@@ -70,9 +70,9 @@ order, each channel is a double integrator driven by :math:`\nu`, so
 :meth:`INDIGains.double_poles` places the closed-loop poles. Without that feed-forward
 the attitude lags the commanded thrust direction by about :math:`2/\lambda_a`: on the
 quadrotor's default validation moves (1.1-1.6 m in 3 s, 50 Hz, Euler, nominal
-parameters) the position error reaches 6 cm with clss-py's gains (double poles
-:data:`INDI_POLES`, :math:`\sqrt5` and :math:`\sqrt{150}` rad/s) and 21 cm with double
-poles at the studies' default 2 and 6 rad/s.
+parameters) the distance to the reference reaches 7 cm with clss-py's gains (double
+poles :data:`INDI_POLES`, :math:`\sqrt5` and :math:`\sqrt{150}` rad/s) and 25 cm with
+double poles at the studies' default 2 and 6 rad/s.
 
 clss-py's published loop, and the Euler-angle state
 ---------------------------------------------------
