@@ -84,6 +84,18 @@ not differentiated in the NLP, so this is a fixed point: it holds when the offse
 changing the solution, and :attr:`Plan.margin` (with the full tubes) says whether the
 rounds sufficed; raise ``max_repair_rounds`` if it is negative.
 
+Second-order tubes
+------------------
+With ``tube_order=2`` every row is tightened by the order-2 tube of
+:class:`~sensitube.Uncertainty` (the first-order radius plus the set's bound on
+:math:`\tfrac12|\Delta\gamma^T H \Delta\gamma|`, :math:`H` the exact second-order
+sensitivity of the row's signal). The NLP keeps the first-order radii above; the
+second-order term, evaluated with ``propagate(order=2)`` at the current solution, enters
+through the same offsets, replaced after each solve until they stop moving (a fixed
+point: its gradient is neglected, and at the fixed point the order-2 constraints hold
+exactly on the grid; :mod:`sensitube.planning.tube_order`). :meth:`~RobustTrajectoryProblem.evaluate`
+and :attr:`Plan.margins` then use the order-2 tubes.
+
 Derivatives and solver
 ----------------------
 The constraints and the objective are CasADi graphs of the engine's RK4 maps
@@ -113,8 +125,8 @@ Verification
 ------------
 A :class:`Plan` is evaluated afresh with :meth:`ClosedLoopSystem.propagate` (all
 sensitivities, the C kernels where available) and the exact tubes of
-:class:`~sensitube.Uncertainty` (eq. 17, no epsilon): :attr:`Plan.margins` are the
-tightened slacks on every grid time, ``t_0`` included.
+:class:`~sensitube.Uncertainty` (eq. 17, no epsilon; of order 2 with ``tube_order=2``):
+:attr:`Plan.margins` are the tightened slacks on every grid time, ``t_0`` included.
 """
 
 from __future__ import annotations
@@ -135,6 +147,7 @@ from ..core._checks import as_count, as_finite_array, as_positive_float, as_vect
 from .compiled_nlp import MIN_WORK, CompiledNLP, nlp_functions, scaled_constraints
 from .polynomial import PolynomialReference
 from .set_radius import kept_set_radius_casadi
+from .tube_order import check_tube_order, next_offsets, propagation_options
 from ..core.system import ClosedLoopSystem, stage_times
 from ..core.trajectory import Trajectory, output_function, output_sensitivity
 from ..core.uncertainty import Uncertainty
@@ -273,12 +286,14 @@ class Plan:
     cost : float
         The running cost integrated in time (trapezoidal rule), unscaled.
     trajectory : Trajectory
-        The nominal closed loop with all sensitivities on the grid (``propagate``).
+        The nominal closed loop with all sensitivities on the grid (``propagate``; with
+        ``tube_order=2`` those of the columns with a non-zero bound, and their
+        second-order sensitivities).
     outputs, output_tubes : tuple of arrays ``(N+1, n_y)``
         Per output constraint, in the order they were added: ``y`` and the tube radii
-        of eq. (17) on :math:`[\Pi_y\ \Psi_y]`.
+        of eq. (17) on :math:`[\Pi_y\ \Psi_y]` (of order ``tube_order``).
     input_tubes : array ``(N+1, n_u)``
-        Radii of eq. (17) on :math:`[\Theta\ \Phi]`.
+        Radii of eq. (17) on :math:`[\Theta\ \Phi]` (of order ``tube_order``).
     margins, nominal_margins : arrays ``(N+1, rows)``
         Slacks of every constraint row (``row_names``), tightened by the tubes and
         without them, at every grid time (``t_0`` included); >= 0 means satisfied.
@@ -288,7 +303,18 @@ class Plan:
         The fine-grid repair offsets the plan was solved with (per ``t_1..t_N`` and
         row, in the row's unit; zeros without repair, see the module docstring).
     repair_rounds : int
-        Re-solves of the fine-grid repair.
+        Re-solves of the fine-grid repair (with ``tube_order=2``: of the offsets' fixed
+        point, :mod:`sensitube.planning.tube_order`).
+    tube_order : int
+        1 (eq. 17) or 2: the order of the tubes of the constraints and the margins.
+    offset_change : float
+        The relative change of the offsets the last check found
+        (:func:`~sensitube.planning.tube_order.offset_change`; 0 without repair).
+    offsets_converged : bool
+        Whether that check ended the rounds (order 1: no grid slack below
+        :math:`-\varepsilon/10`; order 2: ``offset_change`` at most
+        :data:`~sensitube.planning.tube_order.OFFSET_TOLERANCE`), not
+        ``max_repair_rounds``.
     """
 
     robust: bool
@@ -309,6 +335,9 @@ class Plan:
     multipliers: np.ndarray = field(repr=False, default=None)
     tube_offsets: np.ndarray = field(repr=False, default=None)
     repair_rounds: int = 0
+    tube_order: int = 1
+    offset_change: float = 0.0
+    offsets_converged: bool = True
 
     @property
     def coefficients(self) -> np.ndarray:
@@ -318,7 +347,8 @@ class Plan:
     @property
     def margin(self) -> float:
         """The smallest tube-tightened slack over all constraints and grid times
-        (>= 0: every constraint holds for the whole first-order uncertainty set)."""
+        (>= 0: every constraint holds for the whole uncertainty set, to the order of
+        :attr:`tube_order`)."""
         return float(self.margins.min()) if self.margins.size else math.inf
 
     @property
@@ -343,6 +373,8 @@ class Plan:
             "max_output_tubes": [float(a.max()) for a in self.output_tubes],
             "max_input_tubes": self.input_tubes.max(axis=0).tolist(),
             "coefficients": self.coefficients.tolist(), "repair_rounds": self.repair_rounds,
+            "tube_order": self.tube_order, "offset_change": self.offset_change,
+            "offsets_converged": self.offsets_converged,
         }
 
 
@@ -378,7 +410,12 @@ class RobustTrajectoryProblem:
         divisor of the number of free coefficients not above it; default: the cores,
         at most 4). 1 uses CasADi's own.
     max_repair_rounds : int, keyword-only
-        Most re-solves of the fine-grid repair (default 4).
+        Most re-solves of the fine-grid repair, or of the offsets' fixed point with
+        ``tube_order=2`` (default 4).
+    tube_order : {1, 2}, keyword-only
+        The order of the tubes that tighten the constraints: 1 (default, eq. 17) or 2
+        (plus the set's bound on the second-order term, through the offsets' fixed
+        point of :mod:`sensitube.planning.tube_order`; the NLP itself is unchanged).
     compile : bool or None, keyword-only
         Evaluate the NLP's functions and exact Jacobians with compiled tangent kernels
         (:mod:`sensitube.planning.compiled_nlp`; the same numbers to rounding, about ten
@@ -398,7 +435,8 @@ class RobustTrajectoryProblem:
     def __init__(self, system: ClosedLoopSystem, reference: PolynomialReference, p_nominal, q0,
                  uncertainty: Uncertainty, dt: float = 0.01, n_steps: int = 200, *,
                  sensitivity_stride: int = 1, threads: int | None = None,
-                 max_repair_rounds: int = 4, compile: bool | None = None):
+                 max_repair_rounds: int = 4, compile: bool | None = None,
+                 tube_order: int = 1):
         if not isinstance(system, ClosedLoopSystem):
             raise TypeError(f"system must be a ClosedLoopSystem, got {type(system).__name__}")
         if not isinstance(reference, PolynomialReference):
@@ -432,6 +470,7 @@ class RobustTrajectoryProblem:
                              f"n_steps = {self.n_steps}")
         self.threads = None if threads is None else as_count("threads", threads)
         self.max_repair_rounds = as_count("max_repair_rounds", max_repair_rounds, minimum=0)
+        self.tube_order = check_tube_order(tube_order)
         if compile is not None and not isinstance(compile, (bool, np.bool_)):
             raise TypeError(f"compile must be True, False or None, got {compile!r}")
         self.compile = None if compile is None else bool(compile)
@@ -877,7 +916,11 @@ class RobustTrajectoryProblem:
         With ``sensitivity_stride > 1`` and ``robust``, the solution is checked on the
         grid with the tubes of the full propagation and repaired where the interpolated
         tubes fell short (the module docstring): ``Plan.repair_rounds`` re-solves, each
-        warm; ``iterations`` and ``solve_time_s`` count all of them.
+        warm; ``iterations`` and ``solve_time_s`` count all of them. With
+        ``tube_order=2`` and ``robust``, the offsets carry the second-order term and
+        are re-computed after each solve until they stop moving
+        (:mod:`sensitube.planning.tube_order`; ``Plan.offset_change``,
+        ``Plan.offsets_converged``).
         """
         if not isinstance(robust, (bool, np.bool_)):
             raise TypeError(f"robust must be True or False, got {robust!r}")
@@ -901,8 +944,10 @@ class RobustTrajectoryProblem:
         else:
             solver, setup_s = self._built(robust, warm if multipliers is not None else cold)
             began = time.perf_counter()
-        repairing = robust and (self.sensitivity_stride > 1 or self.uncertainty.signals is not None)
-        offsets = (self._check_grid(guess)[0] if repairing
+        repairing = robust and (self.sensitivity_stride > 1 or self.tube_order == 2
+                                or self.uncertainty.signals is not None)
+        # order 2 starts from the order-1 repair's offsets (tube_order module docstring)
+        offsets = (self._check_grid(guess, tube_order=1)[0] if repairing
                    else np.zeros((rows, self.n_steps)))
         counter = self._iterations(guess.size, rows * self.n_steps, rows * self.n_steps)
         counter.advance = advance
@@ -922,13 +967,14 @@ class RobustTrajectoryProblem:
         else:
             result, stats = self._run(solver, guess, None, offsets, counter)
             iterations = int(stats["iter_count"])
-        rounds = 0
-        while repairing and rounds < self.max_repair_rounds:
+        rounds, change, settled = 0, 0.0, True
+        while repairing:
             c = np.array(result["x"]).reshape(-1)
-            shortfall, short = self._check_grid(c)
-            if not short:
+            updated, settled, change = next_offsets(self.tube_order, offsets,
+                                                    *self._check_grid(c), self._row_epsilons())
+            if settled or rounds >= self.max_repair_rounds:
                 break
-            offsets = np.maximum(offsets, shortfall)
+            offsets = updated
             result, stats, more = warm_run(c, np.array(result["lam_g"]).reshape(-1))
             iterations, rounds = iterations + more, rounds + 1
         elapsed = time.perf_counter() - began
@@ -938,7 +984,9 @@ class RobustTrajectoryProblem:
                     status=str(stats["return_status"]), iterations=iterations,
                     solve_time_s=elapsed - building, setup_s=setup_s + building,
                     multipliers=np.array(result["lam_g"]).reshape(-1),
-                    tube_offsets=offsets.T.copy(), repair_rounds=rounds, **evaluation)
+                    tube_offsets=offsets.T.copy(), repair_rounds=rounds,
+                    tube_order=self.tube_order, offset_change=change,
+                    offsets_converged=bool(settled), **evaluation)
 
     @staticmethod
     def _run(solver, start, multipliers, offsets, counter):
@@ -949,16 +997,21 @@ class RobustTrajectoryProblem:
         result = solver(**arguments)
         return result, solver.stats()
 
-    def _check_grid(self, c) -> tuple[np.ndarray, bool]:
+    def _row_epsilons(self) -> np.ndarray:
+        """Each row's smoothing ``epsilon`` ``(rows, 1)``."""
+        return np.concatenate([np.full(b.row_count(), b.epsilon)
+                               for b in self._groups()])[:, None]
+
+    def _check_grid(self, c, tube_order: int | None = None) -> tuple[np.ndarray, bool]:
         """``(shortfall, short)`` at ``c``: how much the NLP's (interpolated) radii fall
         short of each row's tube from the full propagation on the grid (``(rows, N)`` at
         ``t_1..t_N``, >= 0; 0 where the interpolation over-estimates; with the NLP's
-        epsilon), and whether a slack with the grid's tubes falls below zero by more
-        than a tenth of its row's epsilon."""
-        evaluation = self.evaluate(c)
+        epsilon; the tube of order ``tube_order``, default the problem's), and whether a
+        slack with the grid's tubes falls below zero by more than a tenth of its row's
+        epsilon."""
+        evaluation = self.evaluate(c, tube_order=tube_order)
         loose, tight = evaluation["nominal_margins"][1:].T, evaluation["margins"][1:].T
-        epsilon = np.concatenate([np.full(b.row_count(), b.epsilon)
-                                  for b in self._groups()])[:, None]
+        epsilon = self._row_epsilons()
         fine = np.hypot(loose - tight, epsilon)
         compiled = self.compiled_nlp(True)  # the kernels' radii, equal to the graph's
         radii = (compiled.evaluate(c)["radii"][:, 1:] if compiled is not None
@@ -976,25 +1029,29 @@ class RobustTrajectoryProblem:
             return dict(system=self.system, trajectory=trajectory, **output)
         return dict(system=self.system)
 
-    def evaluate(self, reference) -> dict:
+    def evaluate(self, reference, *, tube_order: int | None = None) -> dict:
         """Propagate ``reference`` (a PolynomialReference or free coefficients) and evaluate
-        every constraint with the exact tubes of eq. (17): the fields ``cost``,
-        ``trajectory``, ``outputs``, ``output_tubes``, ``input_tubes``, ``margins``,
-        ``nominal_margins`` and ``row_names`` of a :class:`Plan`."""
+        every constraint with the exact tubes of eq. (17), or of order 2 (first-order
+        radius plus the set's bound on the second-order term, ``propagate(order=2)``)
+        with ``tube_order=2`` (default: the problem's ``tube_order``): the fields
+        ``cost``, ``trajectory``, ``outputs``, ``output_tubes``, ``input_tubes``,
+        ``margins``, ``nominal_margins`` and ``row_names`` of a :class:`Plan`."""
+        order = self.tube_order if tube_order is None else check_tube_order(tube_order)
         if not isinstance(reference, PolynomialReference):
             reference = self.reference.with_coefficients(self._coefficient_vector(reference))
         system, N = self.system, self.n_steps
-        trajectory = system.propagate(self.q0, self.p_nominal, reference, self.dt, N)
+        trajectory = system.propagate(self.q0, self.p_nominal, reference, self.dt, N,
+                                      **propagation_options(self.columns, system.n_p, order))
         outputs, tubes, tight, loose = [], [], [], []
         for constraint in self._outputs:
             output = output_sensitivity(trajectory, constraint.function)
-            alpha = self.uncertainty.output_tubes(output, **self._signal_arguments(
+            alpha = self.uncertainty.output_tubes(output, order=order, **self._signal_arguments(
                 trajectory, output_function=constraint.function))
             outputs.append(output.y)
             tubes.append(alpha)
             tight += constraint.bounds.slacks(output.y.T, alpha.T)
             loose += constraint.bounds.slacks(output.y.T, np.zeros_like(alpha.T))
-        input_tubes = self.uncertainty.input_tubes(trajectory,
+        input_tubes = self.uncertainty.input_tubes(trajectory, order=order,
                                                    **self._signal_arguments(trajectory))
         if self._inputs is not None:
             tight += self._inputs.slacks(trajectory.u.T, input_tubes.T)
