@@ -71,8 +71,9 @@ Why this way:
   current trajectory, and a running maximum would keep the initial guess's term where
   the solution no longer has it, so order 2 takes :math:`\delta_{j+1} = T(c_j)`.
   The map is contractive in practice: :math:`\beta` moves by a small fraction of what
-  the plan moves per round (two rounds in the tests and the Tilthex plan, the change
-  falling from 1 to about :math:`3\cdot10^{-3}` and :math:`10^{-5}`).
+  the plan moves per round (two re-solves in the tests, the Tilthex's plan and the
+  quadrotor's: the change falls from 1 to a few :math:`10^{-3}`, then below the
+  tolerance).
 * **Starting from below.** A warm re-solve whose constraints were *loosened* by less
   than IPOPT's ``tol`` allows is already optimal and does not move: starting from the
   nominal plan's second-order term (larger than the robust plan's on the Tilthex) the
@@ -92,8 +93,11 @@ __all__ = ["OFFSET_TOLERANCE", "TUBE_ORDERS", "check_tube_order", "next_offsets"
 TUBE_ORDERS = (1, 2)
 
 #: The order-2 fixed point stops when :func:`offset_change` is at most this: each row's
-#: offsets moved by at most this fraction of the row's largest offset (or its epsilon).
-OFFSET_TOLERANCE = 1e-4
+#: offsets moved by at most this fraction of the row's largest offset (or its epsilon),
+#: which bounds the order-2 violation by as much (1.3 µm on the Tilthex's distances).
+#: The offsets move with the solution, which IPOPT's ``tol`` leaves only so accurate: with
+#: ``tol = 1e-3`` the quadrotor's moved by 1e-4 to 4e-4 round after round.
+OFFSET_TOLERANCE = 1e-3
 
 
 def check_tube_order(value) -> int:
