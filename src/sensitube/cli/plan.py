@@ -48,6 +48,11 @@ the paths. The sphere's radius (0.5 m) exceeds what the six-point robot model co
 straddle: with r_obs >= 0.42 m no pose keeps all six propellers clear while the body
 centre is inside the sphere.
 
+``--tube-order 2`` (or the scenario's ``tube_order = 2``) tightens the constraints by
+the order-2 tubes (:mod:`sensitube.planning.tube_order`) for any robot;
+``summary.json`` records ``tube_order``, and each plan's ``adversarial`` check (the
+nonlinear worst case of its tightest distance rows).
+
 ``--robot quadrotor`` or ``ur5`` (or a scenario's ``[robot]`` table) plans another
 robot past a sphere with the generic planner: :mod:`sensitube.cli.robot_plan`.
 """
@@ -67,6 +72,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_output_options(parser, "plan")
     add_campaign_options(parser, "perturbed runs per plan and simulator (overrides the scenario)")
     add_robot_option(parser)
+    parser.add_argument("--tube-order", type=int, choices=(1, 2), default=None,
+                        help="order of the tubes that tighten the constraints: 1 (eq. 17) or "
+                             "2 (plus the second-order term; overrides the scenario's "
+                             "tube_order, default 1)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -79,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
         return run_robot_plan(args, robot, table)
     config = PlanConfig.load(args.scenario, {"samples": args.samples, "seed": args.seed,
+                                             "tube_order": args.tube_order,
                                              "robot": None if args.robot is None
                                              else {"name": args.robot}})
     check_memory(args.scenario, "'samples', 'duration', 'verification_dt'",
@@ -97,7 +107,8 @@ def print_table(summary: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title="Robust vs nominal trajectory optimisation (Sect. VI, Fig. 5)")
+    table = Table(title="Robust vs nominal trajectory optimisation (Sect. VI, Fig. 5), "
+                        f"tubes of order {summary['tube_order']}")
     rows = [
         ("converged", lambda e: str(e["converged"])),
         ("iterations", lambda e: str(e["iterations"])),
@@ -112,6 +123,8 @@ def print_table(summary: dict) -> None:
         ("violations, simulator", lambda e: f"{e['mc']['violations']} / {e['mc']['samples']}"),
         ("violations, truth model", lambda e: "-" if e["mc_truth"] is None else
          f"{e['mc_truth']['violations']} / {e['mc_truth']['samples']}"),
+        ("violations, adversarial worst case",
+         lambda e: f"{e['adversarial']['violations']} / {e['adversarial']['cases']}"),
     ]
     table.add_column("")
     for name in ("robust", "nominal"):

@@ -23,6 +23,7 @@ def run(args: argparse.Namespace, robot, table: dict) -> int:
     """Read the scenario into a :class:`~sensitube.studies.robot_plan.RobotPlanConfig` for
     ``robot`` (``table``: its resolved ``[robot]`` table), run the study, print a table."""
     config = RobotPlanConfig.load(args.scenario, {"samples": args.samples, "seed": args.seed,
+                                                  "tube_order": args.tube_order,
                                                   "robot": table}, robot=robot)
     check_memory(args.scenario, "'samples', 'duration', 'dt'", config.n_steps,
                  2 * config.samples, trajectories_held=4, robot=robot)
@@ -38,7 +39,8 @@ def print_table(summary: dict) -> None:
     from rich.markup import escape
     from rich.table import Table
 
-    table = Table(title=f"{summary['robot']}: robust vs nominal trajectory optimisation")
+    table = Table(title=f"{summary['robot']}: robust vs nominal trajectory optimisation, "
+                        f"tubes of order {summary['tube_order']}")
     rows = [
         ("converged", lambda e: str(e["converged"])),
         ("iterations", lambda e: str(e["iterations"])),
@@ -47,6 +49,8 @@ def print_table(summary: dict) -> None:
         ("tube at the closest approach [mm]", lambda e: f"{1e3 * e['tube_radius_at_closest_m']:.2f}"),
         ("min margin with tubes [mm]", lambda e: f"{1e3 * e['min_margin_m']:.3f}"),
         ("violations, simulator", lambda e: f"{e['mc']['violations']} / {e['mc']['samples']}"),
+        ("violations, adversarial worst case",
+         lambda e: f"{e['adversarial']['violations']} / {e['adversarial']['cases']}"),
     ]
     table.add_column("")
     for name in ("robust", "nominal"):

@@ -45,7 +45,13 @@ grid points a grazing distance dips by up to :math:`\tfrac{h^2}{8}\max|\ddot d|`
 ``sensitivity_dt`` (0.03 s, ``sensitivity_stride = 3``), interpolated onto ``dt``,
 and the fine-grid repair leaves a fine-grid margin of at least :math:`-10^{-7}` m.
 IPOPT sees the energy divided by that of the straight line, the inputs in units of
-:math:`u_{\max}` and the distances in units of 0.1 m.
+:math:`u_{\max}` and the distances in units of 0.1 m. ``tube_order = 2`` tightens every
+row by the order-2 tube instead (:mod:`sensitube.planning.tube_order`), in the solve,
+the re-evaluation and the figures.
+
+Each plan is checked on the perturbed runs and at the adversarial worst case of its six
+tightest distance rows (:func:`sensitube.planning.worst_case.adversarial_check`,
+``adversarial`` in its summary).
 """
 
 from __future__ import annotations
@@ -62,6 +68,7 @@ from ..core.trajectory import Trajectory
 from ..core.uncertainty import Uncertainty
 from ..planning.polynomial import PolynomialReference
 from ..planning.problem import Plan, RobustTrajectoryProblem
+from ..planning.worst_case import adversarial_check
 from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.reference import body_rates_from_rpy
 from .plan_config import PlanConfig
@@ -229,8 +236,8 @@ def _distance_batch(states: np.ndarray, obstacle: Obstacle) -> np.ndarray:
 def trajectory_problem(problem: PlanningProblem, uncertainty: Uncertainty,
                        system: ClosedLoopSystem | None = None, *, dt: float | None = None,
                        threads: int | None = None, epsilon_distance: float = 1e-6,
-                       epsilon_input: float = 1.0,
-                       compile: bool | None = None) -> RobustTrajectoryProblem:
+                       epsilon_input: float = 1.0, compile: bool | None = None,
+                       tube_order: int = 1) -> RobustTrajectoryProblem:
     """Problem (25) for the Tilthex as a :class:`~sensitube.RobustTrajectoryProblem`:
     the energy of :func:`propeller_power`, the propeller-obstacle distances >=
     ``r_obs + r_props`` and the input limits, each tightened by its tube.
@@ -240,7 +247,8 @@ def trajectory_problem(problem: PlanningProblem, uncertainty: Uncertainty,
     ``problem.sensitivity_dt``) gives the grid; another ``dt`` (the verification grid)
     propagates the sensitivities on it. ``epsilon_distance`` (m) and ``epsilon_input``
     (rad²/s²) smooth the tubes (:func:`sensitube.planning.problem.smooth_tube_radius`);
-    ``compile`` picks the NLP's evaluation (:class:`~sensitube.RobustTrajectoryProblem`)."""
+    ``compile`` picks the NLP's evaluation and ``tube_order`` the tubes' order
+    (:class:`~sensitube.RobustTrajectoryProblem`)."""
     system = system or tilthex.make_system(residual_wrench=True)
     if not isinstance(problem, PlanningProblem):
         raise TypeError(f"problem must be a PlanningProblem, got {type(problem).__name__}")
@@ -258,7 +266,7 @@ def trajectory_problem(problem: PlanningProblem, uncertainty: Uncertainty,
     trajectory = RobustTrajectoryProblem(system, problem.reference(), p, problem.initial_state,
                                          uncertainty, dt=dt, n_steps=n_steps,
                                          sensitivity_stride=stride, threads=threads,
-                                         compile=compile)
+                                         compile=compile, tube_order=tube_order)
     trajectory.minimise(propeller_power)
     trajectory.output_constraint(lambda q, _: propeller_distances(q, problem.obstacle),
                                  lower=problem.safe_distance, epsilon=epsilon_distance,
@@ -287,12 +295,16 @@ class PlanEvaluation:
 
 
 def evaluate_plan(problem: PlanningProblem, reference, uncertainty: Uncertainty, dt: float, *,
-                  system: ClosedLoopSystem | None = None) -> PlanEvaluation:
+                  system: ClosedLoopSystem | None = None, tube_order: int = 1,
+                  adversarial: bool = False) -> PlanEvaluation:
     """Propagate ``reference`` (a PolynomialReference, or the free coefficients (6, 2)) at
     step ``dt`` and evaluate eq. (25)'s quantities with the tubes of ``uncertainty``
-    (eq. 17 without the epsilon): :meth:`RobustTrajectoryProblem.evaluate` of
-    :func:`trajectory_problem` on that grid, and the summary of the closest approach."""
-    evaluation = trajectory_problem(problem, uncertainty, system, dt=dt).evaluate(reference)
+    (eq. 17 without the epsilon, or of order ``tube_order``):
+    :meth:`RobustTrajectoryProblem.evaluate` of :func:`trajectory_problem` on that grid,
+    and the summary of the closest approach; with ``adversarial``, the summary's
+    ``adversarial`` is :func:`~sensitube.planning.worst_case.adversarial_check` there."""
+    planner = trajectory_problem(problem, uncertainty, system, dt=dt, tube_order=tube_order)
+    evaluation = planner.evaluate(reference)
     trajectory = evaluation["trajectory"]
     distances, tubes = evaluation["outputs"][0], evaluation["output_tubes"][0]
     margins = evaluation["margins"][:, :6]  # d - alpha_d - (r_obs + r_props); then the inputs
@@ -319,6 +331,8 @@ def evaluate_plan(problem: PlanningProblem, reference, uncertainty: Uncertainty,
         "body_clearance_m": float((body - problem.obstacle.radius).min()),
         "max_reference_roll_pitch_rad": float(np.abs(rpy[:, :2]).max()),
     }
+    if adversarial:
+        summary["adversarial"] = adversarial_check(planner, reference, evaluation=evaluation)
     return PlanEvaluation(trajectory, distances, tubes, evaluation["input_tubes"], margins,
                           evaluation["cost"], summary)
 
@@ -449,6 +463,7 @@ def _plan_summary(name: str, plan: Plan, evaluation: PlanEvaluation,
                              tube=evaluation.input_tubes),
         "min_margin_nlp_m": float(distance_rows.min()),
         "fine_grid_repair_rounds": plan.repair_rounds,
+        "offset_change": plan.offset_change, "offsets_converged": plan.offsets_converged,
         "max_fine_grid_offset_m": float(plan.tube_offsets[:, :6].max()),
         "free": plan.coefficients,
     }
@@ -515,6 +530,7 @@ class PlanResult:
             "hessian": "IPOPT limited-memory BFGS (history 30)",
             "kept_sensitivity_columns": list(self.kept_columns),
         }
+        summary["tube_order"] = config.tube_order
         summary["uncertainty"] = self.uncertainty_summary
         summary["controller"] = {**config.controller.as_dict(), "gains": asdict(self.gains)}
         summary["input_limits"] = [float(b[0]) for b in tilthex.input_bounds()]
@@ -534,7 +550,8 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
     1. The nominal TO (Fig. 5b) from the straight line, then the robust TO (Fig. 5a)
        from the nominal plan or the straight line (``solver.warm_start``).
     2. Both plans on the verification grid (``verification_dt``): distances, tubes
-       (eq. 17 on the full set), margins, cost; and the 3-D views (:func:`plan_views`).
+       (eq. 17 on the full set, or of order ``tube_order``), margins, cost, the
+       adversarial check; and the 3-D views (:func:`plan_views`).
     3. ``samples`` perturbations drawn once from the uncertainty set (seeded), flown with
        each plan on the nominal simulator and, when :mod:`sensitube.robots.tilthex.truth` is
        installed, on the truth model (mass and initial position from the same draws;
@@ -563,7 +580,7 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
     _say(f"nominal TO ({problem.n_steps} steps of {problem.dt} s)", quiet)
     iterations = options["max_iter"]
     with watch("nominal_solve"):
-        planner = trajectory_problem(problem, uncertainty, system)
+        planner = trajectory_problem(problem, uncertainty, system, tube_order=config.tube_order)
         with progress("plan: nominal TO, IPOPT iterations", iterations, quiet,
                       at_most=True) as advance:
             nominal = planner.solve(robust=False, options=options, advance=advance)
@@ -579,10 +596,12 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
 
     dt = config.verification_dt
     with watch("evaluate"):
-        evaluations = {name: evaluate_plan(problem, plan.reference, uncertainty, dt, system=system)
+        evaluations = {name: evaluate_plan(problem, plan.reference, uncertainty, dt, system=system,
+                                           tube_order=config.tube_order, adversarial=True)
                        for name, plan in plans.items()}
-        straight = evaluate_plan(problem, problem.reference(), uncertainty, dt, system=system)
-        views = plan_views(evaluations, uncertainty)
+        straight = evaluate_plan(problem, problem.reference(), uncertainty, dt, system=system,
+                                 tube_order=config.tube_order)
+        views = plan_views(evaluations, uncertainty, config.tube_order)
 
     rng = np.random.default_rng(config.seed)
     samples = config.samples
@@ -636,17 +655,19 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
     return result
 
 
-def plan_views(evaluations: dict, uncertainty: Uncertainty) -> dict:
+def plan_views(evaluations: dict, uncertainty: Uncertainty, tube_order: int = 1) -> dict:
     """Per plan (``"robust plan"``, ``"nominal plan"``): the body path, the per-axis
-    position tube (the robust plan's) and the propeller centres along its evaluation on
-    the verification grid (the 3-D view of the demo report)."""
+    position tube (the robust plan's, of ``tube_order``: its evaluation's trajectory must
+    have the second-order sensitivities for 2) and the propeller centres along its
+    evaluation on the verification grid (the 3-D view of the demo report)."""
     views = {}
     for name in ("robust", "nominal"):
         trajectory = evaluations[name].trajectory
         q = trajectory.q
         views[f"{name} plan"] = {
             "position": q[:, :3],
-            "tube": uncertainty.state_tubes(trajectory)[:, :3] if name == "robust" else None,
+            "tube": (uncertainty.state_tubes(trajectory, order=tube_order)[:, :3]
+                     if name == "robust" else None),
             "propellers": np.stack([tilthex.propeller_positions(state) for state in q]),
         }
     return views

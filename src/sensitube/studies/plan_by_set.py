@@ -16,6 +16,9 @@ ellipsoid's tubes (eq. 17). With the scenario key ``by_set = true`` it also
   enters through the planner's repair offsets (see :mod:`sensitube.planning.problem`,
   "Bounded signals"), and the ellipsoid and superquadric plans are checked against it.
 
+With ``tube_order = 2`` every plan and tube here is of order 2
+(:mod:`sensitube.planning.tube_order`), the bounded signal's radius staying first order.
+
 For each it reports ``cost`` (the energy, J), ``clearance_m`` (smallest propeller
 clearance of the nominal flight), ``min_margin_m`` (clearance minus that set's tube)
 and the Monte Carlo violations of the same perturbations as the ellipsoid plan
@@ -35,6 +38,7 @@ import numpy as np
 from ..core.signals import BoundedSignal
 from ..core.trajectory import output_sensitivity
 from ..core.uncertainty import Uncertainty
+from ..planning.tube_order import propagation_options
 from ..robots.tilthex import model as tilthex
 from .plan import (count_violations, evaluate_plan, perturbed_distances, propeller_distances,
                    trajectory_problem)
@@ -58,21 +62,24 @@ def residual_signal(uncertainty: Uncertainty) -> Uncertainty | None:
     return replace(uncertainty, signals=BoundedSignal(indices, bounds))
 
 
-def signal_margins(problem, plan, uncertainty: Uncertainty, system, dt: float) -> dict:
-    """A plan's propeller clearances against the tubes of ``uncertainty`` with signals:
-    ``min_margin_m`` (clearance minus tube), ``max_distance_tube_m`` and the input
-    tube's largest value."""
+def signal_margins(problem, plan, uncertainty: Uncertainty, system, dt: float,
+                   tube_order: int = 1) -> dict:
+    """A plan's propeller clearances against the tubes of ``uncertainty`` with signals
+    (of ``tube_order``): ``min_margin_m`` (clearance minus tube), ``max_distance_tube_m``
+    and the input tube's largest value."""
     p = tilthex.nominal_parameters(True)
     n_steps = int(round(problem.duration / dt))
-    trajectory = system.propagate(problem.initial_state, p, plan.reference, dt, n_steps)
+    columns = np.flatnonzero(uncertainty.semi_axes > 0)
+    trajectory = system.propagate(problem.initial_state, p, plan.reference, dt, n_steps,
+                                  **propagation_options(columns, system.n_p, tube_order))
 
     def distances(q, _):
         return propeller_distances(q, problem.obstacle)
 
     output = output_sensitivity(trajectory, distances)
     tubes = uncertainty.output_tubes(output, system=system, trajectory=trajectory,
-                                     output_function=distances)
-    inputs = uncertainty.input_tubes(trajectory, system=system)
+                                     output_function=distances, order=tube_order)
+    inputs = uncertainty.input_tubes(trajectory, system=system, order=tube_order)
     margins = output.y - tubes - problem.safe_distance
     u_min, u_max = tilthex.input_bounds()
     return {"min_margin_m": float(margins.min()), "max_distance_tube_m": float(tubes.max()),
@@ -97,7 +104,7 @@ def plans_by_set(config: PlanConfig, problem, system, uncertainty: Uncertainty, 
     ``robust`` is the study's ellipsoid plan, ``runs`` its nominal-simulator
     :class:`~sensitube.core.campaign.Perturbations`; ``p`` the superquadric's exponent.
     """
-    dt = config.verification_dt
+    dt, order = config.verification_dt, config.tube_order
 
     def monte_carlo(plan, evaluation):
         distances = perturbed_distances(system, runs, plan.reference, problem, dt,
@@ -105,22 +112,24 @@ def plans_by_set(config: PlanConfig, problem, system, uncertainty: Uncertainty, 
         return count_violations(distances, evaluation, problem)
 
     superquadric = replace(uncertainty, set="superquadric", p=p)
-    solver = trajectory_problem(problem, superquadric, system)
+    solver = trajectory_problem(problem, superquadric, system, tube_order=order)
     plans = {"ellipsoid": (robust, uncertainty),
              "superquadric": (solver.solve(robust=True, start=robust, options=options), superquadric)}
     by_set = {}
     for name, (plan, of_set) in plans.items():
-        evaluation = evaluate_plan(problem, plan.reference, of_set, dt, system=system)
+        evaluation = evaluate_plan(problem, plan.reference, of_set, dt, system=system,
+                                   tube_order=order)
         by_set[name] = _entry(plan, evaluation, monte_carlo(plan, evaluation))
     by_set["superquadric"]["p"] = p
     signal = residual_signal(uncertainty)
     if signal is not None:
-        checked = {f"{name}_plan": signal_margins(problem, plan, signal, system, dt)
+        checked = {f"{name}_plan": signal_margins(problem, plan, signal, system, dt, order)
                    for name, (plan, _) in plans.items()}
-        planner = trajectory_problem(problem, signal, system)
+        planner = trajectory_problem(problem, signal, system, tube_order=order)
         planner.max_repair_rounds = SIGNAL_REPAIR_ROUNDS
         plan = planner.solve(robust=True, start=robust, options=options)
-        evaluation = evaluate_plan(problem, plan.reference, signal, dt, system=system)
+        evaluation = evaluate_plan(problem, plan.reference, signal, dt, system=system,
+                                   tube_order=order)
         by_set["bounded_signal_residual"] = {
             "solved": True, "repair_rounds": plan.repair_rounds,
             **_entry(plan, evaluation, monte_carlo(plan, evaluation)), **checked}

@@ -80,7 +80,8 @@ class PlanConfig(StudyConfig):
     the constraint grid), of ``sensitivity_dt`` (the sensitivities behind the tubes, a
     whole multiple of ``dt``) and of ``verification_dt`` (the re-evaluation and the Monte
     Carlo runs). ``by_set`` also plans with a superquadric tube and the bounded-signal
-    residual tube (:mod:`sensitube.studies.plan_by_set`)."""
+    residual tube (:mod:`sensitube.studies.plan_by_set`). ``tube_order = 2`` tightens the
+    constraints by the order-2 tubes (:mod:`sensitube.planning.tube_order`)."""
 
     robot: RobotConfig = table(RobotConfig)
     controller: ControllerConfig = table(ControllerConfig)
@@ -98,6 +99,8 @@ class PlanConfig(StudyConfig):
     batch_size: int = setting(250, minimum=1, help="simulations per compiled call")
     by_set: bool = setting(False, help="also plan with a superquadric tube, and evaluate the "
                                        "bounded-signal residual tube (issue 12)")
+    tube_order: int = setting(1, choices=(1, 2), help="order of the tubes that tighten the "
+                              "constraints: 1 (eq. 17) or 2 (plus the second-order term)")
     start: tuple[float, ...] = setting([0.0, 0.0, 1.5, 0.0, 0.0, 0.0], length=6, help=_POSE_HELP)
     goal: tuple[float, ...] = setting([2.5, 0.0, 1.5, 0.0, 0.0, 0.4], length=6, help=_POSE_HELP)
     propeller_radius: float = setting(0.1524, minimum=0.0, exclusive=True,

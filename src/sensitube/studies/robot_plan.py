@@ -21,7 +21,10 @@ Each plan is then flown by ``samples`` perturbed closed loops (:math:`\Delta p,
 \Delta q_0` uniform in the uncertainty ellipsoid, controller at the nominal parameters),
 and a *violation* is a run whose body points ever come closer than
 :math:`r_{obs} + r_{body}`. The robust plan should have none, the nominal one some
-(about half of its runs scatter to the wrong side of a constraint it touches).
+(about half of its runs scatter to the wrong side of a constraint it touches). Each is
+also flown at the adversarial worst case of its tightest distance rows
+(:func:`sensitube.planning.worst_case.adversarial_check`). ``tube_order = 2`` tightens
+the constraints by the order-2 tubes (:mod:`sensitube.planning.tube_order`).
 
 Defaults (:data:`SETTINGS`): the quadrotor flies 2.5 m in 3 s past a sphere of 0.3 m
 beside the straight line (rotor radius 0.1 m), with the robot's uncertainty preset but
@@ -51,6 +54,7 @@ from ..core.campaign import Perturbations, sample_deviations, simulate_batches
 from ..core.trajectory import Trajectory, output_sensitivity
 from ..planning.polynomial import PolynomialReference
 from ..planning.problem import RobustTrajectoryProblem
+from ..planning.worst_case import adversarial_check
 from .config import (ControllerConfig, RobotConfig, StudyConfig, open_table, schema_robot,
                      setting, table)
 from .input_limits import input_limit_report
@@ -110,6 +114,7 @@ class RobotPlan:
     path: np.ndarray            # (N+1, 3) the nominal position (Robot.position)
     obstacle: np.ndarray        # (4,) centre (m) and radius (m)
     input_report: dict
+    adversarial: dict | None = None
 
     @property
     def runs_clearance(self) -> np.ndarray:
@@ -136,6 +141,8 @@ class RobotPlan:
             "mc": {"samples": int(self.runs_clearance.size),
                    "violations": int(np.sum(self.runs_clearance < 0.0)),
                    "min_clearance_m": float(self.runs_clearance.min())},
+            "repair_rounds": int(plan.repair_rounds), "offset_change": float(plan.offset_change),
+            "offsets_converged": bool(plan.offsets_converged), "adversarial": self.adversarial,
         }
 
 
@@ -157,9 +164,10 @@ def _pose_speed(robot):
 
 def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: float = 1e-5,
                max_iter: int = 200, compile: bool | None = None, scheduler=None,
-               batch_size: int = 250) -> tuple[RobotPlan, RobotPlan, dict]:
-    """Solve the nominal and the robust problem of ``setting`` for ``robot`` and fly both
-    ``samples`` times; returns ``(nominal, robust, problem description)``."""
+               batch_size: int = 250, tube_order: int = 1) -> tuple[RobotPlan, RobotPlan, dict]:
+    """Solve the nominal and the robust problem of ``setting`` for ``robot`` (tubes of
+    ``tube_order``) and fly both ``samples`` times and at their adversarial worst cases;
+    returns ``(nominal, robust, problem description)``."""
     system = robot.make_system(compile=compile)
     p = robot.nominal_parameters()
     uncertainty = robot.uncertainty(**setting.uncertainty)
@@ -170,7 +178,7 @@ def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: flo
     reference = PolynomialReference(setting.start, setting.goal, setting.duration, order=7,
                                     n_free=2, output=robot.reference_output)
     problem = RobustTrajectoryProblem(system, reference, p, q0, uncertainty, dt=setting.dt,
-                                      n_steps=n_steps)
+                                      n_steps=n_steps, tube_order=tube_order)
     distances = _distances(robot, centre)
     lower, upper = robot.input_bounds()
     problem.minimise(_pose_speed(robot))
@@ -191,9 +199,11 @@ def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: flo
         report = input_limit_report(f"plan {robot.name} {name}", plan.trajectory.t,
                                     plan.trajectory.u, lower, upper, tube=plan.input_tubes)
         path = output_sensitivity(plan.trajectory, robot.position).y
+        worst = adversarial_check(problem, plan.reference, evaluation={
+            "margins": plan.margins, "trajectory": plan.trajectory})
         results.append(RobotPlan(plan, plan.outputs[0], plan.output_tubes[0], safe,
                                  (flown - safe).min(axis=2), path,
-                                 np.append(centre, setting.obstacle_radius), report))
+                                 np.append(centre, setting.obstacle_radius), report, worst))
     description = {"start": list(setting.start), "goal": list(setting.goal),
                    "duration": setting.duration, "dt": setting.dt,
                    "obstacle": {"centre": centre.tolist(), "radius": setting.obstacle_radius},
@@ -277,6 +287,8 @@ class RobotPlanConfig(StudyConfig):
     obstacle: RobotObstacleConfig = table(RobotObstacleConfig)
     uncertainty: RobotUncertaintyConfig = table(RobotUncertaintyConfig)
     solver: SolverConfig = table(SolverConfig)
+    tube_order: int = setting(1, choices=(1, 2), help="order of the tubes that tighten the "
+                              "constraints: 1 (eq. 17) or 2 (plus the second-order term)")
 
     @classmethod
     def schema(cls, robot=None) -> dict:
@@ -343,7 +355,8 @@ class RobotPlanResult:
 
         config = self.config
         return to_jsonable({
-            "robot": self.robot, "robust": self.robust.summary(),
+            "robot": self.robot, "tube_order": config.tube_order,
+            "robust": self.robust.summary(),
             "nominal": self.nominal.summary(), "problem": self.problem,
             "controller": {**config.controller.as_dict(), "gains": asdict(self.gains)},
             "input_limits": list(self.input_limits), "input_limits_unit": self.input_unit,
@@ -368,7 +381,8 @@ def run_robot_plan(config: RobotPlanConfig, robot, out=None, *, quiet: bool = Fa
         nominal, robust, description = plan_robot(
             robot, config.plan_setting(), samples=config.samples, seed=config.seed,
             tol=config.solver.tol, max_iter=config.solver.max_iter,
-            compile=config.compile, scheduler=scheduler, batch_size=config.batch_size)
+            compile=config.compile, scheduler=scheduler, batch_size=config.batch_size,
+            tube_order=config.tube_order)
     lower, upper = robot.input_bounds()
     result = RobotPlanResult(config=config, robot=robot.name, nominal=nominal, robust=robust,
                              problem=description, gains=robot.gains,

@@ -53,7 +53,7 @@ class Field:
     minimum: float | None = None
     exclusive: bool = False
     length: int | None = None
-    choices: tuple[str, ...] | None = None
+    choices: tuple | None = None  # strings, or numbers of an int/float field
     help: str = ""
     min_length: int = 0
     required: bool = False
@@ -79,6 +79,9 @@ def _number(value, where: str, field: Field) -> float:
         if too_small:
             relation = ">" if field.exclusive else ">="
             raise ScenarioError(f"{where}: must be {relation} {field.minimum:g}, got {value!r}")
+    if field.choices and value not in field.choices:
+        raise ScenarioError(f"{where}: expected one of {', '.join(map(str, field.choices))}, "
+                            f"got {value!r}")
     return int(value) if field.kind == "int" else float(value)
 
 
