@@ -76,8 +76,8 @@ def test_the_order_2_plan_holds_the_order_2_tubes_the_order_1_plan_does_not(syst
 
 
 def test_the_fixed_point_converges(system, solved):
-    """The offsets stop moving, within a few rounds, and the returned offsets are the
-    second-order shortfall at the solution (the fixed point), not a running maximum."""
+    """The offsets stop moving within a few rounds, and the returned offsets are the
+    shortfall at the solution to the tolerance (the fixed point)."""
     _, second, _, plan = solved
     assert plan.offsets_converged and 1 <= plan.repair_rounds <= 3
     assert 0.0 <= plan.offset_change <= OFFSET_TOLERANCE
@@ -99,8 +99,13 @@ def test_a_warm_start_reaches_the_same_fixed_point(system, solved):
 
 
 def test_order_1_is_unchanged(system, solved):
-    """The default is order 1, with the repair of before (none here: stride 1)."""
-    first, _, plan_1, _ = solved
+    """The default is order 1, with the repair of before (none here: stride 1); an
+    order-2 problem evaluates with order 1 on request exactly as an order-1 one. (Order-1
+    plans were also checked bit for bit against the code before tube_order, on this
+    problem with strides 1 and 5 and on the Tilthex's default plan.)"""
+    first, second, plan_1, _ = solved
+    np.testing.assert_array_equal(second.evaluate(plan_1.reference, tube_order=1)["margins"],
+                                  plan_1.margins)
     again = st.RobustTrajectoryProblem(system, first.reference, P, Q0, uncertainty(), dt=DT,
                                        n_steps=N_STEPS)
     again.minimise(lambda q, u, p: -q[0])
