@@ -1,4 +1,4 @@
-"""The ``sensitube`` command line: ``validate | residual | plan | bench | demo | cache``.
+"""The ``sensitube`` command line: ``validate | residual | plan | mpc | bench | demo | cache``.
 
 Each verb lives in its own module, which provides ``configure(parser)`` and
 ``run(args) -> int``; modules are imported only when their verb runs, so the command
@@ -29,6 +29,7 @@ VERBS = {
     "validate": ("sensitube.cli.validate", "Monte Carlo validation of the tubes (Sect. V-A, Fig. 2)"),
     "residual": ("sensitube.cli.residual", "residual-wrench bounds and the flights of Sect. V-B (Fig. 3)"),
     "plan": ("sensitube.cli.plan", "robust trajectory optimisation (Sect. VI, Fig. 5)"),
+    "mpc": ("sensitube.cli.mpc", "robust MPC: replanning with sensitivity tubes in a receding horizon"),
     "bench": ("sensitube.cli.bench", "timings of propagation, Monte Carlo and planning"),
     "demo": ("sensitube.cli.demo", "everything above, with an HTML report"),
     "cache": ("sensitube.cli.cache", "the compiled-kernel cache: info | clear"),

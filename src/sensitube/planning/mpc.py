@@ -36,8 +36,15 @@ for the Tilthex): the others keep their previous shape. Few variables is what ma
 solve cheap: the constraint Jacobian costs one tangent per variable through the
 sensitivity recursion, and up to 8 of them share one pass of the SIMD lanes.
 
-``T_f`` is the scenario's duration, pushed back to ``t_a + min_remaining`` near the end
-(default ``horizon / 2``) so that the last plans do not squeeze a detour into no time.
+``T_f`` is the reference's duration, for every plan: the warm start stays exact, and
+the robot arrives when the offline plan would. The last ``min_remaining`` seconds
+before it (default ``horizon / 2``) are flown on the last plan: a replanning whose
+anchor falls there would squeeze a detour into less time than that, with free shapes
+whose accelerations grow as :math:`1/(T_f - t_a)^2` (:meth:`RobustMPC.replans_at`
+says when a flight replans). An earlier version slid ``T_f`` back instead; its warm
+starts were least-squares fits, and the refitted shapes of the last plans made the
+attitude references jerky enough for the truth model's commanded inputs to leave their
+limits in 4 of 200 runs.
 
 Timing: one period of latency
 -----------------------------
@@ -510,12 +517,13 @@ class RobustMPC:
         longer fails (the module docstring).
     feasibility_tol : float, keyword-only
         A plan counts as feasible when no tightened slack is below ``-feasibility_tol``
-        times its row's scale (default 1e-4).
+        times its row's scale (default 1e-3: 0.1 mm on a distance at its scale of 0.1 m).
     distance_scale, distance_epsilon : float, keyword-only
         The obstacle rows' scale for IPOPT and tube smoothing (m; 0.1 and 1e-6, those of
         the plan study).
     min_remaining : float, keyword-only
-        The least time (s) a plan has to reach the goal (default ``horizon / 2``).
+        No replanning is anchored less than this (s) before the arrival (default
+        ``horizon / 2``; :meth:`replans_at`).
     compile : bool or None, keyword-only
         ``None``: the compiled tangent kernels when a compiler is found and the closed
         loop's ``compile`` is not ``False``, else CasADi; ``True``: the kernels or an
@@ -525,7 +533,7 @@ class RobustMPC:
     def __init__(self, problem: RobustTrajectoryProblem, obstacles, body_points, *,
                  horizon: float, replan_period: float, body_radius: float = 0.0, free=None,
                  robust: bool = True, max_iter: int = 3, budget_s: float | None = None,
-                 feasibility_tol: float = 1e-4, distance_scale: float = 0.1,
+                 feasibility_tol: float = 1e-3, distance_scale: float = 0.1,
                  distance_epsilon: float = 1e-6, min_remaining: float | None = None,
                  compile: bool | None = None):
         if not isinstance(problem, RobustTrajectoryProblem):
@@ -854,7 +862,7 @@ class RobustMPC:
             x0 = np.concatenate([q0, np.zeros(system.n_xi)])
             n = self.n_coordinates
             boundary = np.concatenate([ref.start, np.zeros(2 * n)])
-            arrival = max(ref.duration, self.min_remaining)
+            arrival = ref.duration
             fixed = np.array(ref.coefficients, dtype=float)
             piece = self._piece(boundary, 0.0, arrival, fixed)
             reference = RecedingReference([piece], self._output, ref.size)
@@ -894,6 +902,12 @@ class RobustMPC:
         shifted = np.concatenate([grid[steps:], np.repeat(grid[-1:], steps, axis=0)])
         return shifted.reshape(-1)
 
+    def replans_at(self, t: float) -> bool:
+        """Whether a flight replans at ``t`` (s): when the plan would be anchored at least
+        ``min_remaining`` before the arrival (the module docstring)."""
+        return t + self.replan_period <= self.problem.reference.duration - self.min_remaining \
+            + 1e-9
+
     def replan(self, state: MPCState, t: float, x) -> Replanning:
         """One period: solve from the state ``x (n_x,)`` (measured plant state and the
         controller's state) measured at ``t``; the plan, if accepted, is flown from
@@ -905,7 +919,11 @@ class RobustMPC:
         anchor = float(t) + self.replan_period
         flown = state.reference
         current = flown.piece_at(anchor)
-        arrival = max(current.arrival, anchor + self.min_remaining)
+        arrival = current.arrival
+        if anchor > arrival - self.min_remaining + 1e-9:
+            raise ValueError(f"t = {t:g} s: no replanning in the last min_remaining = "
+                             f"{self.min_remaining:g} s before the arrival at {arrival:g} s "
+                             "(see replans_at)")
         boundary = flown.pose([anchor])[0]
         fixed = self._warm_coefficients(flown, boundary, anchor, arrival)
         warm = self._piece(boundary, anchor, arrival, fixed)
@@ -952,6 +970,53 @@ class RobustMPC:
                             measured_state=x)
         state.records.append(record)
         return record
+
+
+    # ------------------------------------------------------------------ figures
+    def reference_at(self, state: MPCState, record: Replanning) -> RecedingReference:
+        """The reference as planned by ``record`` (one of ``state.records``): the pieces
+        flown up to its anchor and, if it was accepted, its own."""
+        pieces = [p for p in state.reference.pieces
+                  if p.start_time < record.anchor - 1e-12
+                  or (record.accepted and abs(p.start_time - record.anchor) < 1e-12)]
+        return RecedingReference(pieces or state.reference.pieces[:1], self._output,
+                                 self.problem.reference.size)
+
+    def predict(self, t: float, x, reference: RecedingReference) -> dict:
+        """The nominal closed loop over the horizon from ``x (n_x,)`` measured at ``t``
+        along ``reference``, with the kept sensitivity columns (CasADi; for figures):
+        ``t (N+1,)``, ``x (N+1, n_x)``, ``S (N+1, n_x, m)`` (zero columns when the
+        uncertainty has none) and ``radius(G)``, the tube radius of the rows of ``G
+        (K, rows, m)`` for the problem's set (eq. 17 for the ellipsoid)."""
+        problem, system, N = self.problem, self.problem.system, self.n_steps
+        dt, m = problem.dt, problem.columns.size
+        grid, mid = stage_times(dt, N)
+        R = reference.sample(np.concatenate([grid + t, mid + t]))
+        stages = np.hstack([R[:N], R[N + 1:], R[1:N + 1]])
+        if "predict" not in self._solvers:
+            step, _ = problem._kept_functions
+            self._solvers["predict"] = step.mapaccum("predict", N)
+        full = np.zeros((system.n_x, system.n_gamma))
+        full[:system.n_q, system.n_p:] = np.eye(system.n_q)
+        S0 = full[:, problem.columns]
+        x0 = as_vector("x", x, system.n_x)
+        X, S = self._solvers["predict"](x0, S0, stages.T)
+        X = np.vstack([x0, np.array(X).T])
+        S = np.concatenate([S0[None], np.array(S).reshape(system.n_x, N, m)
+                            .transpose(1, 0, 2)])
+        uncertainty, columns = problem.uncertainty, problem.columns
+
+        def radius(G):
+            G = np.asarray(G, dtype=float)
+            flat = G.reshape(-1, m)
+            if m == 0:
+                return np.zeros(G.shape[:-1])
+            Gs = ca.SX.sym("G", 1, m)
+            function = ca.Function("radius", [Gs], [kept_set_radius_casadi(
+                uncertainty, columns, Gs, 1e-12)])
+            return np.array(function.map(flat.shape[0])(flat.reshape(1, -1))).reshape(G.shape[:-1])
+
+        return {"t": grid + t, "x": X, "S": S, "radius": radius}
 
 
 def _embed(free_rows: np.ndarray, free: np.ndarray) -> np.ndarray:
