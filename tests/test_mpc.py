@@ -234,3 +234,35 @@ def test_a_receding_reference_flies_each_piece_from_its_start():
     second = ReferencePiece(0.5, 1.0, A + 2 * np.eye(1, 8, 0), np.zeros((1, 2)))
     reference = RecedingReference([first], None, 3).with_piece(second)
     np.testing.assert_array_equal(reference.pose([0.0, 0.49, 0.5, 3.0])[:, 0], [1, 1, 2, 2])
+
+
+def test_order_two_offsets_are_the_second_order_tubes_of_the_library(system):
+    """With tube_order = 2 the first plan iterates the offsets to their fixed point, and
+    they are the order-2 term of Uncertainty's tubes (inputs and the obstacle distance)
+    along it, from propagate(order=2); in flight each solve takes one more step."""
+    base = make_problem(system)
+    problem = st.RobustTrajectoryProblem(system, base.reference, P, base.q0, uncertainty(),
+                                         dt=DT, n_steps=base.n_steps, tube_order=2)
+    problem.minimise(lambda q, u, p: ca.sumsqr(u))
+    problem.input_constraint(lower=-U_MAX, upper=U_MAX)
+    obstacle = MovingObstacle(*OBSTACLE)
+    mpc = RobustMPC(problem, [obstacle], body, horizon=1.0, replan_period=0.1)
+    state = mpc.start()
+    assert state.records[0].margin > -1e-6
+    N = mpc.n_steps
+    reference = base.reference.with_coefficients(state.reference.pieces[0].free)
+    trajectory = system.propagate(base.q0, P, reference, DT, N, order=2, parameters=[0, 1],
+                                  initial_states=[0, 1, 2])
+    u = uncertainty()
+    inputs = u.input_tubes(trajectory, order=2) - u.input_tubes(trajectory)
+    distance = st.output_sensitivity(trajectory,
+                                     lambda q, p: ca.norm_2(q[0:3] - ca.DM(obstacle.centre)))
+    distances = u.output_tubes(distance, order=2) - u.output_tubes(distance)
+    offsets = state.offsets.reshape(N, -1)  # rows: u >= lower (3), u <= upper (3), d (1)
+    np.testing.assert_allclose(offsets[:, 0:3], inputs[1:], atol=1e-12)
+    np.testing.assert_allclose(offsets[:, 3:6], inputs[1:], atol=1e-12)
+    np.testing.assert_allclose(offsets[:, 6], distances[1:, 0], atol=1e-12)
+    assert inputs.max() > 1e-4 and distances.max() > 1e-6
+    fly(system, mpc, state, 2)
+    assert all(r.accepted for r in state.records)
+    assert not np.array_equal(state.offsets, offsets.reshape(-1))

@@ -130,6 +130,7 @@ from .polynomial import PolynomialReference
 from .problem import DEFAULT_OPTIONS, WARM_START_OPTIONS, RobustTrajectoryProblem, \
     smooth_tube_radius
 from .set_radius import kept_set_radius_casadi
+from .tube_order import OFFSET_TOLERANCE, offset_change
 
 __all__ = ["MovingObstacle", "ReferencePiece", "RecedingReference", "RobustMPC", "MPCState",
            "Replanning", "RTI_OPTIONS", "FIRST_OPTIONS", "PARKED_DISTANCE"]
@@ -440,7 +441,9 @@ class Replanning:
     tightened slack over the horizon's grid, in units of each row's scale, of the result
     and of the flown plan it would replace (>= 0: feasible); ``coefficients``: the free
     coefficients of the result ``(n, n_free)``; ``known_obstacles``: how many the
-    planner knew."""
+    planner knew; ``binding`` / ``warm_binding``: the row and the time after the
+    measurement (s) of ``margin`` / ``warm_margin``; ``solve_cpu_s``: the replanning's
+    CPU time (its thread's, what the budget is checked against)."""
 
     time: float
     anchor: float
@@ -456,6 +459,8 @@ class Replanning:
     coefficients: np.ndarray = field(repr=False, default=None)
     known_obstacles: int = 0
     solve_cpu_s: float = 0.0
+    binding: tuple | None = None
+    warm_binding: tuple | None = None
     measured_state: np.ndarray = field(repr=False, default=None)
 
 
@@ -502,7 +507,9 @@ class RobustMPC:
     horizon : float, keyword-only
         Seconds of every solve's grid, a whole number of steps ``dt``.
     replan_period : float, keyword-only
-        Seconds between solves, a whole number of steps ``dt``, at most ``horizon``.
+        Seconds between solves, at most ``horizon`` (any multiple of the flown robot's
+        step; the horizon's grid starts at each measurement, so it need not be one of
+        ``dt``).
     body_radius : float, keyword-only
         Radius around each body point (m).
     free : sequence of int, keyword-only
@@ -557,8 +564,10 @@ class RobustMPC:
         self.horizon = as_positive_float("horizon", horizon)
         self.n_steps = _whole_steps("horizon", self.horizon, dt)
         self.replan_period = as_positive_float("replan_period", replan_period)
-        self.replan_steps = _whole_steps("replan_period", self.replan_period, dt)
-        if self.replan_steps > self.n_steps:
+        #: Grid times after the first that a solve's decisions cannot change: those up
+        #: to the anchor, ``replan_period`` after the measurement.
+        self.fixed_steps = int(math.floor(self.replan_period / dt + 1e-9))
+        if self.replan_period > self.horizon * (1 + 1e-12):
             raise ValueError(f"replan_period = {replan_period} s must be at most horizon = "
                              f"{horizon} s")
         radius = float(body_radius)
@@ -597,6 +606,7 @@ class RobustMPC:
         self._solvers: dict = {}
         self._cost_scale: float | None = None
         self._first: dict = {}
+        self.last_binding: tuple | None = None
 
     # ------------------------------------------------------------------ structure
     @property
@@ -809,9 +819,10 @@ class RobustMPC:
 
     def _fixed_steps(self, kind: str) -> int:
         """Grid times after the first that no decision of a ``kind`` solve can change:
-        none for the first plan; in flight, the ``replan_period`` before the anchor (the
-        reference there is the flown one, and so is the state at the anchor)."""
-        return 0 if kind == "first" else self.replan_steps
+        none for the first plan; in flight, those up to the anchor, ``replan_period``
+        after the measurement (the reference there is the flown one, and so is the state
+        at the anchor)."""
+        return 0 if kind == "first" else self.fixed_steps
 
     def _kept(self, kind: str) -> np.ndarray:
         """The entries of the grid-major constraints (``t_1 .. t_N``) a ``kind`` solve
@@ -821,11 +832,17 @@ class RobustMPC:
 
     def _margin(self, z, offsets, kind: str = "rti") -> float:
         """The smallest tightened slack of the rows a ``kind`` solve holds, in units of
-        each row's scale, at ``z`` with the data set."""
+        each row's scale, at ``z`` with the data set (:attr:`last_binding` names its row
+        and grid time)."""
         evaluation = self.nlp().evaluate(z)
         slacks = evaluation["slacks"][:, 1:] - offsets.reshape(self.n_steps, -1).T
-        scaled = (slacks / self._row_scales()[:, None])[:, self._fixed_steps(kind):]
-        value = float(scaled.min()) if scaled.size else math.inf
+        skip = self._fixed_steps(kind)
+        scaled = (slacks / self._row_scales()[:, None])[:, skip:]
+        if not scaled.size:
+            return math.inf
+        row, k = np.unravel_index(np.argmin(scaled), scaled.shape)
+        self.last_binding = (self.row_names[row], (1 + skip + k) * self.problem.dt)
+        value = float(scaled[row, k])
         return value if math.isfinite(value) else -math.inf
 
     def _run(self, kind, z0, lam0, offsets):
@@ -875,11 +892,23 @@ class RobustMPC:
             offsets = np.zeros(self.n_steps * len(self.row_names))
             warm_margin = self._margin(z0, offsets, "first")
             z, lam, stats = self._run("first", z0, None, offsets)
+            iterations, rounds = int(stats["iter_count"]), 0
+            if self._second_order:  # the problem's fixed point on the offsets
+                epsilon = self._row_epsilons()
+                while rounds < problem.max_repair_rounds:
+                    updated = self._second_order_offsets(z)
+                    change = offset_change(offsets.reshape(self.n_steps, -1).T,
+                                           updated.reshape(self.n_steps, -1).T, epsilon)
+                    offsets = updated
+                    if change <= OFFSET_TOLERANCE:
+                        break
+                    z, lam, stats = self._run("first", z, None, offsets)
+                    iterations, rounds = iterations + int(stats["iter_count"]), rounds + 1
             margin = self._margin(z, offsets, "first")
             piece = self._piece(boundary, 0.0, arrival, self._coefficient_rows(z, fixed))
             record = Replanning(
                 time=0.0, anchor=0.0, arrival=arrival, solve_s=time.perf_counter() - began,
-                iterations=int(stats["iter_count"]), status=str(stats["return_status"]),
+                iterations=iterations, status=str(stats["return_status"]),
                 accepted=True, failed=False, reason="", margin=margin, warm_margin=warm_margin,
                 coefficients=piece.free, measured_state=x0,
                 known_obstacles=sum(o.known_at(0.0) for o in self.obstacles))
@@ -934,6 +963,7 @@ class RobustMPC:
         offsets = self._shifted(state.offsets, steps)
         z0 = fixed[self.free].reshape(-1)
         warm_margin = self._margin(z0, offsets)
+        warm_binding = self.last_binding
         reason, status, iterations = "", "", 0
         z, lam, margin = z0, lam0, -math.inf
         try:
@@ -956,6 +986,9 @@ class RobustMPC:
             piece = self._piece(boundary, anchor, arrival, self._coefficient_rows(z, fixed))
             state.reference = flown.with_piece(piece)
             state.accepted += 1
+            if self._second_order:  # one step of the fixed point: the next period's offsets,
+                offsets = self._second_order_offsets(z)  # after the plan is delivered
+                elapsed, cpu = time.perf_counter() - began, time.thread_time() - began_cpu
         else:
             state.failed_solves += 1
         if reason not in ("solver", "non-finite"):  # the next period starts from here
@@ -967,10 +1000,83 @@ class RobustMPC:
                             warm_margin=warm_margin,
                             coefficients=self._coefficient_rows(z, fixed),
                             known_obstacles=sum(o.known_at(t) for o in self.obstacles),
-                            measured_state=x)
+                            measured_state=x, warm_binding=warm_binding,
+                            binding=self.last_binding if math.isfinite(margin) else None)
         state.records.append(record)
         return record
 
+
+    # ------------------------------------------------------------------ order 2
+    @property
+    def _second_order(self) -> bool:
+        return self.robust and self.problem.tube_order == 2
+
+    def _row_epsilons(self) -> np.ndarray:
+        """Each row's smoothing ``epsilon`` ``(rows, 1)``."""
+        rows = self.n_obstacles * self.n_body_points
+        epsilons = [self.problem._row_epsilons()[:, 0]] if self.problem.row_names else []
+        return np.concatenate(epsilons + [np.full(rows, self.distance_epsilon)])[:, None]
+
+    def _hessian_function(self) -> ca.Function:
+        r"""``(x0, W, V, z) -> H``: the second-order sensitivities
+        :math:`\partial^2 s_k/\partial\gamma^2` of every signal (the problem's outputs,
+        the inputs, the obstacle distances) at the horizon's nodes over the kept columns,
+        by CasADi's forward-over-forward AD of the nominal recursion with the plant at
+        :math:`p_n + \Delta p` and the state at :math:`x_0 + \Delta x_0` (the controller
+        keeps :math:`p_n`, as in every sensitivity)."""
+        if "hessian" in self._solvers:
+            return self._solvers["hessian"]
+        problem, system, N = self.problem, self.problem.system, self.n_steps
+        m, n_x, n_q, n_p = problem.columns.size, system.n_x, system.n_q, system.n_p
+        n_ref = self._reference_data_size
+        p_n = ca.DM(problem.p_nominal)
+        z, w3 = ca.SX.sym("c", self.n_z), ca.SX.sym("w", 3 * n_ref)
+        x, p = ca.SX.sym("x", n_x), ca.SX.sym("p", n_p)
+        v = ca.SX.sym("v", n_ref + 3 * self.n_obstacles)
+        w1 = ca.SX.sym("w", n_ref)
+        reference = ca.Function("mpc_reference", [w1, z], [self._reference_expression(w1, z)])
+        stages = ca.vertcat(*(reference(w3[i * n_ref:(i + 1) * n_ref], z) for i in range(3)))
+        step = ca.Function("step", [x, w3, z, p],
+                           [system.step_function(x, stages, p, p_n, problem.dt)])
+        r = reference(v[:n_ref], z)
+        signals = [c.derivatives(x[:n_q], p)[0] for c in problem._outputs]
+        if problem._inputs is not None:
+            signals.append(system.control_law(x, r, p_n))
+        signals.append(self._distance_terms()(x[:n_q], p, v[n_ref:])[0])
+        node = ca.Function("signals", [x, v, z, p], [ca.vertcat(*signals)])
+        x0, W = ca.MX.sym("x0", n_x), ca.MX.sym("W", 3 * n_ref, N)
+        V, Z, d = ca.MX.sym("V", v.numel(), N + 1), ca.MX.sym("z", self.n_z), ca.MX.sym("d", m)
+        kept_p = problem.columns[problem.columns < n_p]
+        P = np.zeros((n_p, m))
+        P[kept_p, np.arange(kept_p.size)] = 1.0
+        full = np.zeros((n_x, system.n_gamma))
+        full[:n_q, n_p:] = np.eye(n_q)
+        start = x0 + ca.mtimes(ca.DM(full[:, problem.columns]), d)
+        plant = p_n + ca.mtimes(ca.DM(P), d)
+        X = step.mapaccum("steps", N)(start, W, ca.repmat(Z, 1, N), ca.repmat(plant, 1, N))
+        S = node.map(N + 1)(ca.horzcat(start, X), V, ca.repmat(Z, 1, N + 1),
+                            ca.repmat(plant, 1, N + 1))
+        J = ca.jacobian(ca.vec(S), d)
+        H = ca.jacobian(ca.vec(J), d)
+        H = ca.substitute(H, d, ca.DM.zeros(m))
+        self._solvers["hessian"] = ca.Function("horizon_hessians", [x0, W, V, Z], [H])
+        return self._solvers["hessian"]
+
+    def _second_order_offsets(self, z) -> np.ndarray:
+        r"""The order-2 term :math:`\beta` of every row at ``t_1 .. t_N`` (grid-major)
+        with the data set, at the free coefficients ``z``: the set's bound on
+        :math:`\tfrac12|\Delta\gamma^T H \Delta\gamma|`
+        (:meth:`Uncertainty._second_order_radius`), the offsets of the next solve."""
+        nlp, problem, N = self.nlp(), self.problem, self.n_steps
+        s0, W, V = nlp._data["sensitivities"]
+        x0 = s0[:problem.system.n_x]
+        m = problem.columns.size
+        H = np.array(self._hessian_function()(x0, W.T, V.T, z))
+        n_sig = self._row_matrices()[0].shape[1]
+        H = H.reshape(m, N + 1, n_sig, m).transpose(1, 2, 0, 3)
+        beta = problem.uncertainty._second_order_radius(H, problem.columns, None)
+        E = self._row_matrices()[2]
+        return (beta[1:] @ E.T).reshape(-1)
 
     # ------------------------------------------------------------------ figures
     def reference_at(self, state: MPCState, record: Replanning) -> RecedingReference:
