@@ -455,10 +455,13 @@ def test_bench_prints_exactly_its_keys(capsys):
                              "peak_memory_mb", "casadi_vm_propagate_tubes_ms",
                              "casadi_c_propagate_ms", "plan_warm_solve_s",
                              "propagate_tubes_one_thread_ms", "propagate_tubes_order2_ms",
+                             "mpc_solve_median_ms", "mpc_solve_p99_ms",
+                             "mpc_quadrotor_solve_median_ms", "mpc_quadrotor_solve_p99_ms",
                              "robots", "machine"]
     assert figures["robots"] is None  # --no-robots
     assert figures["plan_solve_s"] is None  # --no-plan
     assert figures["plan_warm_solve_s"] is None
+    assert figures["mpc_solve_median_ms"] is None and figures["mpc_solve_p99_ms"] is None
     assert figures["casadi_vm_propagate_tubes_ms"] is None  # no --baselines
     for key in ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "propagate_then_tubes_ms",
                 "propagate_batch_per_s", "propagate_tubes_one_thread_ms",

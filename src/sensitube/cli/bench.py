@@ -50,6 +50,16 @@ RK4. It reports (``--json`` prints exactly these keys):
 ``plan_warm_solve_s``
     The same robust solve from the nominal plan (its point and multipliers), the solver
     built (replanning); ``null`` as above.
+``mpc_solve_median_ms``, ``mpc_solve_p99_ms``
+    The robust MPC's replanning time (wall clock: building the horizon's data, at most
+    3 IPOPT iterations from the shifted previous solution, the feasibility check) over
+    every in-flight replanning of :data:`MPC_FLIGHTS` perturbed Tilthex flights of the
+    default ``sensitube mpc`` scenario (1 s horizon on a 0.05 s grid, a plan every 0.1 s;
+    :func:`sensitube.studies.mpc.benchmark_mpc`), after its first plans are solved (and
+    its kernels compiled or loaded); ``null`` with ``--no-plan``.
+``mpc_quadrotor_solve_median_ms``, ``mpc_quadrotor_solve_p99_ms``
+    The same for the quadrotor's default scenario; ``null`` with ``--no-plan`` or
+    ``--no-robots``.
 ``robots``
     For each other robot (:data:`OTHER_ROBOTS`, :func:`sensitube.robots.get_robot`) on its
     first default validation case with its uncertainty preset, ``T = 3 s``,
@@ -81,7 +91,9 @@ import numpy as np
 KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s",
         "propagate_then_tubes_ms", "propagate_batch_per_s", "peak_memory_mb",
         "casadi_vm_propagate_tubes_ms", "casadi_c_propagate_ms", "plan_warm_solve_s",
-        "propagate_tubes_one_thread_ms", "propagate_tubes_order2_ms", "robots", "machine")
+        "propagate_tubes_one_thread_ms", "propagate_tubes_order2_ms", "mpc_solve_median_ms",
+        "mpc_solve_p99_ms", "mpc_quadrotor_solve_median_ms", "mpc_quadrotor_solve_p99_ms",
+        "robots", "machine")
 #: Parameter points of ``propagate_batch_per_s``; horizons of ``peak_memory_mb``.
 BATCH, MEMORY_HORIZONS = 256, (300, 10_000)
 #: The robots besides the Tilthex whose propagation ``robots`` times.
@@ -89,6 +101,8 @@ OTHER_ROBOTS = ("quadrotor", "ur5")
 DURATION, DT, SAMPLES, SEED = 3.0, 0.01, 1500, 2024
 #: Timed calls of ``propagate_tubes_order2_ms`` (each about 0.2 s).
 ORDER2_RUNS = 20
+#: Perturbed flights of the MPC rows (24 replannings each in the default scenarios).
+MPC_FLIGHTS = 5
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -96,7 +110,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=int, default=100, metavar="N",
                         help="timed propagations for the median (>= 30, default 100)")
     parser.add_argument("--no-plan", action="store_true",
-                        help="skip the robust trajectory optimisation (tens of seconds)")
+                        help="skip the robust trajectory optimisation and the MPC (tens of "
+                             "seconds)")
     parser.add_argument("--baselines", action="store_true",
                         help="also time CasADi's virtual machine and CasADi-generated C -O3 "
                              "(the first build of the latter compiles for ~30 s)")
@@ -170,6 +185,20 @@ def _plan_solve_s(skip: bool) -> tuple[float | None, float | None, str, str]:
     return (float(result["solve_time_s"]), float(result["warm_solve_time_s"]),
             note(result["converged"], result["iterations"], f"setup {result['setup_s']:.2f} s"),
             note(result["warm_converged"], result["warm_iterations"], "from the nominal plan"))
+
+
+def _mpc_figures(robot: str | None) -> dict | None:
+    """:func:`sensitube.studies.mpc.benchmark_mpc` of the default scenario of ``robot``
+    (``None``: the Tilthex), or ``None`` where the study is not available."""
+    try:
+        from ..studies.mpc import MPCConfig, benchmark_mpc
+    except ImportError:
+        return None
+    from ..robots import get_robot
+
+    config = MPCConfig() if robot is None else MPCConfig.from_mapping(
+        {"robot": {"name": robot}}, robot=get_robot(robot))
+    return benchmark_mpc(config, flights=MPC_FLIGHTS)
 
 
 def peak_memory_mb(function) -> float:
@@ -295,6 +324,12 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
                             3)
     plan_solve_s, plan_warm_solve_s, plan_note, warm_note = _plan_solve_s(not plan)
     others = {name: _robot_figures(name, runs) for name in OTHER_ROBOTS} if robots else None
+    mpc = _mpc_figures(None) if plan else None
+    mpc_quadrotor = _mpc_figures("quadrotor") if plan and robots else None
+
+    def solve(measured, stat):
+        return None if measured is None else measured["robust"]["solve_ms"][stat]
+
     figures = dict(propagate_tubes_ms=propagate_tubes_ms,
                    propagate_tubes_one_thread_ms=one_thread_ms, build_s=build_s,
                    propagate_tubes_order2_ms=order2_ms,
@@ -303,6 +338,9 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
                    propagate_batch_per_s=BATCH / batch_s, peak_memory_mb=memory,
                    casadi_vm_propagate_tubes_ms=vm_ms, casadi_c_propagate_ms=c_ms,
                    plan_warm_solve_s=plan_warm_solve_s, robots=others,
+                   mpc_solve_median_ms=solve(mpc, "median"), mpc_solve_p99_ms=solve(mpc, "p99"),
+                   mpc_quadrotor_solve_median_ms=solve(mpc_quadrotor, "median"),
+                   mpc_quadrotor_solve_p99_ms=solve(mpc_quadrotor, "p99"),
                    machine=machine(system))
     notes = {"propagate_tubes_ms": f"median of {runs} runs, 25 tracked columns, tubes in the "
                                    "kernel, two halves on two threads",
@@ -314,6 +352,19 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
              "casadi_c_propagate_ms": "all 40 columns, median of 20" if baselines else "--baselines",
              "monte_carlo_1500_s": "median of 3 campaigns", "plan_solve_s": plan_note,
              "plan_warm_solve_s": warm_note}
+    for key, measured in (("mpc", mpc), ("mpc_quadrotor", mpc_quadrotor)):
+        if measured is None:
+            note = "skipped (--no-plan or --no-robots)"
+            notes[f"{key}_solve_median_ms"] = notes[f"{key}_solve_p99_ms"] = note
+            continue
+        robust = measured["robust"]
+        cpu = robust["solve_cpu_ms"]
+        notes[f"{key}_solve_median_ms"] = (
+            f"{robust['replannings']} replannings of {measured['flights']} flights, thread CPU "
+            f"median {cpu['median']:.3g} ms, {robust['failed_solves']} failed")
+        notes[f"{key}_solve_p99_ms"] = (f"max {robust['solve_ms']['max']:.3g} ms wall, "
+                                        f"{cpu['p99']:.3g} ms CPU p99, load "
+                                        f"{measured.get('load_average_1min', 'n/a')}")
     return {key: figures[key] for key in KEYS}, notes
 
 
