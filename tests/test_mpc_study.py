@@ -16,9 +16,10 @@ from sensitube.studies.mpc import MPCConfig, run_mpc
 from sensitube.robots.quadrotor import QuadrotorRobot
 
 SCENARIO = {
-    "robot": {"name": "quadrotor"}, "duration": 2.0, "hold": 0.4, "horizon": 0.5,
+    "robot": {"name": "quadrotor"}, "start": [0.0, 0.0, 1.0, 0.0], "goal": [1.6, 0.0, 1.0, 0.0],
+    "duration": 2.0, "hold": 0.4, "horizon": 0.5,
     "replan_period": 0.1, "samples": 3, "seed": 7,
-    "obstacle": [{"centre": [1.1, 0.7, 1.0], "radius": 0.2, "velocity": [0.0, -0.5, 0.0],
+    "obstacle": [{"centre": [0.8, 0.7, 1.0], "radius": 0.2, "velocity": [0.0, -0.5, 0.0],
                   "appears_at": 0.3}],
     "uncertainty": {"residual_wrench": [0.3, 0.3, 0.3, 0.01, 0.01, 0.005]},
 }
@@ -78,24 +79,30 @@ def test_a_run_through_the_obstacle_is_a_collision(result):
     np.testing.assert_allclose(clearance[1:, 0], ARM - obstacle.radius - result.config.body_radius)
 
 
-def test_every_run_is_flown_by_both_mpcs_to_the_goal(result):
-    summary = result.summary()
+def test_every_run_is_flown_by_both_mpcs_and_counted_at_the_goal(result):
+    """Both MPCs fly the same perturbed robots; a run reaches the goal when its position
+    ends within goal_tolerance of the goal's, recounted here; the replannings stop
+    min_remaining (horizon / 2) before the arrival."""
+    goal, tolerance = np.array(SCENARIO["goal"][:3]), result.config.goal_tolerance
     for name in ("robust", "nominal"):
-        entry = summary[name]
-        assert entry["reached_goal"] == entry["runs"] == 3
+        entry = result.entries[name]
+        reached = sum(np.linalg.norm(f.position[-1] - goal) <= tolerance
+                      for f in result.flights[name])
+        assert entry["reached_goal"] == reached
         # replannings at t = 0.1, 0.2, ...: anchors t + 0.1 up to T - horizon / 2 = 1.75 s
         assert entry["replannings"] == 3 * sum(k * 0.1 + 0.1 <= 1.75 + 1e-9 for k in range(1, 24))
         assert entry["solve_ms"]["median"] > 0 and entry["failed_solves"] >= 0
-    # the same perturbed robots: identical starts, different MPCs
+    assert result.entries["robust"]["reached_goal"] == 3
     for robust, nominal in zip(result.flights["robust"], result.flights["nominal"]):
         np.testing.assert_array_equal(robust.position[0], nominal.position[0])
 
 
 def test_the_cli_writes_the_summary_of_the_issue_and_the_report(result, tmp_path, capsys):
     scenario = tmp_path / "mpc.toml"
-    lines = ['duration = 2.0', 'hold = 0.4', 'horizon = 0.5', 'replan_period = 0.1',
+    lines = ['start = [0.0, 0.0, 1.0, 0.0]', 'goal = [1.6, 0.0, 1.0, 0.0]',
+             'duration = 2.0', 'hold = 0.4', 'horizon = 0.5', 'replan_period = 0.1',
              'seed = 7', '[robot]', 'name = "quadrotor"', '[[obstacle]]',
-             'centre = [1.1, 0.7, 1.0]', 'radius = 0.2', 'velocity = [0.0, -0.5, 0.0]',
+             'centre = [0.8, 0.7, 1.0]', 'radius = 0.2', 'velocity = [0.0, -0.5, 0.0]',
              'appears_at = 0.3', '[uncertainty]',
              'residual_wrench = [0.3, 0.3, 0.3, 0.01, 0.01, 0.005]']
     scenario.write_text("\n".join(lines) + "\n")

@@ -66,6 +66,40 @@ def _prediction(setup, name, flight, record):
     return prediction["t"], position, tube
 
 
+def _predicted_clearance(setup, name, flight, record):
+    """Times, the predicted clearance (the closest body point to the nearest known
+    obstacle, minus r_obs + r_body) over the horizon and, for the robust MPC, its tube
+    (eqs. 17, 27 on the distance's sensitivity, from the measured state)."""
+    mpc = setup.mpcs[name]
+    reference = mpc.reference_at(_state_of(flight), record)
+    prediction = mpc.predict(record.time, record.measured_state, reference)
+    problem = mpc.problem
+    system = problem.system
+    known = [i for i, o in enumerate(setup.obstacles) if o.known_at(record.time)]
+    if not known:
+        return prediction["t"], None, None
+    terms = mpc._distance_terms()
+    centres = np.hstack([o.centre_at(prediction["t"]) for o in setup.obstacles])
+    n_q, m = system.n_q, problem.columns.size
+    kept_p = problem.columns[problem.columns < system.n_p]
+    best, tube = [], []
+    for k, t in enumerate(prediction["t"]):
+        d, dq, dp = (np.array(v) for v in terms(prediction["x"][k, :n_q], problem.p_nominal,
+                                                 centres[k]))
+        d = d.reshape(-1)
+        safe = np.repeat([o.radius + setup.config.body_radius for o in setup.obstacles],
+                         setup.n_points)
+        rows = np.concatenate([np.arange(i * setup.n_points, (i + 1) * setup.n_points)
+                               for i in known])
+        j = rows[np.argmin((d - safe)[rows])]
+        best.append(d[j] - safe[j])
+        G = dq[j] @ prediction["S"][k, :n_q, :]
+        G[:kept_p.size] += dp[j, kept_p]
+        tube.append(G)
+    tube = prediction["radius"](np.array(tube)[:, None, :])[:, 0] if name == "robust" else None
+    return prediction["t"], np.array(best), tube
+
+
 class _State:
     def __init__(self, reference):
         self.reference = reference
@@ -75,65 +109,102 @@ def _state_of(flight):
     return _State(flight.reference)
 
 
-def _circle(ax, centre, radius, **style):
-    import matplotlib.patches as patches
-
-    ax.add_patch(patches.Circle((centre[0], centre[1]), radius, **style))
+_VIEWS = ((0, 1, "top view"), (0, 2, "side view"))
+_AXES = "xyz"
 
 
 def plot_tubes(result, path: Path) -> None:
-    """``tubes.png`` (module docstring)."""
+    """``tubes.png`` (module docstring): a top view (x, y) and a side view (x, z) at each
+    of four replanning instants."""
     plt = _pyplot()
     import matplotlib.patches as patches
 
-    setup = result.setup
+    setup, config = result.setup, result.config
     robust, nominal = result.flights["robust"][0], result.flights["nominal"][0]
     picks = instants(robust, setup.obstacles)
     columns = max(len(picks), 1)
-    fig, axes = plt.subplots(1, columns, figsize=(4.2 * columns, 4.6), squeeze=False)
-    start, goal = np.asarray(result.config.start), np.asarray(result.config.goal)
-    for ax, record in zip(axes[0], picks):
-        t = record.time
-        for i, obstacle in enumerate(setup.obstacles):
-            if not obstacle.known_at(t):
-                continue
-            future = obstacle.centre_at(t + np.linspace(0, result.config.horizon, 6))
-            ax.plot(future[:, 0], future[:, 1], ":", color="0.5", lw=1)
-            _circle(ax, obstacle.centre_at([t])[0], obstacle.radius, color="0.6", alpha=0.6,
-                    label="obstacle now" if i == 0 else None)
-            _circle(ax, obstacle.centre_at([t])[0], obstacle.radius + result.config.body_radius,
-                    fill=False, ls="--", color="0.4",
-                    label="+ body radius" if i == 0 else None)
+    fig, axes = plt.subplots(3, columns, figsize=(4.3 * columns, 10.6), squeeze=False)
+    start, goal = np.asarray(config.start), np.asarray(config.goal)
+    predictions = {}
+    for column, record in enumerate(picks):
+        for name, flight in (("robust", robust), ("nominal", nominal)):
+            same = [r for r in flight.records[1:] if abs(r.time - record.time) < 1e-9]
+            predictions[name, column] = _prediction(setup, name, flight, same[0]) if same else None
+    for row, (a, b, view) in enumerate(_VIEWS):
+        for column, record in enumerate(picks):
+            ax, t = axes[row][column], record.time
+            for i, obstacle in enumerate(setup.obstacles):
+                if not obstacle.known_at(t):
+                    continue
+                centre = obstacle.centre_at([t])[0]
+                future = obstacle.centre_at(t + np.linspace(0, config.horizon, 6))
+                ax.plot(future[:, a], future[:, b], ":", color="0.5", lw=1,
+                        label="obstacle over the horizon" if i == 0 else None)
+                ax.add_patch(patches.Circle((centre[a], centre[b]), obstacle.radius,
+                                            color="0.6", alpha=0.6,
+                                            label="obstacle now" if i == 0 else None))
+                ax.add_patch(patches.Circle((centre[a], centre[b]),
+                                            obstacle.radius + config.body_radius, fill=False,
+                                            ls="--", color="0.4",
+                                            label="+ body radius" if i == 0 else None))
+                other = 3 - a - b  # the axis the view looks along
+                ax.annotate(f"{_AXES[other]} = {centre[other]:.2f} m", (centre[a], centre[b]),
+                            ha="center", va="center", fontsize=7, color="0.2")
+            for name, flight in (("robust", robust), ("nominal", nominal)):
+                colour = _COLOURS[name]
+                done = flight.t <= t + 1e-9
+                ax.plot(flight.position[done, a], flight.position[done, b], color=colour, lw=1.2)
+                ax.plot(flight.position[~done, a], flight.position[~done, b], color=colour,
+                        lw=0.8, ls=":", alpha=0.8)
+                prediction = predictions.get((name, column))
+                if prediction is None:
+                    continue
+                _, position, tube = prediction
+                ax.plot(position[:, a], position[:, b], color=colour, lw=2.4,
+                        label=f"{name} MPC: predicted over the horizon")
+                if tube is not None:
+                    for k in range(len(position)):
+                        ax.add_patch(patches.Rectangle(
+                            (position[k, a] - tube[k, a], position[k, b] - tube[k, b]),
+                            2 * tube[k, a], 2 * tube[k, b], color=colour, alpha=0.35, lw=0))
+                    ax.plot([], [], color=colour, alpha=0.5, lw=6,
+                            label="robust MPC: position tube (per axis)")
+            ax.plot(start[a], start[b], "k^", ms=6)
+            ax.plot(goal[a], goal[b], "k*", ms=9)
+            ax.set_title(f"{view}, replanning at t = {t:.2f} s", fontsize=9)
+            ax.set_aspect("equal")
+            ax.set_xlabel(f"{_AXES[a]} [m]")
+            ax.set_ylabel(f"{_AXES[b]} [m]")
+            ax.grid(alpha=0.3)
+    for column, record in enumerate(picks):
+        ax = axes[2][column]
         for name, flight in (("robust", robust), ("nominal", nominal)):
             colour = _COLOURS[name]
-            done = flight.t <= t + 1e-9
-            ax.plot(flight.position[done, 0], flight.position[done, 1], color=colour, lw=1.5)
-            ax.plot(flight.position[~done, 0], flight.position[~done, 1], color=colour, lw=0.8,
-                    ls=":", alpha=0.7)
-            records = [r for r in flight.records[1:] if abs(r.time - t) < 1e-9]
-            if not records:
+            same = [r for r in flight.records[1:] if abs(r.time - record.time) < 1e-9]
+            if not same:
                 continue
-            times, position, tube = _prediction(setup, name, flight, records[0])
-            ax.plot(position[:, 0], position[:, 1], color=colour, lw=2.2,
-                    label=f"{name}: predicted over the horizon")
+            times, clearance, tube = _predicted_clearance(setup, name, flight, same[0])
+            if clearance is None:
+                continue
+            ax.plot(times, clearance, color=colour, lw=2, label=f"{name} MPC: predicted")
             if tube is not None:
-                for k in range(0, len(position), 2):
-                    ax.add_patch(patches.Rectangle(
-                        (position[k, 0] - tube[k, 0], position[k, 1] - tube[k, 1]),
-                        2 * tube[k, 0], 2 * tube[k, 1], color=colour, alpha=0.18, lw=0))
-                ax.plot([], [], color=colour, alpha=0.3, lw=6, label="robust: position tube")
-        ax.plot(*start[:2], "k^", ms=6)
-        ax.plot(*goal[:2], "k*", ms=9)
-        ax.set_title(f"replanning at t = {t:.2f} s")
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
+                ax.fill_between(times, clearance - tube, clearance + tube, color=colour,
+                                alpha=0.3, lw=0, label="robust MPC: distance tube")
+            window = (flight.t >= times[0] - 1e-9) & (flight.t <= times[-1] + 1e-9)
+            ax.plot(flight.t[window], flight.clearance[window].min(axis=1), color=colour,
+                    lw=0.9, ls="--", label=f"{name} MPC: flown")
+        ax.axhline(0.0, color="k", lw=1)
+        ax.set_title(f"clearance over the horizon from t = {record.time:.2f} s", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("clearance [m]")
         ax.grid(alpha=0.3)
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
-    fig.suptitle("First perturbed robot: what each MPC predicts from its measured state "
-                 "(top view; solid: flown so far, dotted: flown after)", fontsize=10)
-    fig.tight_layout(rect=(0, 0.1, 1, 0.95))
+    more, more_labels = axes[2][-1].get_legend_handles_labels()
+    fig.legend(handles + more, labels + more_labels, loc="lower center", ncol=5, fontsize=8,
+               frameon=False)
+    fig.suptitle("The first perturbed robot: each MPC's prediction from its measured state "
+                 "(thin: flown before, dotted: flown after)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -196,36 +267,40 @@ def plot_solve_times(result, path: Path) -> None:
 
 
 def plot_paths(result, path: Path) -> None:
-    """``paths.png``: every flown path from above, the obstacles at their closest
-    approach to the first robot."""
+    """``paths.png``: every flown path from above and from the side; the obstacles at the
+    first robot's closest approach."""
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
-    setup = result.setup
-    for ax, name in zip(axes, ("robust", "nominal")):
-        flights = result.flights[name]
-        for flight in flights:
-            colour = "k" if flight.collided else _COLOURS[name]
-            ax.plot(flight.position[:, 0], flight.position[:, 1], color=colour, lw=0.5,
-                    alpha=0.8 if flight.collided else 0.3)
-        first = flights[0]
-        k = int(np.argmin(first.clearance.min(axis=1)))
-        for obstacle in setup.obstacles:
-            centre = obstacle.centre_at([first.t[k]])[0]
-            _circle(ax, centre, obstacle.radius, color="0.6", alpha=0.6)
-            _circle(ax, centre, obstacle.radius + result.config.body_radius, fill=False,
-                    ls="--", color="0.4")
-            track = obstacle.centre_at(np.linspace(obstacle.appears_at, first.t[-1], 20))
-            ax.plot(track[:, 0], track[:, 1], ":", color="0.5")
-        entry = result.entries[name]
-        ax.set_title(f"{name} MPC: {entry['collisions']} of {entry['runs']} runs collide "
-                     "(black)")
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [m]")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("y [m]")
-    fig.suptitle(f"Flown paths (top view); obstacles at the first robot's closest approach, "
-                 f"t = {result.flights['robust'][0].t[int(np.argmin(result.flights['robust'][0].clearance.min(axis=1)))]:.2f} s",
-                 fontsize=10)
+    import matplotlib.patches as patches
+
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8.2), squeeze=False)
+    setup, config = result.setup, result.config
+    first = result.flights["robust"][0]
+    k = int(np.argmin(first.clearance.min(axis=1)))
+    for column, name in enumerate(("robust", "nominal")):
+        flights, entry = result.flights[name], result.entries[name]
+        for row, (a, b, view) in enumerate(_VIEWS):
+            ax = axes[row][column]
+            for flight in flights:
+                colour = "k" if flight.collided else _COLOURS[name]
+                ax.plot(flight.position[:, a], flight.position[:, b], color=colour, lw=0.5,
+                        alpha=0.8 if flight.collided else 0.3)
+            for obstacle in setup.obstacles:
+                centre = obstacle.centre_at([first.t[k]])[0]
+                ax.add_patch(patches.Circle((centre[a], centre[b]), obstacle.radius,
+                                            color="0.6", alpha=0.6))
+                ax.add_patch(patches.Circle((centre[a], centre[b]),
+                                            obstacle.radius + config.body_radius, fill=False,
+                                            ls="--", color="0.4"))
+                track = obstacle.centre_at(np.linspace(obstacle.appears_at, first.t[-1], 20))
+                ax.plot(track[:, a], track[:, b], ":", color="0.5")
+            ax.set_title(f"{name} MPC, {view}: {entry['collisions']} of {entry['runs']} runs "
+                         "collide (black)", fontsize=10)
+            ax.set_aspect("equal")
+            ax.set_xlabel(f"{_AXES[a]} [m]")
+            ax.set_ylabel(f"{_AXES[b]} [m]")
+            ax.grid(alpha=0.3)
+    fig.suptitle(f"Flown paths; obstacles (and the dotted track of their centres) at the first "
+                 f"robot's closest approach, t = {first.t[k]:.2f} s", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -282,8 +357,7 @@ def replay_figure(result) -> dict:
     ]
     animated = len(data)
 
-    def frame_traces(record):
-        t = record.time
+    def frame_traces(t, record):
         traces = []
         for obstacle in setup.obstacles:
             if obstacle.known_at(t):
@@ -311,8 +385,13 @@ def replay_figure(result) -> dict:
                        "opacity": 0.5, "name": "robust MPC: position tube"})
         return traces
 
-    chosen = records[::max(1, len(records) // 40)]
-    frames = [frame_traces(r) for r in chosen]
+    # a frame every replanning period over the whole flight, with the latest prediction
+    times = np.arange(0.0, robust.t[-1] + 1e-9, config.replan_period)[1:]
+    times = times[::max(1, len(times) // 60)]
+    latest = [max((r for r in records if r.time <= t + 1e-9), key=lambda r: r.time,
+                  default=robust.records[0]) for t in times]
+    frames = [frame_traces(t, r) for t, r in zip(times, latest)]
+    chosen = [type("Frame", (), {"time": t}) for t in times]
     indices = list(range(animated, animated + len(frames[0]))) if frames else []
     data += frames[0] if frames else []
     # the slider restyles the animated traces (no plotly frames: the page's plain
@@ -337,7 +416,8 @@ def replay_figure(result) -> dict:
         "title": {"text": "Replay of the first perturbed robot: obstacle, body points, and the "
                           "robust MPC's predicted path and position tube at each replanning"},
         "sliders": [{"steps": steps, "x": 0.15, "len": 0.8, "y": 0.02,
-                     "currentvalue": {"prefix": "replanning at t = ", "suffix": " s"}}],
+                     "currentvalue": {"prefix": "t = ", "suffix": " s (the prediction of the "
+                                      "latest replanning)"}}],
     }
     return {"data": data, "layout": layout}
 
@@ -392,7 +472,8 @@ def write_mpc_report(result, folder: Path) -> None:
             "The first perturbed robot; the robust MPC's position tube (per-axis radii of "
             "eq. 17, from the measured state, the state estimate as its initial set)."],
             images=[images["tubes"]]),
-        Section("3-D replay", ["Drag the slider or press play: one frame per replanning."],
+        Section("3-D replay", ["Drag the slider: the robots and the obstacle every "
+                                "replanning period, with the robust MPC's latest prediction."],
                 plot=replay_figure(result)),
         Section("Clearances", [], images=[images["clearance"]]),
         Section("Flown paths", [], images=[images["paths"]]),

@@ -101,10 +101,11 @@ MPC_DEFAULTS = {
 class MPCConfig(StudyConfig):
     """The MPC study (:func:`sensitube.studies.mpc.run_mpc`).
 
-    ``duration`` (the reference's T; the flight lasts ``duration + hold``), ``horizon``
-    and ``replan_period`` are whole numbers of steps ``dt`` (the planner's grid);
-    ``replan_period`` and ``duration + hold`` whole numbers of ``verification_dt`` (the
-    flown robots' RK4 step) and of ``replan_period``. A run *reaches the goal* when its
+    ``duration`` (the reference's T; the flight lasts ``duration + hold``) and
+    ``horizon`` are whole numbers of steps ``dt`` (the planner's grid, which starts at
+    every measurement); ``replan_period`` and ``duration + hold`` whole numbers of
+    ``verification_dt`` (the flown robots' RK4 step) and ``duration + hold`` of
+    ``replan_period``. A run *reaches the goal* when its
     position ends within ``goal_tolerance`` of the goal's."""
 
     robot: RobotConfig = table(RobotConfig)
@@ -163,13 +164,12 @@ class MPCConfig(StudyConfig):
 
     @classmethod
     def check(cls, resolved: dict, source: str) -> None:
-        """The grids: ``duration``, ``horizon`` and ``replan_period`` whole numbers of
-        ``dt``; ``replan_period`` and ``duration + hold`` of ``verification_dt``; ``duration
-        + hold`` of ``replan_period``; ``replan_period`` at most ``horizon``; the input
+        """The grids: ``duration`` and ``horizon`` whole numbers of ``dt``;
+        ``replan_period`` and ``duration + hold`` of ``verification_dt``; ``duration + hold``
+        of ``replan_period``; ``replan_period`` at most ``horizon``; the input
         limits in order."""
         check_steps(resolved, source)
         check_multiple(resolved, source, "horizon", "dt")
-        check_multiple(resolved, source, "replan_period", "dt")
         check_multiple(resolved, source, "replan_period", "verification_dt")
         check_steps(resolved, source, ("duration", "hold"), "verification_dt")
         check_steps(resolved, source, ("duration", "hold"), "replan_period")
