@@ -18,7 +18,7 @@ from sensitube.robots.quadrotor import QuadrotorRobot
 SCENARIO = {
     "robot": {"name": "quadrotor"}, "start": [0.0, 0.0, 1.0, 0.0], "goal": [1.6, 0.0, 1.0, 0.0],
     "duration": 2.0, "hold": 0.4, "horizon": 0.5,
-    "replan_period": 0.1, "samples": 3, "seed": 7,
+    "replan_period": 0.1, "samples": 3, "seed": 7, "batch_size": 1,
     "obstacle": [{"centre": [0.8, 0.7, 1.0], "radius": 0.2, "velocity": [0.0, -0.5, 0.0],
                   "appears_at": 0.3}],
     "uncertainty": {"residual_wrench": [0.3, 0.3, 0.3, 0.01, 0.01, 0.005]},
@@ -138,3 +138,23 @@ def test_scenario_keys_are_strict(tmp_path, capsys):
     scenario.write_text("horizon = 1.0\nreplan_period = 0.07\n")
     assert main(["mpc", "--scenario", str(scenario), "--out", str(tmp_path / "o")]) == 2
     assert "replan_period" in capsys.readouterr().err
+
+
+def test_a_dask_cluster_flies_the_same_runs(result):
+    """--scheduler: the runs go to the workers in batches (each worker thread builds its
+    own MPCs) and come back as in-process."""
+    distributed = pytest.importorskip("distributed")
+    from sensitube.studies.mpc import _campaign
+    from sensitube.core.campaign import sample_deviations
+
+    setup = result.setup
+    d_p, d_q0 = sample_deviations(setup.uncertainty, np.random.default_rng(result.config.seed),
+                                  2)
+    d_p = d_p[:, :setup.p_robot.size]
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        flights = _campaign(setup, "robust", d_q0, d_p, scheduler=cluster.scheduler_address)
+    for remote, local in zip(flights, result.flights["robust"][:2]):
+        np.testing.assert_allclose(remote.position, local.position, atol=1e-9)
+        np.testing.assert_array_equal(remote.failed, local.failed)

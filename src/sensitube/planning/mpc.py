@@ -27,14 +27,19 @@ flying the previous plan after a failed solve still lands. At :math:`t_a = 0` fr
 rest this is exactly the offline plan's reference (:math:`H = (1-\sigma) y_0 + \sigma
 y_T`), and a degree-``order`` polynomial with the same boundary conditions on the same
 interval is exactly :math:`H + \sum_j c_j b_j` again (the free shapes span that space
-for ``order = 7, n_free = 2``): the warm start below is exact, not a fit, while
-:math:`T_f` stays.
+for ``order = 7, n_free = 2``): the warm start below is exact, not a fit.
 
 Only the coefficients of the ``free`` coordinates (default the first three, the
 position of a flying robot) are decision variables, ``len(free) * n_free`` of them (6
 for the Tilthex): the others keep their previous shape. Few variables is what makes a
 solve cheap: the constraint Jacobian costs one tangent per variable through the
 sensitivity recursion, and up to 8 of them share one pass of the SIMD lanes.
+
+The constraints hold over the horizon; the cost (the problem's running cost) is
+integrated along the nominal closed loop to the end of the flight, the latest of the
+horizon's end, ``T_f`` and the problem's ``n_steps dt``: a cost over the horizon alone
+put the motion off beyond it. That recursion has no sensitivities and costs a few
+percent of the solve.
 
 ``T_f`` is the reference's duration, for every plan: the warm start stays exact, and
 the robot arrives when the offline plan would. The last ``min_remaining`` seconds
@@ -52,8 +57,10 @@ A solve started at :math:`t_k` with the state measured then is flown from
 :math:`t_{k+1} = t_k + ` ``replan_period`` (the anchor :math:`t_a = t_{k+1}`): the
 robot flies the previous plan while the solver runs, as a real computer would. The
 horizon's grid starts at :math:`t_k`, the reference on :math:`[t_k, t_a]` is the
-previous plan's (data, not a decision) and the tubes cover that period too. The first
-plan is solved before take-off, to convergence, anchored at 0.
+previous plan's (data, not a decision) and the tubes cover that period too; the rows
+up to the anchor, which no decision can change, are left out of the NLP (as the problem
+leaves out :math:`t_0`). The first plan is solved before take-off, to convergence,
+anchored at 0, from the reference's own coefficients.
 
 The tubes: from the measured state
 ----------------------------------
@@ -80,16 +87,20 @@ for every period of every run.
 
 Real-time iteration
 -------------------
-Each period runs IPOPT for at most ``max_iter`` iterations (default 3) and
-``budget_s`` seconds of wall time (``max_wall_time``), warm from the shifted previous
-solution: the free coefficients of the flown plan re-expressed on the new interval
-(exact, see above) and the previous constraint multipliers moved along the grid by one
-period (:data:`RTI_OPTIONS`). The iterate need not converge: a plan is *accepted*, and
+Each period runs IPOPT for at most ``max_iter`` iterations (default 3) within
+``budget_s`` (``max_cpu_time``), warm from the shifted previous solution: the free
+coefficients of the flown plan re-expressed on the new interval (exact, see above) and
+the previous constraint multipliers moved along the grid by one period. Every trial step
+is taken, without second-order corrections (:data:`RTI_OPTIONS`): four kernel
+evaluations per solve instead of about ten with the line search, for the same plans
+in practice. The iterate need not converge: a plan is *accepted*, and
 flown from :math:`t_a`, when its tightened constraints hold on the horizon's grid (within
 ``feasibility_tol``), or when it violates them less than the plan it would replace
 (after an obstacle appears the flown plan may cross it; the less bad plan is then the
 safer one). A solve *fails* when IPOPT errs or gives non-finite numbers, when the whole
-replanning (data, solve, check) takes longer than ``budget_s``, or when its result is
+replanning (data, solve, check) takes more than ``budget_s`` of its thread's CPU time
+(not wall time, so that a loaded machine does not change a simulated flight; both are
+recorded), or when its result is
 infeasible and no better than the flown plan; then the robot keeps flying the
 previous plan and :attr:`MPCState.failed_solves` counts it. The next period starts from
 the last iterate either way, so the iterations of several periods add up.
@@ -107,8 +118,11 @@ sensitivity grid needs a full propagation from the measured state every period, 
 costs more than a coarser ``dt`` does. ``tube_order = 2`` is taken as the problem
 solves it (a fixed point on the constraint offsets): the first plan iterates it to
 convergence; in flight each solve takes the offsets the previous plan's order-2 term
-gives, moved by one period, and after the solve the term is evaluated again at the new
-plan (one fixed-point step per period; :meth:`RobustMPC.replan`).
+gives, moved by one period, and after the plan is accepted the term is evaluated again
+at it (one fixed-point step per period; :meth:`RobustMPC.replan`), with the
+second-order sensitivities by CasADi's forward-over-forward AD of the horizon's
+recursion: about 0.1 s per period on the Tilthex, outside the budget check (the plan is
+delivered before) but in the recorded times.
 """
 
 from __future__ import annotations
@@ -137,7 +151,7 @@ __all__ = ["MovingObstacle", "ReferencePiece", "RecedingReference", "RobustMPC",
 
 #: IPOPT options of an in-flight solve, over :data:`~sensitube.planning.problem.DEFAULT_OPTIONS`
 #: and :data:`~sensitube.planning.problem.WARM_START_OPTIONS` (``max_iter`` and
-#: ``max_wall_time`` come from :class:`RobustMPC`).
+#: ``max_cpu_time`` come from :class:`RobustMPC`).
 RTI_OPTIONS = {"tol": 1e-4, "acceptable_tol": 1e-3, "acceptable_iter": 1,
                "limited_memory_max_history": 6, "accept_every_trial_step": "yes",
                "max_soc": 0}

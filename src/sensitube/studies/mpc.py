@@ -200,11 +200,13 @@ _SETUPS: dict = {}
 
 
 def _setup(config: MPCConfig) -> MPCSetup:
-    """One :class:`MPCSetup` per configuration and process (the kernels and solvers are
-    built once)."""
+    """One :class:`MPCSetup` per configuration and thread (the kernels and solvers are
+    built once; an MPC's solvers and data are not shared between threads, so a dask
+    worker with several threads builds one per thread)."""
     import json
+    import threading
 
-    key = json.dumps(config.as_dict(), sort_keys=True)
+    key = (json.dumps(config.as_dict(), sort_keys=True), threading.get_ident())
     if key not in _SETUPS:
         _SETUPS[key] = MPCSetup(config)
     return _SETUPS[key]
