@@ -50,11 +50,13 @@ def uncertainty():
     return st.Uncertainty(np.array([0.1, 0.05]), np.array([0.02, 0.02, 0.02, 0, 0, 0]))
 
 
-def make_problem(system, obstacle=None):
+def make_problem(system, obstacle=None, stride=1):
     reference = st.PolynomialReference(START, GOAL, DURATION, order=7, n_free=2)
-    n_steps = int(round((DURATION + HOLD) / DT))
+    dt = DT / stride
+    n_steps = int(round((DURATION + HOLD) / dt))
     problem = st.RobustTrajectoryProblem(system, reference, P, np.r_[START, 0, 0, 0],
-                                         uncertainty(), dt=DT, n_steps=n_steps)
+                                         uncertainty(), dt=dt, n_steps=n_steps,
+                                         sensitivity_stride=stride)
     problem.minimise(lambda q, u, p: ca.sumsqr(u))
     if obstacle is not None:
         centre, radius = obstacle
@@ -64,8 +66,8 @@ def make_problem(system, obstacle=None):
     return problem
 
 
-def make_mpc(system, obstacles, horizon=1.0, compile=None, **options):
-    return RobustMPC(make_problem(system), obstacles, body, horizon=horizon,
+def make_mpc(system, obstacles, horizon=1.0, compile=None, stride=1, **options):
+    return RobustMPC(make_problem(system, stride=stride), obstacles, body, horizon=horizon,
                      replan_period=0.1, compile=compile, **options)
 
 
@@ -135,13 +137,15 @@ def test_replanning_keeps_the_reference_smooth_and_warm_starts_exactly(system):
     np.testing.assert_allclose(warm.pose(times), last.pose(times), atol=1e-9)
 
 
-def test_the_kernels_give_the_casadi_values_and_jacobians(system):
+@pytest.mark.parametrize("stride", [1, 2])
+def test_the_kernels_give_the_casadi_values_and_jacobians(system, stride):
     """The horizon NLP with the state, the reference and the obstacle centres as data:
-    the compiled tangent kernels and the CasADi recursion agree to rounding."""
+    the compiled tangent kernels and the CasADi recursion agree to rounding (also with
+    the sensitivities on a grid twice as coarse as the constraints')."""
     obstacle = MovingObstacle([1.2, 0.6, 1.0], 0.2, velocity=[0.0, -0.3, 0.1])
     results = []
     for compile in (True, False):
-        mpc = make_mpc(system, [obstacle], compile=compile)
+        mpc = make_mpc(system, [obstacle], compile=compile, stride=stride)
         state = mpc.start()
         fly(system, mpc, state, 3)
         nlp = mpc.nlp()
@@ -224,8 +228,8 @@ def test_bad_arguments_are_named(system):
         MovingObstacle([0, 0, 0], 1.0, appears_at=-1.0)
     strided = st.RobustTrajectoryProblem(system, problem.reference, P, problem.q0,
                                          uncertainty(), dt=DT, n_steps=50, sensitivity_stride=2)
-    with pytest.raises(ValueError, match="sensitivity_stride"):
-        RobustMPC(strided, [], body, horizon=0.5, replan_period=0.1)
+    with pytest.raises(ValueError, match="sensitivity steps"):
+        RobustMPC(strided, [MovingObstacle(*OBSTACLE)], body, horizon=0.55, replan_period=0.1)
 
 
 def test_a_receding_reference_flies_each_piece_from_its_start():

@@ -113,9 +113,15 @@ tube radii of eq. (17) (smoothed by ``epsilon``) on every output, input and obst
 row, exact first derivatives through the compiled tangent kernels
 (:class:`~sensitube._engine.tangents.TangentRecursion`, one compilation per closed loop
 and layout, cached on disk), the reference and the obstacle centres as kernel data.
-The problem must have ``sensitivity_stride = 1``: the fine-grid repair of a coarser
-sensitivity grid needs a full propagation from the measured state every period, which
-costs more than a coarser ``dt`` does. ``tube_order = 2`` is taken as the problem
+With the problem's ``sensitivity_stride > 1`` the sensitivities (the expensive part)
+are propagated on the coarser grid and their output sensitivities interpolated onto
+``dt``, as the problem does, while the nominal closed loop, whose inputs peak between
+the nodes of a coarse grid, stays on ``dt``: on the Tilthex at 0.05 s the nominal input
+peaked 9 000 rad²/s² higher between the nodes than on them, and that was the margin by
+which 3 of 20 robust runs of an aggressive scenario overshot the input limit. The
+problem's fine-grid repair of the interpolation is not run (it needs a full
+propagation from the measured state every period); its error is second order in the
+sensitivity step and smooth (below 0.1 mm on the distances here). ``tube_order = 2`` is taken as the problem
 solves it (a fixed point on the constraint offsets): the first plan iterates it to
 convergence; in flight each solve takes the offsets the previous plan's order-2 term
 gives, moved by one period, and after the plan is accepted the term is evaluated again
@@ -157,6 +163,9 @@ RTI_OPTIONS = {"tol": 1e-4, "acceptable_tol": 1e-3, "acceptable_iter": 1,
                "max_soc": 0}
 #: IPOPT options of the first plan (before take-off, to convergence).
 FIRST_OPTIONS = {"tol": 1e-6, "max_iter": 300}
+#: The sizes of the screened in-flight NLPs (constraint entries; more near-active
+#: entries than the largest: all of them).
+_SIZE_CLASSES = (64, 128, 256, 512)
 #: Where an obstacle that is not yet known sits for the NLP (m from the body points).
 PARKED_DISTANCE = 1.0e3
 
@@ -346,7 +355,8 @@ class _HorizonNLP(CompiledNLP):
         problem = mpc.problem
         self.problem, self.robust = problem, bool(robust)
         system = problem.system
-        self.n_z, self.N, self.stride = mpc.n_z, mpc.n_steps, 1
+        self.n_z, self.N = mpc.n_z, mpc.n_steps
+        self.stride = problem.sensitivity_stride if robust else 1
         self._use_kernels = use_kernels
         n_ref = mpc._reference_data_size
         z, w1, w3 = ca.SX.sym("c", self.n_z), ca.SX.sym("w", n_ref), ca.SX.sym("w", 3 * n_ref)
@@ -379,7 +389,8 @@ class _HorizonNLP(CompiledNLP):
             x_next, S_next = step(x, S, stages)
             phi = ca.Function("phi", [s, w3, z], [ca.vertcat(x_next, ca.vec(S_next))])
             G = ca.vertcat(sensitivities(x, S, r), mpc._distance_sensitivities(x, S, centres))
-            psi = ca.Function("psi", [s, v, z], [ca.vertcat(G, node_values(x))])
+            outputs = [G] + ([node_values(x)] if self.stride == 1 else [])
+            psi = ca.Function("psi", [s, v, z], [ca.vertcat(*outputs)])
             self.n_G = G.numel()
             self._sensitivities = ("sensitivities", self._kernel(phi, psi, "mpc_sensitivities"))
             self._groups = mpc._signal_groups()
@@ -390,7 +401,8 @@ class _HorizonNLP(CompiledNLP):
                 self._radius = ca.Function("radius_jacobian", [G_sym], [
                     alpha, ca.densify(ca.jacobian(alpha, G_sym))])
                 self._radius_maps = {}
-            self._fractions = np.zeros(1)
+            # linear interpolation: grid time j stride + i at the fraction i / stride
+            self._fractions = np.arange(self.stride) / self.stride
         # the nominal closed loop to the end of the flight: the cost (and, nominal, the
         # constraints on its first N + 1 nodes)
         x = ca.SX.sym("x", n_x)
@@ -410,14 +422,15 @@ class _HorizonNLP(CompiledNLP):
         return _CasadiRecursion(phi, psi)
 
     def set_data(self, x0: np.ndarray, S0: np.ndarray | None, W: np.ndarray, V: np.ndarray,
-                 b: np.ndarray) -> None:
+                 W_s: np.ndarray, V_s: np.ndarray, b: np.ndarray) -> None:
         """The data of one solve: the initial state ``x0 (n_x,)`` (and the kept columns
         of the initial sensitivity ``S0 (n_x, m)``), the reference stages ``W (K, 3
-        n_ref)`` and the node data ``V (K+1, n_ref + 3 n_obs)`` for ``K >= N`` steps (the
-        cost's; the constraints take the first ``N``), and the row constants ``b``."""
-        N = self.N
+        n_ref)`` and the node data ``V (K+1, n_ref + 3 n_obs)`` on the grid ``dt`` for
+        ``K >= N`` steps (the cost's; the constraints take the first ``N``), the same on
+        the sensitivity grid over the horizon (``W_s``, ``V_s``: ``N / stride`` steps),
+        and the row constants ``b``."""
         s0 = x0 if S0 is None else np.concatenate([x0, S0.reshape(-1, order="F")])
-        self._data = {"sensitivities": (s0, W[:N], V[:N + 1]), "nominal": (x0, W, V)}
+        self._data = {"sensitivities": (s0, W_s, V_s), "nominal": (x0, W, V)}
         self.b = b
         self._last = self._recursions = None
 
@@ -431,9 +444,9 @@ class _HorizonNLP(CompiledNLP):
         cost of the whole nominal recursion (to the end of the flight)."""
         O, dO = nominal
         N = self.N
+        from_nominal = sensitivities is None or self.stride > 1  # the signals' values
         result = super()._evaluate_at(grid, sensitivities,
-                                      None if sensitivities is not None else (O[:N + 1],
-                                                                              dO[:N + 1]))
+                                      (O[:N + 1], dO[:N + 1]) if from_nominal else None)
         ell, d_ell = O[:, self.A.shape[1]], dO[:, self.A.shape[1]]
         dt = self.problem.dt
         result["cost"] = float(dt * (ell.sum() - 0.5 * (ell[0] + ell[-1])))
@@ -509,8 +522,9 @@ class RobustMPC:
     ----------
     problem : RobustTrajectoryProblem
         The flight: closed loop, nominal parameters, uncertainty (its initial-state
-        bounds are the state estimate's), nominal start ``q0``, grid ``dt``
-        (``sensitivity_stride`` must be 1), running cost, input limits, static output
+        bounds are the state estimate's), nominal start ``q0``, grid ``dt`` and
+        ``sensitivity_stride`` (a divisor of the horizon's steps; no fine-grid repair in
+        the MPC), running cost, input limits, static output
         constraints, ``tube_order``, and the reference whose ``start``, ``goal``,
         ``duration``, ``order``, ``n_free`` and ``output`` define every plan; its
         ``coefficients`` are the first plan's initial guess.
@@ -542,6 +556,13 @@ class RobustMPC:
     distance_scale, distance_epsilon : float, keyword-only
         The obstacle rows' scale for IPOPT and tube smoothing (m; 0.1 and 1e-6, those of
         the plan study).
+    screen_slack : float or None, keyword-only
+        An in-flight solve hands IPOPT the constraint entries (row and grid time) whose
+        slack at its start is below this many times their row's scale (default 0.3: 3 cm
+        on a distance, 30 % of the largest input limit), padded with the next-smallest to
+        one of :data:`_SIZE_CLASSES` entries (a solver per class, built once); ``None``
+        hands it all. The acceptance check evaluates every entry; when one left out comes
+        out violated the solve is run again with all of them.
     min_remaining : float, keyword-only
         No replanning is anchored less than this (s) before the arrival (default
         ``horizon / 2``; :meth:`replans_at`).
@@ -556,13 +577,10 @@ class RobustMPC:
                  robust: bool = True, max_iter: int = 3, budget_s: float | None = None,
                  feasibility_tol: float = 1e-3, distance_scale: float = 0.1,
                  distance_epsilon: float = 1e-6, min_remaining: float | None = None,
-                 compile: bool | None = None):
+                 screen_slack: float | None = 0.3, compile: bool | None = None):
         if not isinstance(problem, RobustTrajectoryProblem):
             raise TypeError(f"problem must be a RobustTrajectoryProblem, got "
                             f"{type(problem).__name__}")
-        if problem.sensitivity_stride != 1:
-            raise ValueError(f"problem: RobustMPC needs sensitivity_stride = 1 (got "
-                             f"{problem.sensitivity_stride}): use a coarser dt instead")
         if problem._inputs is None and not problem._outputs and not obstacles:
             raise ValueError("problem: no constraint to keep (no inputs, outputs or obstacles)")
         self.problem = problem
@@ -577,6 +595,10 @@ class RobustMPC:
         dt = problem.dt
         self.horizon = as_positive_float("horizon", horizon)
         self.n_steps = _whole_steps("horizon", self.horizon, dt)
+        if self.n_steps % problem.sensitivity_stride:
+            raise ValueError(f"horizon = {horizon:g} s must be a whole number of the "
+                             f"sensitivity steps {problem.sensitivity_stride} dt = "
+                             f"{problem.sensitivity_stride * dt:g} s")
         self.replan_period = as_positive_float("replan_period", replan_period)
         #: Grid times after the first that a solve's decisions cannot change: those up
         #: to the anchor, ``replan_period`` after the measurement.
@@ -621,6 +643,10 @@ class RobustMPC:
         self._cost_scale: float | None = None
         self._first: dict = {}
         self.last_binding: tuple | None = None
+        self.screen_slack = (None if screen_slack is None
+                             else as_positive_float("screen_slack", screen_slack))
+        self._held: dict = {}
+        self._screened: np.ndarray | None = None
 
     # ------------------------------------------------------------------ structure
     @property
@@ -777,36 +803,40 @@ class RobustMPC:
         grid from ``t`` to the end of the flight (the cost's; the constraints take the
         horizon's first ``n_steps``): the latest of ``t + horizon``, the piece's arrival
         and the problem's own end ``n_steps dt``."""
-        dt = self.problem.dt
-        end = max(t + self.horizon, piece.arrival, self.problem.n_steps * dt)
+        problem, system = self.problem, self.problem.system
+        dt, stride = problem.dt, problem.sensitivity_stride
+        end = max(t + self.horizon, piece.arrival, problem.n_steps * dt)
         N = max(int(round((end - t) / dt)), self.n_steps)  # the cost's steps
-        grid, mid = stage_times(dt, N)
-        grid, mid = grid + t, mid + t
-        times = np.concatenate([grid, mid])
         base_piece = replace(piece, coefficients=piece.coefficients
                              - _embed(piece.free, self.free) @ self._basis)
-        pose = base_piece.pose(times)
-        before = times < anchor - 1e-12
-        if np.any(before):
-            pose[before] = reference.pose(times[before])
-        data = np.hstack([pose, self._shapes(times, anchor, piece.duration)])
-        on_grid, at_mid = data[:N + 1], data[N + 1:]
-        W = np.hstack([on_grid[:-1], at_mid, on_grid[1:]])
-        centres = []
-        for obstacle in self.obstacles:
-            if obstacle.known_at(t):
-                centres.append(obstacle.centre_at(grid))
-            else:
-                centres.append(np.full((grid.size, 3), PARKED_DISTANCE))
-        V = np.hstack([on_grid] + centres) if centres else on_grid
-        problem, system = self.problem, self.problem.system
+
+        def grid_data(step, steps):
+            """``(W, V)`` on the grid ``t + k step``, ``k = 0 .. steps``."""
+            grid, mid = stage_times(step, steps)
+            grid, mid = grid + t, mid + t
+            times = np.concatenate([grid, mid])
+            pose = base_piece.pose(times)
+            before = times < anchor - 1e-12
+            if np.any(before):
+                pose[before] = reference.pose(times[before])
+            data = np.hstack([pose, self._shapes(times, anchor, piece.duration)])
+            on_grid, at_mid = data[:steps + 1], data[steps + 1:]
+            W = np.hstack([on_grid[:-1], at_mid, on_grid[1:]])
+            centres = [obstacle.centre_at(grid) if obstacle.known_at(t)
+                       else np.full((grid.size, 3), PARKED_DISTANCE)
+                       for obstacle in self.obstacles]
+            return W, np.hstack([on_grid] + centres)
+
+        W, V = grid_data(dt, N)
+        W_s, V_s = (W[:self.n_steps], V[:self.n_steps + 1]) if stride == 1 else \
+            grid_data(stride * dt, self.n_steps // stride)
         S0 = None
         if self.nlp()._sensitivities is not None:
             full = np.zeros((system.n_x, system.n_gamma))
             full[:system.n_q, system.n_p:] = np.eye(system.n_q)
             S0 = full[:, problem.columns]
         _, b, _ = self._row_matrices()
-        return x, S0, W, V, b
+        return x, S0, W, V, W_s, V_s, b
 
     # ------------------------------------------------------------------ solving
     def _solver(self, kind: str):
@@ -816,7 +846,14 @@ class RobustMPC:
             nlp = self.nlp()
             row_scales = self._row_scales()
             kept = self._kept(kind)
-            functions = nlp_functions(nlp, self._cost_scale or 1.0, row_scales, kept)
+            if kind.startswith("rti:"):  # a held subset of this size (self._held)
+                size = int(kind[4:])
+                kept = np.arange(size)
+                self._held[size] = {"size": size, "entries": None}
+                functions = _held_functions(nlp, self._cost_scale or 1.0, row_scales,
+                                            self._held[size])
+            else:
+                functions = nlp_functions(nlp, self._cost_scale or 1.0, row_scales, kept)
             if kind == "first":
                 options = dict(DEFAULT_OPTIONS, **FIRST_OPTIONS)
             else:
@@ -825,7 +862,8 @@ class RobustMPC:
             z, p = ca.MX.sym("c", nlp.n_z), ca.MX.sym("p", kept.size)
             settings = {"ipopt": options, "print_time": False, "calc_lam_p": False,
                         "grad_f": functions["grad_f"], "jac_g": functions["jac_g"]}
-            solver = ca.nlpsol(f"mpc_{kind}_{'robust' if self.robust else 'nominal'}", "ipopt",
+            solver = ca.nlpsol(f"mpc_{kind.replace(':', '_')}_"
+                               f"{'robust' if self.robust else 'nominal'}", "ipopt",
                                {"x": z, "f": functions["f"](z, p), "g": functions["g"](z, p),
                                 "p": p}, settings)
             self._solvers[kind] = (solver, functions)  # the callbacks live with the solver
@@ -859,11 +897,37 @@ class RobustMPC:
         value = float(scaled[row, k])
         return value if math.isfinite(value) else -math.inf
 
-    def _run(self, kind, z0, lam0, offsets):
+    def _unheld_violated(self, z, offsets) -> bool:
+        """Whether an entry the last screened solve left out is violated at ``z``."""
+        evaluation = self.nlp().evaluate(z)
+        slacks = (evaluation["slacks"][:, 1:] - offsets.reshape(self.n_steps, -1).T) \
+            / self._row_scales()[:, None]
+        scaled = slacks.T.reshape(-1)
+        unheld = np.setdiff1d(self._kept("rti"), self._screened)
+        return bool(np.any(scaled[unheld] < -self.feasibility_tol))
+
+    def _run(self, kind, z0, lam0, offsets, screen: bool = True):
         """IPOPT from ``z0`` and the multipliers ``lam0`` (every grid entry, or
         ``None``); returns ``(z, lam, stats)`` with ``lam`` on every entry (zero on
-        those the solve does not hold)."""
-        solver, kept = self._solver(kind), self._kept(kind)
+        those the solve does not hold). An in-flight solve holds the entries of
+        ``screen_slack`` (``screen=False``: all)."""
+        kept = self._kept(kind)
+        self._screened = None
+        if kind == "rti" and self.screen_slack is not None and screen:
+            # the entries near active at the start (the data are set and z0 evaluated:
+            # the warm margin), padded to a size class with the next-smallest slacks
+            evaluation = self.nlp().evaluate(z0)
+            slacks = (evaluation["slacks"][:, 1:] - offsets.reshape(self.n_steps, -1).T) \
+                / self._row_scales()[:, None]
+            scaled = slacks.T.reshape(-1)[kept]
+            near = int(np.count_nonzero(scaled < self.screen_slack))
+            size = next((c for c in _SIZE_CLASSES if c >= near), kept.size)
+            if size < kept.size:
+                kept = np.sort(kept[np.argpartition(scaled, size - 1)[:size]])
+                kind = f"rti:{size}"
+                self._solver(kind)
+                self._held[size]["entries"] = self._screened = kept
+        solver = self._solver(kind)
         arguments = dict(x0=z0, lbg=0.0, ubg=np.inf, p=offsets[kept])
         if lam0 is not None:
             arguments["lam_g0"] = lam0[kept]
@@ -987,6 +1051,16 @@ class RobustMPC:
                 reason = "non-finite"
             else:
                 margin = self._margin(z, offsets)
+                if self._screened is not None and margin < -self.feasibility_tol \
+                        and self._unheld_violated(z, offsets):
+                    # an entry left out came out violated: solve again with every entry
+                    z, lam, stats = self._run("rti", z0, lam0, offsets, screen=False)
+                    status = str(stats["return_status"])
+                    iterations += int(stats["iter_count"])
+                    if np.all(np.isfinite(z)) and np.all(np.isfinite(lam)):
+                        margin = self._margin(z, offsets)
+                    else:
+                        reason = "non-finite"
         except RuntimeError as error:  # IPOPT's own failures surface as RuntimeError
             reason, status = "solver", str(error).splitlines()[0][:120]
         elapsed, cpu = time.perf_counter() - began, time.thread_time() - began_cpu
@@ -1082,8 +1156,8 @@ class RobustMPC:
         :math:`\tfrac12|\Delta\gamma^T H \Delta\gamma|`
         (:meth:`Uncertainty._second_order_radius`), the offsets of the next solve."""
         nlp, problem, N = self.nlp(), self.problem, self.n_steps
-        s0, W, V = nlp._data["sensitivities"]
-        x0 = s0[:problem.system.n_x]
+        x0, W, V = nlp._data["nominal"]
+        W, V = W[:N], V[:N + 1]
         m = problem.columns.size
         H = np.array(self._hessian_function()(x0, W.T, V.T, z))
         n_sig = self._row_matrices()[0].shape[1]
@@ -1104,12 +1178,14 @@ class RobustMPC:
 
     def predict(self, t: float, x, reference: RecedingReference) -> dict:
         """The nominal closed loop over the horizon from ``x (n_x,)`` measured at ``t``
-        along ``reference``, with the kept sensitivity columns (CasADi; for figures):
+        along ``reference``, with the kept sensitivity columns, on the sensitivity grid
+        (CasADi; for figures):
         ``t (N+1,)``, ``x (N+1, n_x)``, ``S (N+1, n_x, m)`` (zero columns when the
         uncertainty has none) and ``radius(G)``, the tube radius of the rows of ``G
         (K, rows, m)`` for the problem's set (eq. 17 for the ellipsoid)."""
-        problem, system, N = self.problem, self.problem.system, self.n_steps
-        dt, m = problem.dt, problem.columns.size
+        problem, system = self.problem, self.problem.system
+        stride, m = problem.sensitivity_stride, problem.columns.size
+        N, dt = self.n_steps // stride, stride * problem.dt  # the sensitivity grid
         grid, mid = stage_times(dt, N)
         R = reference.sample(np.concatenate([grid + t, mid + t]))
         stages = np.hstack([R[:N], R[N + 1:], R[1:N + 1]])
@@ -1137,6 +1213,47 @@ class RobustMPC:
             return np.array(function.map(flat.shape[0])(flat.reshape(1, -1))).reshape(G.shape[:-1])
 
         return {"t": grid + t, "x": X, "S": S, "radius": radius}
+
+
+def _held_functions(nlp, cost_scale: float, row_scales: np.ndarray, held: dict) -> dict:
+    """``f``, ``g``, ``grad_f`` and ``jac_g`` as :func:`~sensitube.planning.compiled_nlp.
+    nlp_functions` gives them, for the grid-major entries ``held["entries"]`` (``t_1 ..
+    t_N``), which may change from solve to solve while their count stays: one IPOPT
+    solver serves every solve."""
+    from .compiled_nlp import _Function
+
+    n_z, N, rows = nlp.n_z, nlp.N, row_scales.size
+    inverse = 1.0 / np.tile(row_scales, N)
+
+    def entries():
+        return held["entries"]
+
+    def g(x, p):
+        e = entries()
+        return (nlp.evaluate(x)["slacks"].T.reshape(-1)[e + rows] - p) * inverse[e]
+
+    def jac(x):
+        e = entries()
+        return nlp.evaluate(x)["jacobian"].reshape(-1, n_z)[e + rows] * inverse[e][:, None]
+
+    def cost(x):
+        return nlp.evaluate(x)["cost"] / cost_scale
+
+    n_g = held["size"]
+    grad_f = _Function("mpc_grad_f", lambda x, p: [cost(x), nlp.evaluate(x)["gradient"]
+                                                   / cost_scale], n_z, n_g,
+                       [(1, 1), (n_z, 1)], ["f", "grad_f_x"])
+    jac_g = _Function("mpc_jac_g", lambda x, p: [g(x, p), jac(x)], n_z, n_g,
+                      [(n_g, 1), (n_g, n_z)], ["g", "jac_g_x"])
+    gradient_row = _Function("mpc_grad_f_row", lambda x, p: [
+        cost(x), nlp.evaluate(x)["gradient"][None, :] / cost_scale], n_z, n_g,
+        [(1, 1), (1, n_z)], ["f", "jac_f_x"])
+    offsets = ca.DM(ca.Sparsity.diag(n_g), -np.ones(n_g))  # d g / d p up to the row scale
+    return {"f": _Function("mpc_f", lambda x, p: [cost(x)], n_z, n_g, [(1, 1)], ["f"],
+                           jacobian=(gradient_row, ca.DM(1, n_g))),
+            "g": _Function("mpc_g", lambda x, p: [g(x, p)], n_z, n_g, [(n_g, 1)], ["g"],
+                           jacobian=(jac_g, offsets)),
+            "grad_f": grad_f, "jac_g": jac_g, "gradient_row": gradient_row}
 
 
 def _embed(free_rows: np.ndarray, free: np.ndarray) -> np.ndarray:

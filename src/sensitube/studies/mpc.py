@@ -142,13 +142,18 @@ class MPCSetup:
         self.input_limits = (np.asarray(lower, dtype=float), np.asarray(upper, dtype=float))
         reference = PolynomialReference(config.start, config.goal, config.duration, order=7,
                                         n_free=2, output=robot.reference_output)
-        n_steps = int(round(config.flight_time / config.dt))
+        stride = int(round(config.sensitivity_dt / config.dt))
+        n_steps = stride * int(round(config.flight_time / config.sensitivity_dt))
         problem = RobustTrajectoryProblem(self.system, reference, self.p, self.q0,
                                           self.uncertainty, dt=config.dt, n_steps=n_steps,
+                                          sensitivity_stride=stride,
                                           tube_order=config.tube_order)
         problem.minimise(_running_cost(robot))
-        problem.input_constraint(lower=self.input_limits[0], upper=self.input_limits[1],
-                                 epsilon=1.0 if robot.input_unit == "rad^2/s^2" else 1e-6)
+        back_off = config.input_margin * float(np.abs(self.input_limits[1]).max())
+        problem.input_constraint(lower=self.input_limits[0] + back_off,
+                                 upper=self.input_limits[1] - back_off,
+                                 epsilon=1.0 if robot.input_unit == "rad^2/s^2" else 1e-6,
+                                 scale=float(np.abs(self.input_limits[1]).max()))
         self.problem = problem
         self.obstacles = tuple(MovingObstacle(o.centre, o.radius, o.velocity, o.appears_at)
                                for o in config.obstacle)

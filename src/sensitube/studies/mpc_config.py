@@ -4,9 +4,9 @@ The default flight (the Tilthex) is the rest-to-rest move of ``sensitube plan`` 
 (0, 0, 1.5) to (2.5, 0, 1.5) m with a 0.4 rad turn in yaw, in 3 s, and 1 s of hold at
 the goal. A sphere of 0.3 m that nobody knew of appears 0.5 s after take-off at
 (1.5, 1.3, 1.5) m and crosses the straight path at 0.6 m/s: without replanning the
-propellers would pass 7 cm inside it. The planner's grid is 0.05 s (the nominal closed
-loop, the sensitivities and the constraints), the horizon 1 s, a new plan every 0.1 s;
-the robots fly on the truth model at 0.01 s. The quadrotor's default is the same
+propellers would pass inside it. The planner's grid is 0.025 s (the nominal closed loop
+and the constraints) with the sensitivities on 0.05 s, the horizon 1 s, a new plan
+every 0.1 s; the robots fly on the truth model at 0.01 s. The quadrotor's default is the same
 manoeuvre at its size (``--robot quadrotor``).
 
 The uncertainty is that of the experiments (Sect. V-B, VI-1): the mass (a fraction of
@@ -103,7 +103,8 @@ class MPCConfig(StudyConfig):
 
     ``duration`` (the reference's T; the flight lasts ``duration + hold``) and
     ``horizon`` are whole numbers of steps ``dt`` (the planner's grid, which starts at
-    every measurement); ``replan_period`` and ``duration + hold`` whole numbers of
+    every measurement), ``horizon`` of ``sensitivity_dt`` and ``sensitivity_dt`` of
+    ``dt``; ``replan_period`` and ``duration + hold`` whole numbers of
     ``verification_dt`` (the flown robots' RK4 step) and ``duration + hold`` of
     ``replan_period``. A run *reaches the goal* when its
     position ends within ``goal_tolerance`` of the goal's."""
@@ -115,8 +116,12 @@ class MPCConfig(StudyConfig):
     duration: float = setting(3.0, minimum=0.0, exclusive=True,
                               help="T in s: the planned arrival at the goal")
     hold: float = setting(1.0, minimum=0.0, help="flight time after T (s)")
-    dt: float = setting(0.05, minimum=0.0, exclusive=True,
-                        help="the planner's RK4 step and constraint grid (s)")
+    dt: float = setting(0.025, minimum=0.0, exclusive=True,
+                        help="the planner's RK4 step of the nominal closed loop and grid of "
+                             "the constraints (s)")
+    sensitivity_dt: float = setting(0.05, minimum=0.0, exclusive=True,
+                                    help="the planner's RK4 step of the sensitivities behind "
+                                         "the tubes (s), a multiple of dt")
     verification_dt: float = setting(0.01, minimum=0.0, exclusive=True,
                                      help="RK4 step of the flown robots (s)")
     horizon: float = setting(1.0, minimum=0.0, exclusive=True,
@@ -132,6 +137,11 @@ class MPCConfig(StudyConfig):
                                         help="radius around each body point (m)")
     input_limits: tuple[float, ...] | None = setting(
         None, length=2, help="[lower, upper] of every input; default the robot's")
+    input_margin: float = setting(0.01, minimum=0.0,
+                                  help="the planners keep the inputs this fraction of the "
+                                       "largest limit inside the limits (a back-off for "
+                                       "what the tubes do not cover); runs are counted "
+                                       "against the limits themselves")
     samples: int = setting(200, minimum=1, help="perturbed robots, each flown by both MPCs")
     seed: int = setting(2024, minimum=0)
     batch_size: int = setting(10, minimum=1, help="runs per task with --scheduler")
@@ -164,12 +174,15 @@ class MPCConfig(StudyConfig):
 
     @classmethod
     def check(cls, resolved: dict, source: str) -> None:
-        """The grids: ``duration`` and ``horizon`` whole numbers of ``dt``;
+        """The grids: ``duration`` and ``horizon`` whole numbers of ``dt``, ``horizon`` of
+        ``sensitivity_dt``, ``sensitivity_dt`` of ``dt``;
         ``replan_period`` and ``duration + hold`` of ``verification_dt``; ``duration + hold``
         of ``replan_period``; ``replan_period`` at most ``horizon``; the input
         limits in order."""
         check_steps(resolved, source)
         check_multiple(resolved, source, "horizon", "dt")
+        check_multiple(resolved, source, "sensitivity_dt", "dt")
+        check_multiple(resolved, source, "horizon", "sensitivity_dt")
         check_multiple(resolved, source, "replan_period", "verification_dt")
         check_steps(resolved, source, ("duration", "hold"), "verification_dt")
         check_steps(resolved, source, ("duration", "hold"), "replan_period")
