@@ -54,7 +54,8 @@ RK4. It reports (``--json`` prints exactly these keys):
     The robust MPC's replanning time (wall clock: building the horizon's data, at most
     3 IPOPT iterations from the shifted previous solution, the feasibility check) over
     every in-flight replanning of :data:`MPC_FLIGHTS` perturbed Tilthex flights of the
-    default ``sensitube mpc`` scenario (1 s horizon on a 0.05 s grid, a plan every 0.1 s;
+    default ``sensitube mpc`` scenario (1 s horizon, constraints on 0.025 s and
+    sensitivities on 0.05 s, a plan every 0.1 s;
     :func:`sensitube.studies.mpc.benchmark_mpc`), after its first plans are solved (and
     its kernels compiled or loaded); ``null`` with ``--no-plan``.
 ``mpc_quadrotor_solve_median_ms``, ``mpc_quadrotor_solve_p99_ms``

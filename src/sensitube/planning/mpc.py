@@ -93,7 +93,10 @@ coefficients of the flown plan re-expressed on the new interval (exact, see abov
 the previous constraint multipliers moved along the grid by one period. Every trial step
 is taken, without second-order corrections (:data:`RTI_OPTIONS`): four kernel
 evaluations per solve instead of about ten with the line search, for the same plans
-in practice. The iterate need not converge: a plan is *accepted*, and
+in practice. IPOPT holds the constraint entries near active at the start
+(``screen_slack``), padded to a size class so that a few solvers, built once, serve
+every solve; the check below evaluates every entry. The iterate need not converge: a
+plan is *accepted*, and
 flown from :math:`t_a`, when its tightened constraints hold on the horizon's grid (within
 ``feasibility_tol``), or when it violates them less than the plan it would replace
 (after an obstacle appears the flown plan may cross it; the less bad plan is then the
@@ -127,8 +130,8 @@ convergence; in flight each solve takes the offsets the previous plan's order-2 
 gives, moved by one period, and after the plan is accepted the term is evaluated again
 at it (one fixed-point step per period; :meth:`RobustMPC.replan`), with the
 second-order sensitivities by CasADi's forward-over-forward AD of the horizon's
-recursion: about 0.1 s per period on the Tilthex, outside the budget check (the plan is
-delivered before) but in the recorded times.
+recursion: about 0.26 s per period on the Tilthex's 40-step grid, outside the budget
+check (the plan is delivered before) but in the recorded times.
 """
 
 from __future__ import annotations
