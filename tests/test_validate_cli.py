@@ -156,7 +156,10 @@ goal = [1.0, 0.5, 1.5, 0.0, 0.0, 0.3]
 """
     _, summary, _ = run_validate(tmp_path, text)
     (case,) = summary["cases"]
-    undefined = [kind for kind, value in case["worst_ratio"].items() if value is None]
+    # second_order is null at tube_order 1 because it is not computed (not a 0 radius)
+    assert summary["tube_order"] == 1 and case["worst_ratio"]["second_order"] is None
+    undefined = [kind for kind, value in case["worst_ratio"].items()
+                 if value is None and kind != "second_order"]
     assert "legacy_whole_state" in undefined
     for kind in undefined:
         assert "radius is 0" in case["undefined_ratio_reasons"][f"worst_ratio.{kind}"]

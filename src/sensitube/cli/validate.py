@@ -38,7 +38,7 @@ from ..core.uncertainty import SET_KINDS
 from ..robots.tilthex.robot import DEFAULT_CASES as TILTHEX_CASES
 from ..studies.validation_config import ValidationConfig
 from .common import (add_campaign_options, add_output_options, add_robot_option, check_memory,
-                     report_summary, robot_from)
+                     report_summary, robot_from, study_sizes)
 
 #: The Tilthex's three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad):
 #: :data:`sensitube.robots.tilthex.robot.DEFAULT_CASES`.
@@ -53,24 +53,53 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="sample in this set (overrides [uncertainty] set)")
     parser.add_argument("--adversarial", action="store_true", default=None,
                         help="also run the nonlinear worst-case search (overrides the scenario)")
+    parser.add_argument("--tube-order", default=None, metavar="1|2",
+                        help="judge the runs against the tubes of order 1 (eq. 17) or 2 (plus "
+                             "the second-order term, both reported; overrides the scenario's "
+                             "tube_order)")
 
 
 def run(args: argparse.Namespace) -> int:
     robot, table = robot_from(args.scenario, args.robot)
     config = ValidationConfig.load(args.scenario, {"samples": args.samples, "seed": args.seed,
                                                    "adversarial": args.adversarial,
+                                                   "tube_order": tube_order(args.tube_order),
                                                    "robot": table}, robot=robot)
     if args.set is not None:  # checked here, not by argparse: one line, exit 2
         if args.set not in SET_KINDS:
             raise ValueError(f"--set: expected one of {', '.join(SET_KINDS)}, got {args.set!r}")
         config = config.replace(uncertainty=config.uncertainty.replace(set=args.set))
-    check_memory(args.scenario, "'samples', 'duration', 'dt'", config.n_steps,  # per batch
-                 held_runs(config.samples, config.batch_size, config.n_steps,
-                           6 * len(config.worst_case_times)), robot=robot)
+    check_memory(args.scenario, "'samples', 'duration', 'dt'"
+                 + (", 'tube_order'" if config.tube_order == 2 else ""), config.n_steps,
+                 held_runs(config.samples, config.batch_size, config.n_steps,  # per batch
+                           6 * len(config.worst_case_times)),
+                 held_trajectories(robot, config), robot=robot)
     from ..studies.validation import run_validation
 
     result = run_validation(config, robot, args.out, quiet=args.quiet, scheduler=args.scheduler)
     return report_summary(args, result.summary(), print_table)
+
+
+def tube_order(flag: str | None) -> int | None:
+    """``--tube-order`` as 1 or 2 (``None`` when absent), checked here, not by argparse:
+    a ValueError, one line and exit code 2."""
+    if flag is None:
+        return None
+    if flag.strip() not in ("1", "2"):
+        raise ValueError(f"--tube-order: expected 1 or 2, got {flag!r}")
+    return int(flag)
+
+
+def held_trajectories(robot, config: ValidationConfig) -> int:
+    r"""Nominal trajectories, as :func:`~sensitube.cli.common.memory_estimate` counts them
+    (state and input rows against its ``n_columns``), that a case holds: 1, and with
+    ``tube_order = 2`` as many more as its second-order sensitivities weigh, those of the
+    state and the input over the ``m`` quantities of non-zero bound, :math:`(n_x + n_u)
+    m^2` per step, and the variational loop's :math:`(n_x + n_u)\,m` beside them."""
+    if config.tube_order == 1:
+        return 1
+    m = int((robot.uncertainty(**config.uncertainty.bounds).semi_axes > 0).sum())
+    return 1 + -(-(m * m + m) // (study_sizes(robot).n_columns + 1))
 
 
 def held_runs(samples: int, batch_size: int, n_steps: int, worst: int) -> int:
@@ -110,13 +139,18 @@ def print_table(summary: dict) -> None:
     from ..studies.validation import FIGURE_KINDS, TUBE_KINDS
 
     console = Console(file=sys.stderr)
-    table = Table(title="Position tubes vs perturbed nonlinear runs (Sect. V-A)",
-                  caption="* diagnostic, not in the paper")
+    second = summary.get("tube_order", 1) == 2
+    table = Table(title="Position tubes vs perturbed nonlinear runs (Sect. V-A)"
+                        + (", tubes of order 2" if second else ""),
+                  caption="* diagnostic, not in the paper"
+                          + ("; order 1: the proposed tube of first order" if second else ""))
     for column in ("case", "runs", "tube", "inside", "worst ratio", "sampled ratio"):
         table.add_column(column, justify="left" if column == "tube" else "right")
+    names = {"first_order": "proposed, order 1"} if second else {}
     for i, case in enumerate(summary["cases"]):
-        for kind in TUBE_KINDS:
-            table.add_row(str(i), str(case["samples"]), kind if kind in FIGURE_KINDS else f"{kind}*",
+        for kind in (*TUBE_KINDS, *names):
+            name = names.get(kind, kind if kind in FIGURE_KINDS else f"{kind}*")
+            table.add_row(str(i), str(case["samples"]), name,
                           str(case["inside"][kind]), _ratio(case["worst_ratio"][kind]),
                           _ratio(case["sampled_worst_ratio"][kind]))
     console.print(table)
@@ -147,17 +181,21 @@ def print_set_table(console, summary: dict) -> None:
     comparison of Pupa et al.), and with ``--adversarial`` the nonlinear worst cases."""
     from rich.table import Table
 
-    table = Table(title=f"Runs sampled in the {summary['set']} vs the proposed tube of each set",
+    second = summary.get("tube_order", 1) == 2
+    table = Table(title=f"Runs sampled in the {summary['set']} vs the proposed tube of each set"
+                        + (", tubes of order 2" if second else ""),
                   caption="worst ratio: the sampled set's linear worst cases; nonlinear: "
                           "--adversarial (inflation = max(1, ratio))")
-    for column in ("case", "tube set", "inside", "worst ratio", "nonlinear ratio", "inflation"):
+    columns = ("case", "tube set", "inside", "worst ratio", "nonlinear ratio", "inflation")
+    for column in columns + (("nonlinear, order 1",) if second else ()):
         table.add_column(column, justify="left" if column == "tube set" else "right")
     for i, case in enumerate(summary["cases"]):
         for kind in SET_KINDS:
             of_set = case["by_set"][kind]
             adversarial = case.get("adversarial", {}).get("by_set", {}).get(kind, {})
-            table.add_row(str(i), kind, f"{of_set['inside']['proposed']}/{case['samples']}",
-                          _ratio(of_set["worst_ratio"]["proposed"]),
-                          _ratio(adversarial.get("nonlinear_worst_ratio")),
-                          _ratio(adversarial.get("inflation_factor")))
+            row = [str(i), kind, f"{of_set['inside']['proposed']}/{case['samples']}",
+                   _ratio(of_set["worst_ratio"]["proposed"]),
+                   _ratio(adversarial.get("nonlinear_worst_ratio")),
+                   _ratio(adversarial.get("inflation_factor"))]
+            table.add_row(*row, *((_ratio(adversarial.get("first_order")),) if second else ()))
     console.print(table)

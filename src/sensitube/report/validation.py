@@ -7,6 +7,13 @@ deviations from the nominal on a symmetric-log axis, which shows how far inside 
 outside) a run stays where the tube is thin. The counts in the titles are over all runs;
 only a subset is drawn: the first 120 runs inside each tube and the first 120 outside,
 which are the runs the campaign keeps (``result.kept_runs``).
+
+With ``result.tube_order == 2`` (issue 21) the panels of the proposed, Π-only and
+sampled-set tubes draw the tube of order 2 as a band between solid bounds and the
+first-order tube of the same kind dashed, so that the instants where the first-order
+tube pinches and runs leave it stand out; runs are coloured by the order-2 tube and the
+titles give both counts where both were reduced. The legacy panel's radius is first
+order (dashed) at either order. With order 1 the figures are those of Fig. 2.
 """
 
 from __future__ import annotations
@@ -34,6 +41,8 @@ _SHOWN_RUNS = 120
 #: Deviations below this (m) are drawn linearly, above it logarithmically.
 _LINEAR_BELOW_M = 1e-3
 _INSIDE, _OUTSIDE, _TUBE = "tab:blue", "tab:orange", "tab:red"
+#: The first-order tube drawn beside a second-order one (dashed).
+_FIRST = "tab:purple"
 #: Vertices per drawn run, at most about this many (a panel is some 500 pixels wide).
 _LINE_POINTS = 4000
 
@@ -43,19 +52,35 @@ def _shown(inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(inside)[:_SHOWN_RUNS], np.flatnonzero(~inside)[:_SHOWN_RUNS]
 
 
-def _panels(result) -> list[tuple[str, np.ndarray, np.ndarray, int]]:
-    """``(title, radius (N+1, 3), inside flags of the drawn rows, runs inside)`` per
-    column: the tubes of Fig. 2 and, for runs sampled in another set than the
-    ellipsoid, that set's proposed tube (``result.set_tube``)."""
+def _panels(result) -> list[tuple[str, np.ndarray, np.ndarray, str, np.ndarray | None]]:
+    """``(title, radius (N+1, 3), inside flags of the drawn rows, runs inside (text),
+    first-order radius or None)`` per column: the tubes of Fig. 2 and, for runs sampled
+    in another set than the ellipsoid, that set's proposed tube (``result.set_tube``).
+    The first-order radius is given, for ``result.tube_order == 2``, where ``radius`` is
+    of order 2 (``result.first_order_tubes``)."""
     def rows(inside):
         return inside if result.kept_runs is None else inside[result.kept_runs]
 
+    first = result.first_order_tubes or {}
+    samples = result.summary["samples"]
+
+    def count(inside: int, key) -> str:
+        if key not in first:
+            return f"{inside}/{samples} runs inside"
+        text = f"{inside}/{samples} inside the order-2 tube"
+        if key == "proposed":
+            text += f", {result.summary['inside']['first_order']}/{samples} order 1"
+        return text
+
     panels = [(_LABELS[kind], result.tubes[kind], rows(result.inside_runs[kind]),
-               result.summary["inside"][kind]) for kind in result.figure_kinds]
+               count(result.summary["inside"][kind], kind), first.get(kind))
+              for kind in result.figure_kinds]
     if result.set_tube is not None:
         kind, radius, inside = result.set_tube
         panels.append((f"({chr(ord('a') + len(panels))}) {kind} tube, Π + Ψ "
-                       f"(runs sampled in the {kind})", radius, rows(inside), int(inside.sum())))
+                       f"(runs sampled in the {kind})", radius, rows(inside),
+                       count(int(inside.sum()), (kind, "proposed")),
+                       first.get((kind, "proposed"))))
     return panels
 
 
@@ -100,9 +125,10 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
     runs_q = result.samples_q - centre if relative else result.samples_q
     middle = np.zeros_like(centre) if relative else centre
     panels = _panels(result)
+    order = result.tube_order
     figure, axes = plt.subplots(3, len(panels), figsize=(4.6 * len(panels), 8.5),
                                 sharex=True, sharey="row", squeeze=False)
-    for column, (label, radius, inside, count) in enumerate(panels):
+    for column, (label, radius, inside, count, first) in enumerate(panels):
         # inside: rows of samples_q, the runs kept_runs
         shown_in, shown_out = _shown(inside if result.kept_runs is None
                                      else inside[result.kept_runs])
@@ -116,14 +142,20 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
             lower, upper = middle[:, row] - radius[:, row], middle[:, row] + radius[:, row]
             if not relative:
                 axis.fill_between(t, lower, upper, color=_TUBE, alpha=0.12, lw=0)
-            axis.plot(t, upper, "--", color=_TUBE, lw=1.2, label="tube ±α")
-            axis.plot(t, lower, "--", color=_TUBE, lw=1.2)
+            if first is None:
+                style, tube_label = "--", ("tube ±α" if order == 1 else "tube ±α, first order")
+            else:
+                style, tube_label = "-", "tube ±α, second order"
+                axis.plot(t, middle[:, row] + first[:, row], "--", color=_FIRST, lw=1.2,
+                          label="tube ±α, first order")
+                axis.plot(t, middle[:, row] - first[:, row], "--", color=_FIRST, lw=1.2)
+            axis.plot(t, upper, style, color=_TUBE, lw=1.2, label=tube_label)
+            axis.plot(t, lower, style, color=_TUBE, lw=1.2)
             axis.plot(t, middle[:, row], color="k", lw=1.0, label="nominal")
             if relative:
                 axis.set_yscale("symlog", linthresh=_LINEAR_BELOW_M)
             if row == 0:
-                axis.set_title(f"{label}\n{count}/"
-                               f"{result.summary['samples']} runs inside", fontsize=10)
+                axis.set_title(f"{label}\n{count}", fontsize=10)
             if column == 0:
                 axis.set_ylabel(f"{name} − {name}$_n$ [m] (symlog)" if relative else f"{name} [m]")
             if row == 2:
@@ -132,7 +164,8 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
         axis = axes[0, column]
         axis.plot([], [], color=_INSIDE, lw=0.8, label=f"runs inside ({len(shown_in)} drawn)")
         axis.plot([], [], color=_OUTSIDE, lw=0.8,
-                  label=f"runs leaving the tube ({len(shown_out)} drawn)")
+                  label=f"runs leaving the {'second-order ' if first is not None else ''}"
+                        f"tube ({len(shown_out)} drawn)")
         axis.legend(loc="best", fontsize=7)
     figure.suptitle(title)
     # Fixed margins: tight_layout would measure every tick label, most of the drawing time.

@@ -64,7 +64,7 @@ def _frozen(value):
 
 def setting(default: Any = dataclasses.MISSING, *, help: str = "", minimum: float | None = None,
             exclusive: bool = False, length: int | None = None, min_length: int = 0,
-            choices: tuple[str, ...] | None = None):
+            choices: tuple | None = None):
     """A configuration value: its ``default`` (none: the key is required) and its checks,
     those of :class:`~sensitube.studies.scenario.Field`."""
     checks = dict(help=help, minimum=minimum, exclusive=exclusive, length=length,

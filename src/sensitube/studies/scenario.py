@@ -44,8 +44,9 @@ class Field:
     ``kind`` is ``"float"``, ``"int"``, ``"bool"``, ``"str"``, ``"vector"`` (a list
     of floats of ``length`` entries, any length of at least ``min_length`` when
     ``length`` is ``None``) or ``"strings"`` (a list of at least ``min_length`` strings). ``minimum`` bounds numbers and vector entries from below;
-    ``exclusive`` makes the bound strict. A ``required`` key has no
-    default: leaving it out is an error.
+    ``exclusive`` makes the bound strict. ``choices`` lists the values a ``"str"``,
+    ``"int"`` or ``"float"`` may take. A ``required`` key has no default: leaving it out
+    is an error.
     """
 
     kind: str
@@ -53,7 +54,7 @@ class Field:
     minimum: float | None = None
     exclusive: bool = False
     length: int | None = None
-    choices: tuple[str, ...] | None = None
+    choices: tuple | None = None
     help: str = ""
     min_length: int = 0
     required: bool = False
@@ -89,7 +90,11 @@ def _where(source: str, key: str) -> str:
 def _value(value, source: str, key: str, field: Field):
     where = _where(source, key)
     if field.kind in ("float", "int"):
-        return _number(value, where, field)
+        number = _number(value, where, field)
+        if field.choices and number not in field.choices:
+            raise ScenarioError(f"{where}: expected one of "
+                                f"{', '.join(map(str, field.choices))}, got {value!r}")
+        return number
     if field.kind == "bool":
         if not isinstance(value, bool):
             raise ScenarioError(f"{where}: expected true or false, got {value!r}")

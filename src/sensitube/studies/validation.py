@@ -53,6 +53,33 @@ along the output axes.
 With ``input_limits`` each case also reports the nominal inputs and the input tube of
 :math:`[\Theta\ \Phi]` against the actuator limits
 (:func:`sensitube.studies.input_limits.input_limit_report`).
+
+**Tube order** (``tube_order``, issue 21). With ``tube_order = 2`` the nominal is
+propagated with its second-order sensitivities :math:`H = \partial^2 q/\partial\gamma^2`
+over the columns of γ with a non-zero bound (``propagate(..., order=2)``), and the
+tubes of eq. (17) become
+
+.. math::  \alpha_n = \rho_S(\Gamma^T n) + \tfrac12 \max_{\Delta\gamma \in S}
+           |\Delta\gamma^T H_n \Delta\gamma|, \qquad H_n = \textstyle\sum_i n_i H_i,
+
+the first-order radius plus the set's bound on the second-order term
+(:meth:`sensitube.Uncertainty.state_tubes` / ``output_tubes`` with ``order=2``; for an
+output :math:`H` is that of :math:`y`). That order applies to ``proposed`` and
+``without_initial_state`` (the latter over the parameters' part of the set), to the
+``by_set`` tubes, to the input tube of the input-limit report, to
+``position_tube_median_m`` and to the adversarial ratios; the ``legacy`` radii are the
+first-order formula of [11] at either order. Each case's ``inside``, ``worst_ratio``,
+``worst_ratio_min``, ``sampled_worst_ratio`` and ``inside_fraction_of_points`` also carry
+
+* ``first_order``: the proposed tube of order 1 (with ``tube_order = 1`` a copy of
+  ``proposed``, with 2 reduced over the same runs as its own tube);
+* ``second_order``: the proposed tube of order 2 (with ``tube_order = 2`` a copy of
+  ``proposed``; ``null`` with ``tube_order = 1``, whose cost stays that of order 1).
+
+With ``adversarial``, each set's record in ``adversarial.by_set`` carries
+``nonlinear_worst_ratio``, ``linear_worst_ratio`` and ``inflation_factor`` against the
+tube of the chosen order, and ``first_order`` / ``second_order``: the nonlinear worst
+ratio against each order's tube (``second_order`` ``null`` with ``tube_order = 1``).
 """
 
 from __future__ import annotations
@@ -68,21 +95,23 @@ from ..core.campaign import Perturbations, reduce_batches, sample_deviations, si
 from .input_limits import input_limit_report
 from ..core.system import ClosedLoopSystem
 from ..core.trajectory import OutputSensitivity, Trajectory, output_sensitivity
-from ..core.tubes import legacy_tube_radius, tube_radius
 from ..core.uncertainty import SET_KINDS, Uncertainty
 from .validation_config import ValidationConfig, ValidationUncertaintyConfig
+from .validation_tubes import (_ZERO_RADIUS, FIGURE_KINDS, ORDER_KINDS, TUBE_KINDS, _tube_order,
+                               ellipsoid_of, output_position_tubes, position_tubes,
+                               second_order_tubes, set_tubes)
 
-__all__ = ["FIGURE_KINDS", "SET_KINDS", "TUBE_KINDS", "CaseResult", "ValidationConfig",
-           "ValidationResult", "output_position_tubes", "position_tubes", "set_tubes",
-           "validate_case", "adversarial_check", "run_validation"]
+__all__ = ["FIGURE_KINDS", "ORDER_KINDS", "SET_KINDS", "TUBE_KINDS", "CaseResult",
+           "ValidationConfig", "ValidationResult", "output_position_tubes", "position_tubes",
+           "second_order_tubes", "set_tubes", "validate_case", "adversarial_check",
+           "run_validation"]
 
-#: The tubes compared: the three of Fig. 2, in the order of its panels, and a diagnostic.
-TUBE_KINDS = ("proposed", "without_initial_state", "legacy", "legacy_whole_state")
-#: The tubes of Fig. 2's panels (a), (b) and (c).
-FIGURE_KINDS = TUBE_KINDS[:3]
 #: Keys of earlier summaries kept as copies of the kind they now equal: before issue 10
 #: ``legacy`` was the whole-state reading and this key held the position-row one.
 _KEPT_ALIASES = {"legacy_position_ellipsoid": "legacy"}
+#: The per-tube keys of a case's summary (each a mapping tube -> value).
+_PER_TUBE_KEYS = ("inside", "worst_ratio", "worst_ratio_min", "sampled_worst_ratio",
+                  "inside_fraction_of_points")
 #: Tube medians are taken from this time on (s): the initial-position bound dominates
 #: the first half second.
 MEDIAN_FROM_S = 0.5
@@ -90,65 +119,6 @@ MEDIAN_FROM_S = 0.5
 SHOWN_RUNS = 120
 
 _TOLERANCE = 1e-9
-#: Grid times per chunk of the whole-state legacy radius (memory O(chunk), not O(N)).
-_TUBE_CHUNK = 1000
-_ZERO_RADIUS = 1e-12
-
-
-def position_tubes(nominal: Trajectory, uncertainty: Uncertainty,
-                   axes: slice = slice(0, 3)) -> dict[str, np.ndarray]:
-    """The tubes of :data:`TUBE_KINDS` for the state components ``axes``: ``(N+1, 3)`` each.
-
-    Only the rows ``axes`` of Γ are stacked whole; the whole-state diagnostic, which
-    needs every row, is computed :data:`_TUBE_CHUNK` grid times at a time (each time on
-    its own), so the memory beyond the trajectory is that of three rows of Γ."""
-    nominal.require_sensitivities("position_tubes")
-    rows = _stacked(nominal, uncertainty, axes)
-    W = uncertainty.W
-    without_psi = uncertainty.without_initial_state()
-    whole = np.empty(rows.shape[:2])
-    for first in range(0, rows.shape[0], _TUBE_CHUNK):
-        times = slice(first, first + _TUBE_CHUNK)
-        whole[times] = legacy_tube_radius(_stacked(nominal, uncertainty, slice(None), times),
-                                          W)[:, axes]
-    return {
-        "proposed": tube_radius(rows, W),
-        "without_initial_state": tube_radius(rows[..., : uncertainty.n_p], without_psi.W),
-        "legacy": legacy_tube_radius(rows, W),
-        "legacy_whole_state": whole,
-    }
-
-
-def _stacked(nominal: Trajectory, uncertainty: Uncertainty, rows: slice,
-             times: slice = slice(None)) -> np.ndarray:
-    """Rows ``rows`` of :math:`\\Gamma = [\\Pi\\ \\Psi]` (Π alone when the tubes leave Ψ out)
-    at the grid ``times``: ``uncertainty.gamma(nominal)[times, rows]`` without stacking
-    the rest."""
-    parts = [nominal.Pi[times, rows]]
-    if uncertainty.include_initial_state:
-        parts.append(nominal.Psi[times, rows])
-    return np.concatenate(parts, axis=-1)
-
-
-def output_position_tubes(output: OutputSensitivity, nominal: Trajectory,
-                          uncertainty: Uncertainty) -> dict[str, np.ndarray]:
-    r"""The tubes of :data:`TUBE_KINDS` for a position output ``y (N+1, k)`` with
-    :math:`[\Pi_y\ \Psi_y]` (eqs. 6, 27): :func:`position_tubes` with :math:`\Gamma_y` in
-    place of the position rows of :math:`\Gamma`. ``legacy_whole_state`` is the legacy
-    radius along the output axes of the ellipsoid of the whole state and the output
-    together (rows :math:`[\Gamma;\ \Gamma_y]`). For an output of the state alone
-    (:math:`\partial y/\partial p = 0`, an arm's tip) that ellipsoid is flat along every
-    pure output axis (an output deviation always comes with its state deviation), so this
-    diagnostic radius is 0 and its ratios are undefined."""
-    gamma_y = uncertainty._join(output.Pi_y, output.Psi_y)
-    stacked = np.concatenate([uncertainty.gamma(nominal), gamma_y], axis=1)
-    W_p = uncertainty.without_initial_state().W
-    return {
-        "proposed": tube_radius(gamma_y, uncertainty.W),
-        "without_initial_state": tube_radius(output.Pi_y, W_p),
-        "legacy": legacy_tube_radius(gamma_y, uncertainty.W),
-        "legacy_whole_state": legacy_tube_radius(stacked, uncertainty.W)[:, -gamma_y.shape[1]:],
-    }
 
 
 @dataclass(frozen=True)
@@ -159,6 +129,7 @@ class _ValidatedPosition:
 
     centre: np.ndarray
     tubes: dict
+    first_order: dict | None
     nominal: Trajectory
     axes: slice
     output: Callable | None
@@ -166,13 +137,21 @@ class _ValidatedPosition:
 
     @classmethod
     def of(cls, nominal: Trajectory, uncertainty: Uncertainty, axes: slice,
-           output: Callable | None) -> "_ValidatedPosition":
+           output: Callable | None, order: int = 1) -> "_ValidatedPosition":
+        """The tubes of :data:`TUBE_KINDS` at ``order``; with ``order=2`` also
+        ``first_order``, the tubes of :data:`ORDER_KINDS` of order 1 (else ``None``)."""
+        sensitivity = None if output is None else output_sensitivity(nominal, output)
         if output is None:
-            return cls(nominal.q[:, axes], position_tubes(nominal, uncertainty, axes), nominal,
-                       axes, None, None)
-        sensitivity = output_sensitivity(nominal, output)
-        return cls(sensitivity.y, output_position_tubes(sensitivity, nominal, uncertainty),
-                   nominal, axes, output, sensitivity)
+            centre, tubes = nominal.q[:, axes], position_tubes(nominal, uncertainty, axes)
+        else:
+            centre = sensitivity.y
+            tubes = output_position_tubes(sensitivity, nominal, uncertainty)
+        first = None
+        if _tube_order(order) == 2:
+            first = {kind: tubes[kind] for kind in ORDER_KINDS}
+            tubes = {**tubes, **second_order_tubes(nominal, ellipsoid_of(uncertainty), axes,
+                                                   sensitivity)}
+        return cls(centre, tubes, first, nominal, axes, output, sensitivity)
 
     def worst_case(self, uncertainty: Uncertainty, k: int, axis: int, sign: float):
         """``(Δp, Δq0)`` of the linear worst case along ``sign`` times position axis
@@ -209,21 +188,6 @@ def _largest_ratio(deviation: np.ndarray, radius: np.ndarray) -> float | None:
     if not np.any(positive):
         return None
     return float(np.max(deviation[positive] / radius[positive]))
-
-
-def set_tubes(nominal: Trajectory, uncertainty: Uncertainty,
-              axes: slice = slice(0, 3)) -> dict[str, dict[str, np.ndarray]]:
-    """The first-order position tubes of every set of :data:`SET_KINDS` over the bounds of
-    ``uncertainty``: ``{set: {"proposed": (N+1, 3), "without_initial_state": (N+1, 3)}}``
-    (the support function of that set mapped by the position rows of Γ, or of Π)."""
-    rows = np.concatenate([nominal.Pi[:, axes], nominal.Psi[:, axes]], axis=-1)
-    tubes = {}
-    for kind in SET_KINDS:
-        of_set = replace(uncertainty, set=kind)
-        tubes[kind] = {"proposed": of_set.uncertainty_set.radius(rows),
-                       "without_initial_state":
-                           of_set.without_initial_state().tube_set.radius(rows[..., :of_set.n_p])}
-    return tubes
 
 
 class _CampaignReduction:
@@ -317,6 +281,11 @@ class CaseResult:
     ``kept_runs[i]``; ``worst_q`` those of the linear worst cases; ``centre`` the nominal
     position. ``set_tube`` is ``(set, radius (N+1, 3), inside (samples,))`` of the
     proposed tube of the set the runs were sampled in, when it is not the ellipsoid.
+    ``tube_order`` is the order of ``tubes`` (and ``set_tube``) of :data:`ORDER_KINDS`;
+    with order 2, ``tubes["first_order"]`` is the proposed tube of order 1, and
+    ``first_order_tubes`` the first-order radii the figures draw beside the second-order
+    ones (keys ``"proposed"``, ``"without_initial_state"`` and ``(set, "proposed")`` for
+    ``set_tube``; ``None`` with order 1).
     """
 
     nominal: Trajectory
@@ -328,6 +297,8 @@ class CaseResult:
     kept_runs: np.ndarray | None = None
     set_tube: tuple | None = None
     centre: np.ndarray | None = None
+    tube_order: int = 1
+    first_order_tubes: dict | None = None
 
     @property
     def nominal_position(self) -> np.ndarray:
@@ -361,6 +332,7 @@ def validate_case(
     advance: Callable[[int], None] = lambda n: None,
     batch_size: int = 250,
     adversarial: bool = False,
+    tube_order: int = 1,
 ) -> CaseResult:
     """Run one case: tubes, ``samples`` random perturbations and the linear worst cases.
 
@@ -379,12 +351,23 @@ def validate_case(
     (:func:`output_position_tubes`) and its worst cases are along its axes; ``by_set``
     (the tubes of the other sets) is then left out. ``adversarial`` adds the nonlinear
     worst cases of :func:`adversarial_check` under ``summary["adversarial"]`` (state
-    rows only).
+    rows only). ``tube_order = 2`` propagates the nominal with its second-order
+    sensitivities over the columns of γ of non-zero bound and judges the runs against
+    the tubes of order 2, reporting order 1 beside them (the module's docstring).
     """
-    nominal = system.propagate(q0, nominal_parameters, reference, dt, n_steps)
-    position = _ValidatedPosition.of(nominal, uncertainty, axes, output)
-    tubes, centre = position.tubes, position.centre
-    by_set = set_tubes(nominal, uncertainty, axes) if output is None else {}
+    tube_order = _tube_order(tube_order)
+    if tube_order == 1:
+        nominal = system.propagate(q0, nominal_parameters, reference, dt, n_steps)
+    else:
+        nominal = system.propagate(q0, nominal_parameters, reference, dt, n_steps,
+                                   parameters=uncertainty.parameter_bounds > 0,
+                                   initial_states=uncertainty.initial_state_bounds > 0, order=2)
+    position = _ValidatedPosition.of(nominal, uncertainty, axes, output, tube_order)
+    tubes, centre = dict(position.tubes), position.centre
+    by_set = set_tubes(nominal, uncertainty, axes, tube_order) if output is None else {}
+    first_order_tubes = position.first_order
+    if first_order_tubes is not None:
+        tubes["first_order"] = first_order_tubes["proposed"]
 
     d_p, d_q0 = sample_deviations(uncertainty, rng, samples)  # sample i: its own stream
     steps = np.unique(np.clip(np.rint(np.asarray(worst_case_times) / dt).astype(int), 1, n_steps))
@@ -398,6 +381,9 @@ def validate_case(
                              for tube, radius in of_set.items()}}
     sampled_tube = None if uncertainty.set == "ellipsoid" or not by_set else (uncertainty.set,
                                                                               "proposed")
+    if sampled_tube is not None and first_order_tubes is not None:
+        first_order_tubes = {**first_order_tubes, sampled_tube: set_tubes(
+            nominal, uncertainty, axes)[uncertainty.set]["proposed"]}
     figure_tubes = [kind for kind in FIGURE_KINDS if kind in tubes] + (
         [sampled_tube] if sampled_tube else [])
     reduction = _CampaignReduction(centre, lambda start, q: position.along(
@@ -407,8 +393,8 @@ def validate_case(
                    scheduler=scheduler, advance=advance)
 
     late = nominal.t >= MEDIAN_FROM_S - 1e-9 * dt
-    summary = {"samples": int(samples), "set": uncertainty.set, "inside": {}, "worst_ratio": {},
-               "worst_ratio_min": {}, "sampled_worst_ratio": {}, "inside_fraction_of_points": {},
+    summary = {"samples": int(samples), "set": uncertainty.set,
+               **{key: {} for key in _PER_TUBE_KEYS},
                "position_tube_median_m": float(np.median(tubes["proposed"][late]))
                if late.any() else None}
     n_points = samples * centre.size
@@ -422,10 +408,12 @@ def validate_case(
                 "'inside' only")
         if summary["sampled_worst_ratio"][kind] is None:
             reasons[f"sampled_worst_ratio.{kind}"] = "the tube radius is 0 at every grid time"
-    for alias, kind in _KEPT_ALIASES.items():
-        for key in ("inside", "worst_ratio", "worst_ratio_min", "sampled_worst_ratio",
-                    "inside_fraction_of_points"):
+    aliases = {**_KEPT_ALIASES, ("first_order" if tube_order == 1 else "second_order"): "proposed"}
+    for key in _PER_TUBE_KEYS:
+        for alias, kind in aliases.items():
             summary[key][alias] = summary[key][kind]
+        if tube_order == 1:
+            summary[key]["second_order"] = None
     if reasons:
         summary["undefined_ratio_reasons"] = reasons
     summary["by_set"] = _by_set_summary(reduction, by_set, n_points)
@@ -433,7 +421,8 @@ def validate_case(
     if input_limits is not None:
         lower, upper = input_limits
         summary.update(input_limit_report(name, nominal.t, nominal.u, lower, upper,
-                                          tube=uncertainty.input_tubes(nominal)))
+                                          tube=uncertainty.input_tubes(nominal,
+                                                                       order=tube_order)))
         summary["sampled_input_min"] = reduction.u_min
         summary["sampled_input_max"] = reduction.u_max
         summary["sampled_runs_within_input_limits"] = reduction.runs_within_limits
@@ -441,7 +430,7 @@ def validate_case(
         summary["adversarial"] = adversarial_check(
             system, nominal_parameters, q0, reference, uncertainty, nominal, dt=dt,
             n_steps=n_steps, worst_case_times=worst_case_times, axes=axes,
-            input_limits=input_limits, name=name)
+            input_limits=input_limits, name=name, tube_order=tube_order)
     kept = np.array(sorted(reduction.kept), dtype=int)
     samples_q = (np.array([reduction.kept[i] for i in kept]) if kept.size
                  else np.empty((0,) + centre.shape))
@@ -451,7 +440,8 @@ def validate_case(
                       kept_runs=kept, centre=centre,
                       set_tube=None if sampled_tube is None else (
                           uncertainty.set, all_tubes[sampled_tube],
-                          reduction.inside_runs[sampled_tube]))
+                          reduction.inside_runs[sampled_tube]),
+                      tube_order=tube_order, first_order_tubes=first_order_tubes)
 
 
 def _by_set_summary(reduction: _CampaignReduction, by_set: dict, n_points: int) -> dict:
@@ -468,7 +458,8 @@ def _by_set_summary(reduction: _CampaignReduction, by_set: dict, n_points: int) 
 def adversarial_check(system: ClosedLoopSystem, nominal_parameters, q0, reference,
                       uncertainty: Uncertainty, nominal: Trajectory, *, dt: float, n_steps: int,
                       worst_case_times, axes: slice = slice(0, 3), input_limits=None,
-                      name: str = "case", max_iterations: int = 20) -> dict:
+                      name: str = "case", max_iterations: int = 20,
+                      tube_order: int = 1) -> dict:
     """The nonlinear worst cases (issue 12, item 4) against the tube of every set.
 
     At each worst-case time, along each position axis and sign,
@@ -478,7 +469,12 @@ def adversarial_check(system: ClosedLoopSystem, nominal_parameters, q0, referenc
     real deviation found over that set's tube along the same direction),
     ``linear_worst_ratio`` (the linear worst cases alone) and ``inflation_factor`` =
     max(1, nonlinear_worst_ratio), the factor that makes the tube hold at every point
-    checked. ``seconds`` and ``evaluations`` are the search's cost. With
+    checked, all three against the tube of order ``tube_order``; ``first_order`` and
+    ``second_order`` are the nonlinear worst ratios against that set's tube of order 1
+    and of order 2 (``None`` for ``tube_order=1``, where ``nominal`` may be of order 1;
+    for 2 it must come from ``propagate(..., order=2)``). The search itself starts from
+    the linear worst cases and does not depend on the order. ``seconds`` and
+    ``evaluations`` are the search's cost. With
     ``input_limits``, the maximisers are simulated again (one batch) and
     ``adversarial_inputs_within_limits`` says whether every one keeps every input within
     the limits, with the extremes and the count (a maximiser at a corner of the box can
@@ -490,16 +486,20 @@ def adversarial_check(system: ClosedLoopSystem, nominal_parameters, q0, referenc
     summary = {"set": uncertainty.set, "seconds": float(result.seconds),
                "evaluations": int(result.evaluations), "points": int(result.deviation.size),
                "by_set": {}}
+    tube_order = _tube_order(tube_order)
     for kind in SET_KINDS:
-        radius = replace(uncertainty, set=kind).state_tubes(nominal, result.directions)[result.steps]
+        of_set = replace(uncertainty, set=kind)
+        radii = {order: of_set.state_tubes(nominal, result.directions, order=order)[result.steps]
+                 for order in range(1, tube_order + 1)}  # (K, D) each
+        worst = {order: _finite_max(result.ratios(radius)) for order, radius in radii.items()}
+        radius = radii[tube_order]
         with np.errstate(divide="ignore", invalid="ignore"):
             linear = np.where(radius > _ZERO_RADIUS, result.linear_deviation / radius, np.nan)
-        ratio = result.ratios(radius)
-        worst = float(np.nanmax(ratio)) if np.any(np.isfinite(ratio)) else None
         summary["by_set"][kind] = {
-            "nonlinear_worst_ratio": worst,
-            "linear_worst_ratio": float(np.nanmax(linear)) if np.any(np.isfinite(linear)) else None,
-            "inflation_factor": None if worst is None else max(1.0, worst)}
+            "nonlinear_worst_ratio": worst[tube_order],
+            "linear_worst_ratio": _finite_max(linear),
+            "inflation_factor": None if worst[tube_order] is None else max(1.0, worst[tube_order]),
+            "first_order": worst[1], "second_order": worst.get(2)}
     if input_limits is not None:
         lower, upper = input_limits
         delta = result.delta.reshape(-1, result.delta.shape[-1])
@@ -521,6 +521,12 @@ def adversarial_check(system: ClosedLoopSystem, nominal_parameters, q0, referenc
                   f"{summary['adversarial_input_max']:.4g}); the nonlinear worst case is "
                   "not flyable", file=sys.stderr)
     return summary
+
+
+def _finite_max(ratio: np.ndarray) -> float | None:
+    """``max(ratio)`` over its non-NaN entries (``inf`` where only a radius is 0); ``None``
+    when no entry is finite."""
+    return float(np.nanmax(ratio)) if np.any(np.isfinite(ratio)) else None
 
 
 def with_set(make_uncertainty: Callable[..., Uncertainty],
@@ -561,9 +567,11 @@ class ValidationResult:
     def totals(self) -> dict:
         """Runs over all cases, and how many stay inside each tube (and each set's)."""
         cases = [case.summary for case in self.cases]
-        return {"samples": self.config.samples * len(cases),
-                "inside": {kind: sum(case["inside"][kind] for case in cases)
-                           for kind in (*TUBE_KINDS, *_KEPT_ALIASES)},
+        inside = {kind: sum(case["inside"][kind] for case in cases)
+                  for kind in (*TUBE_KINDS, *_KEPT_ALIASES, "first_order")}
+        inside["second_order"] = (None if self.config.tube_order == 1 else
+                                  sum(case["inside"]["second_order"] for case in cases))
+        return {"samples": self.config.samples * len(cases), "inside": inside,
                 "by_set": set_totals(cases)}
 
     def summary(self) -> dict:
@@ -579,6 +587,7 @@ class ValidationResult:
             "robot": self.robot,
             "cases": cases,
             "tube_kinds": list(TUBE_KINDS),
+            "tube_order": config.tube_order,
             "set": self.set,
             **({"p": self.p} if self.set == "superquadric" else {}),
             **({"adversarial_inputs_within_limits": all(
@@ -651,10 +660,12 @@ def run_validation(config: ValidationConfig | None = None, robot=None, out=None,
                     worst_case_times=np.array(config.worst_case_times),
                     axes=axes, output=output, input_limits=(lower, upper),
                     name=f"validate case {index}", scheduler=scheduler, advance=advance,
-                    batch_size=config.batch_size, adversarial=config.adversarial)
+                    batch_size=config.batch_size, adversarial=config.adversarial,
+                    tube_order=config.tube_order)
             if folder is not None:
                 with watch("figures"):
-                    title = f"case {index}: {start} -> {goal}"
+                    title = f"case {index}: {start} -> {goal}" + (
+                        "" if config.tube_order == 1 else ", tubes of order 2 and 1")
                     plot_case(result, folder / f"case{index}.png", title=title)
                     plot_deviation(result, folder / f"case{index}_deviation.png", title=title)
             results.append(replace(result, nominal=_without_sensitivities(result.nominal)))
@@ -669,7 +680,9 @@ def run_validation(config: ValidationConfig | None = None, robot=None, out=None,
 
 
 def _without_sensitivities(trajectory: Trajectory) -> Trajectory:
-    """``trajectory`` without Π, Ψ, Θ, Φ and the controller's: a result holds the tubes,
-    not the sensitivities behind them (memory O(N), not O(N n_p n_q))."""
+    """``trajectory`` without Π, Ψ, Θ, Φ, the controller's and the second-order ones: a
+    result holds the tubes, not the sensitivities behind them (memory O(N), not
+    O(N n_q (n_p + n_q)^2))."""
     return replace(trajectory, Pi=None, Psi=None, Theta=None, Phi=None, Pi_xi=None,
-                   Psi_xi=None)
+                   Psi_xi=None, state_hessian=None, xi_hessian=None, input_hessian=None,
+                   hessian_columns=None)

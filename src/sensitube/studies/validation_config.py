@@ -77,7 +77,10 @@ class ValidationConfig(StudyConfig):
 
     ``compile`` ``None`` builds C kernels when a compiler is found (``False``: CasADi's
     virtual machine, no build); ``worst_case_times`` are the times (s) of the linear worst
-    cases, within ``duration``, which must be a whole number of steps ``dt``."""
+    cases, within ``duration``, which must be a whole number of steps ``dt``;
+    ``tube_order`` (1 or 2) the order of the tubes the campaign is judged against (with 2
+    the nominal is propagated with its second-order sensitivities over the quantities of
+    non-zero bound, and both orders are reported)."""
 
     robot: RobotConfig = table(RobotConfig)
     controller: ControllerConfig = table(ControllerConfig)
@@ -95,6 +98,10 @@ class ValidationConfig(StudyConfig):
     case: tuple[CaseConfig, ...] = tables(CaseConfig, DEFAULT_CASES)
     uncertainty: ValidationUncertaintyConfig = table(ValidationUncertaintyConfig)
     adversarial: bool = setting(False, help="also search the nonlinear worst cases")
+    tube_order: int = setting(1, choices=(1, 2),
+                              help="1: the first-order tubes of eq. (17); 2: plus the set's "
+                                   "bound on the second-order term (issue 21), reported beside "
+                                   "the first-order ones")
 
     @classmethod
     def schema(cls, robot=None) -> dict:
