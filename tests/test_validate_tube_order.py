@@ -284,3 +284,27 @@ def test_a_bad_tube_order_exits_2_with_one_line_naming_it(tmp_path, text, flags,
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and key in lines[0], err
     assert "Traceback" not in err and not out.exists()
+
+
+def test_figures_draw_the_kept_runs_when_they_are_not_the_first_ones(tmp_path):
+    """With many runs the campaign keeps only some (kept_runs, not 0..K-1); the figures
+    colour each kept run by its own inside flag. Before, the flags were indexed by
+    kept_runs twice: an IndexError (a UR5 campaign at order 2 crashed in plot_case)."""
+    from sensitube.report.validation import _panels, plot_case, plot_deviation
+
+    (tmp_path / "two_link.urdf").write_text(TWO_LINK)
+    robot = get_robot({"urdf": str(tmp_path / "two_link.urdf")})
+    system, p = robot.make_system(compile=False), robot.nominal_parameters()
+    q0, reference = robot.initial_state([0.0, 0.0]), robot.reference([0.0, 0.0], [0.5, 0.5], 1.0)
+    result = validate_case(system, p, q0, reference, robot.uncertainty(), samples=8,
+                           rng=np.random.default_rng(4), dt=0.025, n_steps=40,
+                           worst_case_times=np.array([0.5]), output=robot.position,
+                           tube_order=2)
+    assert result.kept_runs.tolist() == list(range(8))  # few runs: every one is kept
+    kept = np.array([1, 4, 6, 7])  # as the campaign keeps them from many more runs
+    thinned = replace(result, kept_runs=kept, samples_q=result.samples_q[kept])
+    for (_, _, inside, _, _), kind in zip(_panels(thinned), thinned.figure_kinds):
+        np.testing.assert_array_equal(inside, result.inside_runs[kind][kept])
+    plot_case(thinned, tmp_path / "case.png")
+    plot_deviation(thinned, tmp_path / "deviation.png")
+    assert (tmp_path / "case.png").stat().st_size > 10_000

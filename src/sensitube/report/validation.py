@@ -129,9 +129,7 @@ def _draw(result, path: Path, title: str, relative: bool) -> None:
     figure, axes = plt.subplots(3, len(panels), figsize=(4.6 * len(panels), 8.5),
                                 sharex=True, sharey="row", squeeze=False)
     for column, (label, radius, inside, count, first) in enumerate(panels):
-        # inside: rows of samples_q, the runs kept_runs
-        shown_in, shown_out = _shown(inside if result.kept_runs is None
-                                     else inside[result.kept_runs])
+        shown_in, shown_out = _shown(inside)  # inside: rows of samples_q (_panels)
         for row, name in enumerate(_AXES):
             axis = axes[row, column]
             for runs, colour, alpha in ((shown_in, _INSIDE, 0.15), (shown_out, _OUTSIDE, 0.6)):
