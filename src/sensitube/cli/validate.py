@@ -27,6 +27,12 @@ friction, link-mass and initial-joint preset, and its validated position is the 
 link's origin (an output, tubes on [Π_y Ψ_y], eqs. 6 and 27). ``compile = false`` runs
 through CasADi's virtual machine instead of generated C: for the UR5 that skips a kernel
 build of minutes (once; it is cached) and a 10-run campaign takes seconds.
+
+``--tube-order 2`` (or ``tube_order = 2``) judges the runs against the second-order
+tubes and reports the first-order ones beside them
+(:mod:`sensitube.studies.validation`, issue 21); it builds the order-2 kernel of the
+robot once (the Tilthex's: about 90 s; the UR5's is large, its C compiler above 6 GB of
+memory here, and ``compile = false`` avoids the build).
 """
 
 from __future__ import annotations
