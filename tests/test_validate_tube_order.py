@@ -308,3 +308,20 @@ def test_figures_draw_the_kept_runs_when_they_are_not_the_first_ones(tmp_path):
     plot_case(thinned, tmp_path / "case.png")
     plot_deviation(thinned, tmp_path / "deviation.png")
     assert (tmp_path / "case.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("flags", [(), ("--tube-order", "2")])
+def test_the_tables_of_an_arm_print_without_the_sets_table(tmp_path, flags):
+    """An arm's tip has no by_set: the tables skip that one (before: KeyError
+    'ellipsoid' after the campaign, whenever neither --json nor --quiet was given)."""
+    (tmp_path / "two_link.urdf").write_text(TWO_LINK)
+    path = tmp_path / "scenario.toml"
+    path.write_text(ARM.replace("samples = 8", "samples = 2"))
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        code = main(["validate", "--scenario", str(path), "--out", str(tmp_path / "out"),
+                     *flags])
+    assert code == 0, stderr.getvalue()
+    text = stderr.getvalue()
+    assert "Position tubes vs perturbed nonlinear runs" in text and "tube of each set" not in text
+    assert ("proposed, order 1" in text) == bool(flags)

@@ -184,9 +184,12 @@ def print_table(summary: dict) -> None:
 
 def print_set_table(console, summary: dict) -> None:
     """Runs sampled in ``summary["set"]`` against the proposed tube of every set (the
-    comparison of Pupa et al.), and with ``--adversarial`` the nonlinear worst cases."""
+    comparison of Pupa et al.), and with ``--adversarial`` the nonlinear worst cases;
+    nothing for an output position (an arm's tip), which has no ``by_set``."""
     from rich.table import Table
 
+    if not any(case["by_set"] for case in summary["cases"]):
+        return
     second = summary.get("tube_order", 1) == 2
     table = Table(title=f"Runs sampled in the {summary['set']} vs the proposed tube of each set"
                         + (", tubes of order 2" if second else ""),
