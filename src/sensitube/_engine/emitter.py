@@ -35,9 +35,13 @@ The SIMD width changes no operation either (see :meth:`_Emitter._dot` and
 Templates
 ---------
 ``templates/prelude.c.in`` (vector types, FMA helpers), ``templates/sensitivity.c.in``
-(``sensitube_propagate``: RK4 of the nominal and the tracked columns) and
-``templates/simulation.c.in`` (``sensitube_simulate``: RK4 of a batch in SIMD lanes)
-are package data, filled with Python's ``%`` formatting (``%(name)d``, ``%(name)s``).
+(``sensitube_propagate``: the nominal and the tracked columns), ``templates/batch.c.in``
+(batched tubes) and ``templates/simulation.c.in`` (``sensitube_simulate``: a batch in
+SIMD lanes) are package data, filled with Python's ``%`` formatting (``%(name)d``,
+``%(name)s``). The kernels' time loops step with the macros of the program's scheme,
+``templates/rk4.c.in`` (the RK4 stages of a continuous loop) or ``templates/map.c.in``
+(a one-step map once per step: Euler, sampled-data loops), set in as ``%(scheme)s``:
+the same emitter writes ``stage`` for both.
 """
 
 from __future__ import annotations
@@ -56,8 +60,9 @@ from .toolchain import lanes
 __all__ = ["TEMPLATES", "batch_tubes_source", "column_blocks", "sensitivity_source",
            "simulation_source", "template"]
 
-#: The C templates shipped in ``sensitube/_engine/templates``.
-TEMPLATES = ("prelude", "sensitivity", "simulation", "batch", "worker")
+#: The C templates shipped in ``sensitube/_engine/templates``: the kernels, and the
+#: schemes they step with (one per :data:`~sensitube._engine.program.SCHEMES`).
+TEMPLATES = ("prelude", "sensitivity", "simulation", "batch", "worker", "rk4", "map")
 
 
 @lru_cache(maxsize=None)
@@ -569,7 +574,7 @@ def sensitivity_source(program: StageProgram, n_q: int, columns: int,
     return template("prelude") % {"lanes": width} + template("sensitivity") % dict(
         nx=program.n_x, nq=n_q, nu=program.n_u, nr=program.n_r, np=program.n_p,
         nv=emitter.vectors, nvf=emitter.full_blocks, tw=emitter.tail,
-        ncols=columns, nh1=tube_halves(columns, width),
+        ncols=columns, nh1=tube_halves(columns, width), scheme=template(program.scheme),
         tube_row=_tube_row(columns, parameter_columns, width),
         nhv=max(len(emitter.hoisted), 1), nht=max(len(emitter.hoisted), 1),
         nhc=max(emitter.hoisted_counts["c"], 1),
@@ -703,7 +708,7 @@ def batch_tubes_source(program: StageProgram, n_q: int, columns: int,
     helpers, prepare, stage = emitter.source()
     return template("prelude") % {"lanes": width} + template("batch") % dict(
         nx=program.n_x, nq=n_q, nu=program.n_u, nr=program.n_r, np=program.n_p,
-        nv=emitter.vectors, ncp=parameter_columns,
+        nv=emitter.vectors, ncp=parameter_columns, scheme=template(program.scheme),
         tube_sums=_tube_sums(columns, parameter_columns, width),
         nhv=max(len(emitter.hoisted), 1), nhw=max(len(emitter.hoisted_lanes), 1),
         nht=max(emitter.tangent_slots, 1),
@@ -719,5 +724,6 @@ def simulation_source(program: StageProgram, width: int | None = None) -> str:
     helpers, prepare, stage = emitter.source()
     return template("prelude") % {"lanes": width} + template("simulation") % dict(
         nx=program.n_x, nu=program.n_u, nr=max(program.n_r, 0), np=program.n_p,
+        scheme=template(program.scheme),
         nhv=max(len(emitter.hoisted), 1), nhw=max(len(emitter.hoisted_lanes), 1),
         helpers=helpers, prepare=prepare, stage=stage)

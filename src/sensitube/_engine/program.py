@@ -1,9 +1,16 @@
 r"""The traced closed loop as an instruction list, the input of the kernel emitter.
 
-:class:`StageProgram` is the instruction list of
-:math:`G(x, r, p, p_c) = (F(x, r, p, p_c),\ h(x, r, p_c))`, the closed loop of eq. (3)
-with its control law, traced with CasADi's SX after common-subexpression elimination;
-the tables say how each operation is written in C (:data:`SCALAR`) and differentiated
+:class:`StageProgram` is the instruction list of what the kernels evaluate per stage,
+traced with CasADi's SX after common-subexpression elimination, in one of two schemes:
+
+``"rk4"``
+    :math:`G(x, r, p, p_c) = (F(x, r, p, p_c),\ h(x, r, p_c))`, the closed loop of
+    eq. (3) with its control law, integrated by the kernels stage by stage (RK4).
+``"map"``
+    :math:`G(x, w, p, p_c) = (x_{k+1},\ u_k)`, a one-step map with its step input
+    :math:`w = (r(t_k), \Delta t)`, applied once per step (Euler, sampled-data loops).
+
+The tables say how each operation is written in C (:data:`SCALAR`) and differentiated
 (:data:`PARTIALS`).
 """
 
@@ -15,7 +22,8 @@ import casadi as ca
 
 from .errors import KernelUnavailable
 
-__all__ = ["C", "FLAT", "NATIVE", "P", "PARTIALS", "R", "SCALAR", "StageProgram", "X"]
+__all__ = ["C", "FLAT", "NATIVE", "P", "PARTIALS", "R", "SCALAR", "SCHEMES", "StageProgram",
+           "X"]
 
 #: Dependency flags of a value: bits for the inputs ``x, r, p, p_c``.
 X, R, P, C = 1, 2, 4, 8
@@ -76,20 +84,30 @@ PARTIALS = {
                  "(double)({0} <= {1}) / ((double)({0} <= {1}) + (double)({1} <= {0}))"),
     ca.OP_IF_ELSE_ZERO: (None, "({0} ? 1.0 : 0.0)"),
 }
+#: The schemes of a program (see the module docstring).
+SCHEMES = ("rk4", "map")
+
+
 class StageProgram:
     """The instruction list of ``G(x, r, p, p_c) -> [F; u]`` (an SX function).
 
     ``values[k] = (op, operands, constant, flags)`` in evaluation order, operands
     being earlier value indices; ``outputs[row]`` is the value of output row ``row``
     (absent rows are structural zeros). ``flags`` says on which inputs a value
-    depends (bits for ``x, r, p, p_c``).
+    depends (bits for ``x, r, p, p_c``). ``scheme`` (:data:`SCHEMES`) says what ``G``
+    is: ``"rk4"``, the closed loop's derivative and inputs (``r`` the reference,
+    ``n_r`` entries), or ``"map"``, the next state and the inputs (``r`` the step input
+    ``(r(t_k), dt)``, ``n_r + 1`` entries).
     """
 
-    def __init__(self, function: ca.Function, n_x: int, n_u: int):
+    def __init__(self, function: ca.Function, n_x: int, n_u: int, scheme: str = "rk4"):
         if not function.is_a("SXFunction"):
             raise KernelUnavailable("the closed loop is not an SX function")
-        self.n_x, self.n_u = n_x, n_u
-        self.n_r = function.size1_in(1)
+        if scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+        self.n_x, self.n_u, self.scheme = n_x, n_u, scheme
+        #: The reference's size (the map's step input has one entry more, dt).
+        self.n_r = function.size1_in(1) - (scheme == "map")
         self.n_p = function.size1_in(2)
         rows = function.sparsity_out(0).row()
         slots: dict[int, int] = {}
@@ -135,8 +153,10 @@ class StageProgram:
 
     def digest(self) -> str:
         """A short hash of the instruction list (names the generated files)."""
-        text = repr((self.n_x, self.n_u, self.n_r, self.n_p, self.values,
-                     sorted(self.outputs.items())))
+        layout = (self.n_x, self.n_u, self.n_r, self.n_p, self.values,
+                  sorted(self.outputs.items()))
+        # An RK4 program hashes as it always did (its kernels stay in the cache).
+        text = repr(layout if self.scheme == "rk4" else (self.scheme,) + layout)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
