@@ -18,8 +18,19 @@ and law :math:`U = (h, h_q S_q + h_\xi S_\xi)` at the nominal :math:`p_n`.
 of eq. (1-3), so :class:`~sensitube.ClosedLoopSystem` integrates it with the same
 scheme, the same generated kernels and the same CasADi fallback as any robot.
 
-Its RK4 step is, stage by stage, the RK4 step of the first-order recursion that
-:meth:`ClosedLoopSystem.propagate` takes, so its own first-order sensitivities are the
+A sampled-data loop (:class:`~sensitube.core.discretisation.SampledData`) reads the
+discrete first-order recursion :math:`(x_k, S_k) \mapsto (x_{k+1}, S_{k+1})` the same
+way: the plant :math:`(f, f_q S_q + f_u\Theta + f_p E)` is integrated over the period
+with :math:`U = (u, \Theta)` held, the sensor is :math:`Y = (m,\ m_q S_q + m_u\Theta +
+m_p E)` and the controller's memory :math:`\Xi_{k+1} = (g_d,\ g_{d,q} S_q + g_{d,\xi}
+S_\xi + g_{d,u}\Theta + g_{d,y} S_y)`, a sampled-data loop of the same period, integrator
+and sub-steps.
+
+The variational loop is stepped with the scheme of ``system`` (the same
+:attr:`~sensitube.ClosedLoopSystem.discretisation`). An explicit Runge-Kutta or Euler
+step of the variational equations is the derivative of that step of the closed loop, so
+its step is the step of the first-order recursion that
+:meth:`ClosedLoopSystem.propagate` takes, and its own first-order sensitivities are the
 exact derivatives of :math:`S_k` with respect to γ for the discrete scheme: with
 :math:`\partial S_0/\partial\gamma = 0` and :math:`\partial Q_0/\partial q_{0,b} =
 e_b`, the column :math:`b` of :math:`\partial S_q[:, a]/\partial\gamma` is
@@ -76,11 +87,26 @@ class VariationalLoop:
         #: ``(q, xi, r, p_n) -> (h, h_q, h_xi)``.
         self._law = ca.Function("law_jacobians", [q, xi, r, p],
                                 [law, ca.jacobian(law, q), ca.jacobian(law, xi)])
-        if n_xi:
+        self.sampled = system.discretisation.sampled
+        self.n_y = system.n_y * (1 + m)
+        if n_xi and not self.sampled:
             xidot = system.closed_loop(x, r, p, p)[n_q:]
             #: ``(q, xi, r, p_n) -> (g, g_q, g_xi)``.
             self._update = ca.Function("controller_jacobians", [q, xi, r, p],
                                        [xidot, ca.jacobian(xidot, q), ca.jacobian(xidot, xi)])
+        elif n_xi:
+            y = system.measurement(q, u, p)
+            #: ``(q, u, p) -> (m, m_q, m_u, m_p)``.
+            self._measure = ca.Function("measurement_jacobians", [q, u, p],
+                                        [y, ca.jacobian(y, q), ca.jacobian(y, u),
+                                         ca.jacobian(y, p)])
+            y_in = kind.sym("y", system.n_y)
+            xi_next = system.controller_update(q, xi, u, y_in, r, p)
+            #: ``(q, xi, u, y, r, p_n) -> (g_d, g_d_q, g_d_xi, g_d_u, g_d_y)``.
+            self._update = ca.Function(
+                "update_jacobians", [q, xi, u, y_in, r, p],
+                [xi_next, ca.jacobian(xi_next, q), ca.jacobian(xi_next, xi),
+                 ca.jacobian(xi_next, u), ca.jacobian(xi_next, y_in)])
 
     # ------------------------------------------------------------------ the loop
     def _split(self, vector, rows: int):
@@ -114,14 +140,52 @@ class VariationalLoop:
         g, g_q, g_xi = self._update(q, xi, r, p_n)
         return ca.vertcat(g, ca.vec(ca.mtimes(g_q, S_q) + ca.mtimes(g_xi, S_xi)))
 
+    def measurement(self, Q, U, p):
+        """The sensor of a sampled-data loop: :math:`(m,\\ m_q S_q + m_u\\Theta + m_p E)`."""
+        q, S_q = self._split(Q, self.system.n_q)
+        u, Theta = self._split(U, self.system.n_u)
+        y, m_q, m_u, m_p = self._measure(q, u, p)
+        S_y = ca.mtimes(m_q, S_q) + ca.mtimes(m_u, Theta)
+        if self.system.n_p:
+            S_y = S_y + ca.mtimes(m_p, self._E)
+        return ca.vertcat(y, ca.vec(S_y))
+
+    def controller_update(self, Q, XI, U, Y, r, p_n):
+        """The memory of a sampled-data controller: :math:`(g_d,\\ g_{d,q} S_q +
+        g_{d,\\xi} S_\\xi + g_{d,u}\\Theta + g_{d,y} S_y)`."""
+        q, S_q = self._split(Q, self.system.n_q)
+        xi, S_xi = self._split(XI, self.system.n_xi)
+        u, Theta = self._split(U, self.system.n_u)
+        y, S_y = self._split(Y, self.system.n_y)
+        g, g_q, g_xi, g_u, g_y = self._update(q, xi, u, y, r, p_n)
+        S_next = ca.mtimes(g_q, S_q) + ca.mtimes(g_xi, S_xi) + ca.mtimes(g_u, Theta)
+        if self.system.n_y:
+            S_next = S_next + ca.mtimes(g_y, S_y)
+        return ca.vertcat(g, ca.vec(S_next))
+
+    def keywords(self) -> dict:
+        """The :class:`~sensitube.ClosedLoopSystem` keywords of the loop besides its
+        callables ``dynamics``, ``control`` and sizes: its controller state's callables
+        and the discretisation of ``system``."""
+        keywords = dict(self.system.discretisation.keywords())
+        if self.system.n_xi and self.sampled:
+            keywords["controller_update"] = self.controller_update
+            if self.system.n_y:
+                keywords.update(measurement=self.measurement, n_y=self.n_y)
+        elif self.system.n_xi:
+            keywords["controller_dynamics"] = self.controller_dynamics
+        return keywords
+
     # ------------------------------------------------------------------ seeds, results
-    def initial_state(self, q0: np.ndarray) -> np.ndarray:
-        r""":math:`Q_0 = (q_0, \mathrm{vec}\,S_q(0))`: :math:`S_q(0)` is 1 in row
+    def initial_state(self, x0: np.ndarray) -> np.ndarray:
+        r"""The loop's initial state from ``x0 = (q_0, \xi_0)``: :math:`Q_0 = (q_0,
+        \mathrm{vec}\,S_q(0))` and :math:`\Xi_0 = (\xi_0, 0)`: :math:`S_q(0)` is 1 in row
         ``columns_q[j]`` of initial-state column ``j`` (:math:`\Psi(0) = I`), else 0."""
         n_q, n = self.system.n_q, self.columns_p.size
         S0 = np.zeros((n_q, self.m))
         S0[self.columns_q, n + np.arange(self.columns_q.size)] = 1.0
-        return np.concatenate([q0, S0.T.reshape(-1)])
+        return np.concatenate([x0[:n_q], S0.T.reshape(-1), x0[n_q:],
+                               np.zeros(self.system.n_xi * self.m)])
 
     def unpack(self, X: np.ndarray, U: np.ndarray, dX: np.ndarray, dU: np.ndarray) -> dict:
         """The fields of a :class:`~sensitube.Trajectory` of ``system`` from the

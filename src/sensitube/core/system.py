@@ -27,12 +27,19 @@ and the input sensitivities are :math:`[\Theta\ \Phi] = \partial h/\partial x\, 
 
 Discretisation
 --------------
-Both the closed loop and the variational equations are integrated with the classical
-fixed-step RK4, stage by stage, with the Jacobians evaluated at the nominal stage
+How the loop steps is one object, :attr:`ClosedLoopSystem.discretisation`
+(:mod:`sensitube.core.discretisation`), built from the keywords ``integrator``,
+``sample_period`` and ``substeps``: by default the classical fixed-step RK4 of the
+continuous loop, stage by stage, with the Jacobians evaluated at the nominal stage
 points. For an explicit Runge-Kutta scheme this *is* the derivative of the discrete
 map :math:`x_{k+1} = \Phi_{RK4}(x_k)`, so :meth:`ClosedLoopSystem.propagate` returns
 the exact sensitivities of :meth:`ClosedLoopSystem.simulate` at the same ``dt`` (up to
-round-off), not an approximation of them.
+round-off), not an approximation of them. ``integrator="euler"`` steps with explicit
+Euler instead. A sampled-data loop (``sample_period``, with an optional controller
+memory ``controller_update`` and sensor ``measurement``) holds :math:`u_k` over each
+period and integrates the plant with ``substeps`` steps of its integrator; its
+sensitivities are, likewise, the exact derivatives of that one-period map
+:math:`x_{k+1} = M(x_k)`: :math:`S_{k+1} = M_x S_k + M_p [I\ 0]`.
 
 The reference enters at the RK4 stage times :math:`t_k, t_k + dt/2, t_k + dt`. A
 callable reference is evaluated exactly there (through its vectorised
@@ -48,7 +55,7 @@ default, through C kernels generated from the traced closed loop and compiled on
 (cached by content hash, see :mod:`sensitube._engine`): one call per trajectory or
 batch, parameter-only work hoisted out of the time loop, forward-mode sensitivities
 vectorised over the tracked columns, simulations vectorised over samples. They compute
-the same RK4 maps as the CasADi functions below (:attr:`step_function`,
+the same discrete maps as the CasADi functions below (:attr:`step_function`,
 :meth:`propagation_function`, ...), which stay symbolic so that they can be embedded
 in CasADi graphs and differentiated. Without a C compiler, or for closed loops that
 only trace with ``MX``, the evaluation falls back to those CasADi functions, with one
@@ -76,7 +83,6 @@ from .._engine.kernels import (
     pool,
     tube_spec,
 )
-from .._engine.program import StageProgram
 from ._checks import (
     as_batch,
     as_count,
@@ -85,6 +91,8 @@ from ._checks import (
     as_vector,
     check_names,
 )
+from ._tracing import call, check_function_inputs, column, size_error
+from .discretisation import discretisation as make_discretisation
 from .second_order import VariationalLoop
 from .trajectory import Trajectory
 from .uncertainty import Uncertainty
@@ -221,29 +229,8 @@ def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
     return grid, grid[:-1] + 0.5 * dt
 
 
-def _column(name: str, value, size: int, kind) -> ca.SX | ca.MX:
-    """Check a user callable's return value and make it a column of ``size`` entries."""
-    if isinstance(value, (list, tuple)):
-        value = ca.vertcat(*value)
-    if isinstance(value, np.ndarray) or isinstance(value, (int, float)):
-        value = kind(ca.DM(value))
-    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        raise TypeError(f"{name} must return a CasADi column vector, got {type(value).__name__}")
-    if value.numel() != size or (value.shape[1] != 1 and value.shape[0] != 1):
-        raise ValueError(f"{name} must return a vector of length {size}, got shape {value.shape}")
-    return ca.reshape(value, size, 1)
-
-
-def _call(function, *args):
-    """Call a Python callable or a casadi.Function with CasADi arguments."""
-    if isinstance(function, ca.Function):
-        result = function(*args)
-        return result[0] if isinstance(result, (list, tuple)) else result
-    return function(*args)
-
-
 class ClosedLoopSystem:
-    r"""A robot (eq. 1) in closed loop with its controller (eq. 3).
+    r"""A robot (eq. 1) in closed loop with its controller (eq. 3), continuous or sampled.
 
     Parameters
     ----------
@@ -251,11 +238,12 @@ class ClosedLoopSystem:
         The robot, eq. (1). Takes and returns CasADi column vectors.
     control : callable ``(q, xi, r, p_n) -> u``
         The control law ``h``; ``p_n`` is the controller's nominal parameter vector.
+        In a sampled-data loop it runs once per sample period, and ``u`` is held.
     n_q, n_u, n_p, n_r : int
         Sizes of the state, input, parameter vector and reference.
     controller_dynamics : callable ``(q, xi, r, p_n) -> dxi/dt``, optional
-        The controller's internal dynamics ``g`` (e.g. integral action); required
-        when ``n_xi > 0``.
+        The continuous controller's internal dynamics ``g`` (e.g. integral action);
+        required when ``n_xi > 0`` in a continuous loop.
     n_xi : int
         Size of the controller state.
     state_names, input_names, parameter_names : sequence of str, optional
@@ -270,14 +258,37 @@ class ClosedLoopSystem:
         kernels when a C compiler is found and the closed loop traces with ``SX``, and
         CasADi otherwise, saying why in one warning line on stderr (once per process).
         The CasADi functions (:attr:`step_function`, ...) are never replaced.
+    controller_update : callable ``(q, xi, u, y, r, p_n) -> xi_next``, keyword-only
+        A sampled-data controller's memory: ``xi[k+1]`` from the state, the memory, the
+        input ``u[k]`` just computed and the measurement ``y[k]`` (e.g. the last
+        input and the last measured acceleration of INDI). Needs ``sample_period``;
+        required when ``n_xi > 0`` there; excludes ``controller_dynamics``.
+    measurement : callable ``(q, u, p) -> y``, keyword-only
+        A sensor on the true plant, ``y[k] = measurement(q[k], u[k], p)``, read by
+        ``controller_update``; its ``p`` is the plant's (differentiated). Needs
+        ``sample_period``.
+    n_y : int, keyword-only
+        Size of the measurement (0 without one).
+    sample_period : float, keyword-only
+        :math:`T_s` in seconds: a sampled-data loop (zero-order hold). ``propagate``,
+        ``simulate`` and ``tubes`` then step once per period, and their ``dt`` must be
+        ``sample_period`` (a ValueError otherwise).
+    integrator : {"rk4", "euler"}, keyword-only
+        The integrator: of the closed loop (continuous) or of the plant within a period
+        (sampled). ``"rk4"`` (default) gives every earlier result unchanged.
+    substeps : int, keyword-only
+        Integrator steps per sample period (sampled-data loops only; default 1).
 
     Notes
     -----
     The callables may be Python functions of CasADi symbols or ``casadi.Function``
     objects. They are traced once with ``casadi.SX`` symbols (falling back to ``MX``).
-    The kernels are built (or loaded from the cache) on the first ``propagate`` or
-    ``simulate``; ``compile`` is read then. Systems pickle (e.g. to dask workers) as
-    their sizes, names and the traced ``closed_loop`` and ``control_law``.
+    How the loop is stepped is one object, :attr:`discretisation`
+    (:mod:`sensitube.core.discretisation`), built from ``integrator``,
+    ``sample_period`` and ``substeps``; the sensitivities are the exact derivatives of
+    that discrete scheme. The kernels are built (or loaded from the cache) on the first
+    ``propagate`` or ``simulate``; ``compile`` is read then. Systems pickle (e.g. to
+    dask workers) as their sizes, names, discretisation and traced functions.
     """
 
     def __init__(
@@ -294,19 +305,29 @@ class ClosedLoopSystem:
         input_names=None,
         parameter_names=None,
         compile: bool | None = None,
+        *,
+        controller_update: Callable | None = None,
+        measurement: Callable | None = None,
+        n_y: int = 0,
+        sample_period: float | None = None,
+        integrator: str = "rk4",
+        substeps: int = 1,
     ):
         self.n_q = as_count("n_q", n_q)
         self.n_u = as_count("n_u", n_u)
         self.n_p = as_count("n_p", n_p, minimum=0)
         self.n_r = as_count("n_r", n_r, minimum=0)
         self.n_xi = as_count("n_xi", n_xi, minimum=0)
-        for name, value in (("dynamics", dynamics), ("control", control)):
-            if not callable(value):
+        self.n_y = as_count("n_y", n_y, minimum=0)
+        #: How the loop is stepped (:mod:`sensitube.core.discretisation`).
+        self.discretisation = make_discretisation(sample_period, integrator, substeps)
+        callables = {"dynamics": dynamics, "control": control,
+                     "controller_dynamics": controller_dynamics,
+                     "controller_update": controller_update, "measurement": measurement}
+        for name, value in callables.items():
+            if (value is not None or name in ("dynamics", "control")) and not callable(value):
                 raise TypeError(f"{name} must be callable or a casadi.Function")
-        if self.n_xi > 0 and controller_dynamics is None:
-            raise ValueError(f"controller_dynamics is required when n_xi = {self.n_xi} > 0")
-        if controller_dynamics is not None and not callable(controller_dynamics):
-            raise TypeError("controller_dynamics must be callable or a casadi.Function")
+        self._check_structure(controller_dynamics, controller_update, measurement)
         self.state_names = check_names("state_names", state_names, self.n_q, "q")
         self.input_names = check_names("input_names", input_names, self.n_u, "u")
         self.parameter_names = check_names("parameter_names", parameter_names, self.n_p, "p")
@@ -314,17 +335,69 @@ class ClosedLoopSystem:
             compile = environment.compile_setting()
         #: ``True``, ``False`` or ``None`` (automatic), as requested (see above).
         self.compile = None if compile is None else bool(compile)
+        sizes = self._argument_sizes()
+        for name, function, arguments in self._signatures(callables):
+            check_function_inputs(name, function, arguments, sizes)
         try:
-            self._build(dynamics, control, controller_dynamics, ca.SX)
+            self._build(callables, ca.SX)
         except (TypeError, ValueError):
             raise
         except Exception:  # an MX-only construct in a user callable
             try:
-                self._build(dynamics, control, controller_dynamics, ca.MX)
+                self._build(callables, ca.MX)
             except (TypeError, ValueError):
                 raise
             except Exception as error:
-                raise self._size_error(dynamics, control, controller_dynamics, error) from error
+                raise size_error(self._signatures(callables), sizes, error) from error
+
+    def _check_structure(self, controller_dynamics, controller_update, measurement) -> None:
+        """Which controller the keywords describe: a ValueError for a combination that
+        describes none (each message names the keywords)."""
+        sampled = self.discretisation.sampled
+        if controller_dynamics is not None and controller_update is not None:
+            raise ValueError("controller_dynamics (a continuous controller state, dxi/dt) and "
+                             "controller_update (a sampled-data one, xi[k+1]) are mutually "
+                             "exclusive: give one")
+        if not sampled:
+            for name, value in (("controller_update", controller_update),
+                                ("measurement", measurement)):
+                if value is not None:
+                    raise ValueError(f"{name} belongs to a sampled-data loop: give "
+                                     f"sample_period (seconds) too")
+            if self.n_xi > 0 and controller_dynamics is None:
+                raise ValueError(f"controller_dynamics is required when n_xi = {self.n_xi} > 0 "
+                                 "(or, for a sampled-data controller, controller_update and "
+                                 "sample_period)")
+        else:
+            if controller_dynamics is not None:
+                raise ValueError("controller_dynamics is a continuous controller state; a "
+                                 "sampled-data loop (sample_period) updates its controller "
+                                 "state with controller_update")
+            if self.n_xi > 0 and controller_update is None:
+                raise ValueError(f"controller_update is required when n_xi = {self.n_xi} > 0 "
+                                 "in a sampled-data loop")
+            if self.n_xi == 0 and controller_update is not None:
+                raise ValueError("controller_update needs a controller state: give n_xi > 0")
+        if (measurement is None) != (self.n_y == 0):
+            raise ValueError(f"measurement and n_y go together: got n_y = {self.n_y} and "
+                             f"measurement {'None' if measurement is None else 'given'}")
+        if measurement is not None and controller_update is None:
+            raise ValueError("measurement is read by controller_update: give it too")
+
+    def _argument_sizes(self) -> dict[str, int]:
+        return {"q": self.n_q, "u": self.n_u, "p": self.n_p, "xi": self.n_xi, "r": self.n_r,
+                "y": self.n_y}
+
+    @staticmethod
+    def _signatures(callables: dict):
+        """``(name, callable, argument names)`` of the user's callables."""
+        arguments = {"dynamics": ("q", "u", "p"), "control": ("q", "xi", "r", "p"),
+                     "controller_dynamics": ("q", "xi", "r", "p"),
+                     "controller_update": ("q", "xi", "u", "y", "r", "p"),
+                     "measurement": ("q", "u", "p")}
+        return [(name, callables[name], arguments[name]) for name in
+                ("control", "dynamics", "controller_dynamics", "controller_update",
+                 "measurement")]
 
     # ------------------------------------------------------------------ symbolic model
     @property
@@ -337,65 +410,55 @@ class ClosedLoopSystem:
         """Number of uncertain quantities ``gamma = (p, q0)``."""
         return self.n_p + self.n_q
 
-    def _build(self, dynamics, control, controller_dynamics, kind):
+    @property
+    def sample_period(self) -> float | None:
+        """:math:`T_s` in seconds of a sampled-data loop, ``None`` for a continuous one."""
+        return self.discretisation.sample_period
+
+    def _build(self, callables: dict, kind):
         q, xi = kind.sym("q", self.n_q), kind.sym("xi", self.n_xi)
         r, p, p_n = kind.sym("r", self.n_r), kind.sym("p", self.n_p), kind.sym("p_n", self.n_p)
-        u = _column("control", _call(control, q, xi, r, p_n), self.n_u, kind)
-        qdot = _column("dynamics", _call(dynamics, q, u, p), self.n_q, kind)
-        if self.n_xi:
-            xidot = _column(
-                "controller_dynamics", _call(controller_dynamics, q, xi, r, p_n), self.n_xi, kind
-            )
-        else:
-            xidot = kind(0, 1)
+        u_in, y_in = kind.sym("u", self.n_u), kind.sym("y", self.n_y)
+        u = column("control", call(callables["control"], q, xi, r, p_n), self.n_u, kind)
         x = ca.vertcat(q, xi)
-        rhs = ca.vertcat(qdot, xidot)
-        #: ``F(x, r, p, p_n) -> dx/dt``: the closed loop.
-        self.closed_loop = ca.Function("closed_loop", [x, r, p, p_n], [rhs],
-                                       ["x", "r", "p", "p_n"], ["xdot"])
         #: ``h(x, r, p_n) -> u``: the control law.
         self.control_law = ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"], ["u"])
-        u_in = kind.sym("u", self.n_u)
-        #: ``f(q, u, p) -> dq/dt``: the robot alone (eq. 1), for the variational loop of
-        #: the second-order sensitivities (:mod:`sensitube.core.second_order`).
+        #: ``f(q, u, p) -> dq/dt``: the robot alone (eq. 1).
         self.plant = ca.Function("plant", [q, u_in, p],
-                                 [_column("dynamics", _call(dynamics, q, u_in, p), self.n_q, kind)],
+                                 [column("dynamics", call(callables["dynamics"], q, u_in, p),
+                                         self.n_q, kind)],
                                  ["q", "u", "p"], ["qdot"])
+        #: ``F(x, r, p, p_n) -> dx/dt``: the continuous closed loop (``None`` for a
+        #: sampled-data loop, whose controller state is not continuous).
+        self.closed_loop = None
+        #: ``m(q, u, p) -> y`` and ``g_d(q, xi, u, y, r, p_n) -> xi_next`` of a
+        #: sampled-data loop with a controller state (``None`` otherwise).
+        self.measurement = self.controller_update = None
+        if self.discretisation.sampled:
+            if self.n_xi:
+                measure = callables["measurement"]
+                y = (column("measurement", call(measure, q, u_in, p), self.n_y, kind)
+                     if measure is not None else kind(0, 1))
+                self.measurement = ca.Function("measurement", [q, u_in, p], [y],
+                                               ["q", "u", "p"], ["y"])
+                xi_next = column("controller_update",
+                                 call(callables["controller_update"], q, xi, u_in, y_in, r, p_n),
+                                 self.n_xi, kind)
+                self.controller_update = ca.Function(
+                    "controller_update", [q, xi, u_in, y_in, r, p_n], [xi_next],
+                    ["q", "xi", "u", "y", "r", "p_n"], ["xi_next"])
+        else:
+            qdot = self.plant(q, u, p)
+            if self.n_xi:
+                xidot = column("controller_dynamics",
+                               call(callables["controller_dynamics"], q, xi, r, p_n),
+                               self.n_xi, kind)
+            else:
+                xidot = kind(0, 1)
+            self.closed_loop = ca.Function("closed_loop", [x, r, p, p_n],
+                                           [ca.vertcat(qdot, xidot)],
+                                           ["x", "r", "p", "p_n"], ["xdot"])
         self._kind = kind
-
-    def _size_error(self, dynamics, control, controller_dynamics, error: Exception):
-        """A ``ValueError`` naming the size that is too small for a callable that reads
-        beyond one of its arguments (found by tracing it again with that argument
-        enlarged); ``error`` itself when no single size explains the failure."""
-        sizes = {"q": ("n_q", self.n_q), "xi": ("n_xi", self.n_xi), "r": ("n_r", self.n_r),
-                 "p": ("n_p", self.n_p), "u": ("n_u", self.n_u)}
-        callables = (("control", control, ("q", "xi", "r", "p")),
-                     ("dynamics", dynamics, ("q", "u", "p")),
-                     ("controller_dynamics", controller_dynamics, ("q", "xi", "r", "p")))
-        for kind in (ca.SX, ca.MX):
-            for name, function, arguments in callables:
-                if function is None:
-                    continue
-
-                def traces(enlarged=None):
-                    symbols = [kind.sym(a, sizes[a][1] + (64 if a == enlarged else 0))
-                               for a in arguments]
-                    try:
-                        _call(function, *symbols)
-                    except Exception:
-                        return False
-                    return True
-
-                if traces():
-                    continue
-                for argument in arguments:
-                    if traces(argument):
-                        size, value = sizes[argument]
-                        detail = str(error).strip().splitlines()[-1][:200]
-                        return ValueError(
-                            f"{size} = {value} is too small for {name}: it reads beyond its "
-                            f"argument {argument} of length {value} ({detail})")
-        return error
 
     def _symbols(self):
         kind = self._kind
@@ -410,62 +473,24 @@ class ClosedLoopSystem:
         return ca.Function("control_jacobian", [x, r, p_n], [u, ca.jacobian(u, x)])
 
     @cached_property
-    def _variational(self) -> ca.Function:
-        """``(x, S, r, p, p_n) -> (dx/dt, dS/dt)``: dS/dt = F_x S + F_p [I 0] (eqs. 5, 8, 12)."""
-        x, r, p, p_n = self._symbols()
-        rhs = self.closed_loop(x, r, p, p_n)
-        S = self._kind.sym("S", self.n_x, self.n_gamma)
-        dS = ca.mtimes(ca.jacobian(rhs, x), S)
-        if self.n_p:
-            dS[:, : self.n_p] += ca.jacobian(rhs, p)
-        return ca.Function("variational", [x, S, r, p, p_n], [rhs, dS])
-
-    def _rk4(self, rhs, state, stage_refs, dt):
-        """One classical RK4 step of ``rhs(state, r)`` with the given stage references."""
-        r0, rm, r1 = stage_refs
-        k1 = rhs(state, r0)
-        k2 = rhs([s + 0.5 * dt * k for s, k in zip(state, k1)], rm)
-        k3 = rhs([s + 0.5 * dt * k for s, k in zip(state, k2)], rm)
-        k4 = rhs([s + dt * k for s, k in zip(state, k3)], r1)
-        return [
-            s + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d)
-            for s, a, b, c, d in zip(state, k1, k2, k3, k4)
-        ]
-
-    def _stage_symbols(self):
-        kind = self._kind
-        rr = kind.sym("rr", 3 * self.n_r)
-        refs = (rr[: self.n_r], rr[self.n_r : 2 * self.n_r], rr[2 * self.n_r :])
-        return rr, refs, kind.sym("p", self.n_p), kind.sym("p_n", self.n_p), kind.sym("dt")
-
-    @cached_property
     def step_function(self) -> ca.Function:
-        """``(x, rr, p, p_n, dt) -> x_next``: one RK4 step of the closed loop.
+        """``(x, rr, p, p_n, dt) -> x_next``: one step of the closed loop
+        (:attr:`discretisation`: RK4, Euler or one sample period).
 
-        ``rr = [r(t_k); r(t_k + dt/2); r(t_k + dt)]`` stacks the stage references.
+        ``rr = [r(t_k); r(t_k + dt/2); r(t_k + dt)]`` stacks the stage references (a
+        one-step scheme reads ``r(t_k)`` alone).
         """
-        x = self._kind.sym("x", self.n_x)
-        rr, refs, p, p_n, dt = self._stage_symbols()
-        (x_next,) = self._rk4(lambda s, r: [self.closed_loop(s[0], r, p, p_n)], [x], refs, dt)
-        return self._finish(ca.Function("rk4_step", [x, rr, p, p_n, dt], [x_next],
-                                        ["x", "rr", "p", "p_n", "dt"], ["x_next"]))
+        return self.discretisation.step_function(self)
 
     @cached_property
     def sensitivity_step_function(self) -> ca.Function:
-        """``(x, S, rr, p, dt) -> (x_next, S_next)``: RK4 of the closed loop and eqs. (5, 8, 12).
+        """``(x, S, rr, p, dt) -> (x_next, S_next)``: one step of the closed loop and of
+        its sensitivities, the exact derivative of the step (eqs. 5, 8, 12 for the
+        discrete scheme).
 
         The controller is at the nominal parameters, ``p_n = p`` (Sect. II).
         """
-        x, S = self._kind.sym("x", self.n_x), self._kind.sym("S", self.n_x, self.n_gamma)
-        rr, refs, p, _, dt = self._stage_symbols()
-
-        def rhs(state, r):
-            return list(self._variational(state[0], state[1], r, p, p))
-
-        x_next, S_next = self._rk4(rhs, [x, S], refs, dt)
-        return self._finish(ca.Function("rk4_sensitivity_step", [x, S, rr, p, dt],
-                                        [x_next, S_next], ["x", "S", "rr", "p", "dt"],
-                                        ["x_next", "S_next"]))
+        return self.discretisation.sensitivity_step_function(self)
 
     @cached_property
     def input_function(self) -> ca.Function:
@@ -483,14 +508,15 @@ class ClosedLoopSystem:
 
     # ------------------------------------------------------------------ kernels
     _TRANSIENT = ("step_function", "sensitivity_step_function", "input_function",
-                  "_control_jacobian", "_variational", "_program", "_simulation_kernel",
+                  "_control_jacobian", "_program", "_simulation_kernel",
                   "_sensitivity_kernels", "_batch_tube_kernels", "_seeds", "_tube_layouts",
                   "_kernel_error", "_variational_loops", "_tangent_propagations")
 
     def __getstate__(self):
-        """Picklable (for dask): sizes, names and the traced ``closed_loop`` and
-        ``control_law``; derived and compiled evaluators are rebuilt (kernels loaded
-        from the cache, or compiled) where the object is unpickled."""
+        """Picklable (for dask): sizes, names, the discretisation and the traced
+        functions (``closed_loop``, ``control_law``, ...); derived and compiled
+        evaluators are rebuilt (kernels loaded from the cache, or compiled) where the
+        object is unpickled."""
         return {key: value for key, value in self.__dict__.items()
                 if key not in self._TRANSIENT}
 
@@ -519,8 +545,7 @@ class ClosedLoopSystem:
                 if self._kind is not ca.SX:
                     raise errors.KernelUnavailable("the closed loop only traces with MX")
                 toolchain.find_compiler()  # raises when there is none
-                program = StageProgram.from_closed_loop(
-                    self.closed_loop, self.control_law, self.n_x, self.n_r, self.n_p, self.n_u)
+                program = self.discretisation.program(self)
                 # Compile the simulation kernel now, so a failure falls back here.
                 self._simulation_kernel = SimulationKernel(program)
             except errors.KernelUnavailable as error:
@@ -640,7 +665,7 @@ class ClosedLoopSystem:
                 raise ValueError(f"reference(t) must return {self.n_r} values") from None
             values = np.array(values)
         else:
-            expr = _column("reference", symbolic, self.n_r, ca.SX)
+            expr = column("reference", symbolic, self.n_r, ca.SX)
             function = ca.Function("reference", [t], [expr]).map(times.size)
             values = np.array(function(times[None, :])).T
         return self._finite_reference(values, times)
@@ -654,7 +679,9 @@ class ClosedLoopSystem:
 
     # ------------------------------------------------------------------ evaluation
     def _check_horizon(self, dt, n_steps):
-        return as_positive_float("dt", dt), as_count("n_steps", n_steps)
+        """``(dt, n_steps)`` checked; a sampled-data loop's ``dt`` must be its period."""
+        dt = self.discretisation.check_step(as_positive_float("dt", dt))
+        return dt, as_count("n_steps", n_steps)
 
     @staticmethod
     def _check_divergence(fields: dict, dt: float, batched: bool = False):
@@ -682,20 +709,26 @@ class ClosedLoopSystem:
         return indices
 
     def propagate(self, q0, p, reference, dt: float, n_steps: int, *, parameters=None,
-                  initial_states=None, threads: int | None = None, order: int = 1):
+                  initial_states=None, threads: int | None = None, order: int = 1,
+                  xi0=None):
         """Integrate the nominal closed loop and all its sensitivities (eqs. 5, 8-12).
+
+        The sensitivities are the exact derivatives of the discrete scheme
+        (:attr:`discretisation`: RK4, Euler, or a sampled-data loop's map over one
+        period), not of the ODE: those of :meth:`simulate` at the same ``dt``.
 
         Parameters
         ----------
         q0 : array (n_q,) or (B, n_q)
-            Nominal initial state; the controller state starts at zero.
+            Nominal initial state.
         p : array (n_p,) or (B, n_p)
             Nominal parameters, used by both the plant and the controller.
         reference : callable, array (N+1, n_r) or stage array (N, 3 n_r), or a batch
             The reference ``r(t)`` (see :meth:`reference_stages`); a batch is an array
             ``(B, N+1, n_r)`` or ``(B, N, 3 n_r)``, or a list of ``B`` references.
         dt : float
-            RK4 step in seconds.
+            Step in seconds; for a sampled-data loop its ``sample_period`` (a ValueError
+            otherwise).
         n_steps : int
             Number of steps ``N``.
         parameters, initial_states : boolean mask, indices or None, keyword-only
@@ -709,11 +742,14 @@ class ClosedLoopSystem:
             Threads for a batch (default ``SENSITUBE_THREADS``, else the CPU count).
         order : {1, 2}, keyword-only
             ``1`` (default): the first-order sensitivities. ``2``: also the second-order
-            ones, exact for the RK4 scheme, through the variational loop of
+            ones, exact for the discrete scheme, through the variational loop of
             :mod:`sensitube.core.second_order` (the same kernels or CasADi fallback); its
             cost is that of a first-order propagation of a loop with ``1 + m`` times the
             states, ``m`` the tracked columns, so select them with ``parameters`` and
             ``initial_states``.
+        xi0 : array (n_xi,) or (B, n_xi), keyword-only
+            Initial controller state (default zeros); known, so
+            :math:`\\Psi_\\xi(0) = 0`.
 
         Returns
         -------
@@ -736,7 +772,7 @@ class ClosedLoopSystem:
         """
         order = _order(order)
         dt, n_steps = self._check_horizon(dt, n_steps)
-        Q0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps)
+        X0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps, xi0)
         columns_p = self._selection("parameters", parameters, self.n_p)
         columns_q = self._selection("initial_states", initial_states, self.n_q)
         if order == 2:
@@ -744,20 +780,20 @@ class ClosedLoopSystem:
             kernel = loop.closed_loop._kernel_for(columns_p, columns_q)
 
             def one(b):
-                return self._propagate_second_order(loop, Q0[b], P[b], stages[b], dt, n_steps)
+                return self._propagate_second_order(loop, X0[b], P[b], stages[b], dt, n_steps)
         else:
             kernel = self._kernel_for(columns_p, columns_q)
 
             def one(b):
-                return self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                return self._propagate_one(kernel, X0[b], P[b], stages[b], dt, n_steps,
                                            columns_p, columns_q)
 
-        results = self._over_batch(one, Q0.shape[0], threads if kernel is not None else 1,
+        results = self._over_batch(one, X0.shape[0], threads if kernel is not None else 1,
                                    batched)
         return results if batched else results[0]
 
     def tubes(self, q0, p, reference, dt: float, n_steps: int, uncertainty, *,
-              threads: int | None = None, order: int = 1) -> "Tubes":
+              threads: int | None = None, order: int = 1, xi0=None) -> "Tubes":
         r"""The nominal closed loop and its state and input tubes, without storing a
         sensitivity: ``Uncertainty.state_tubes`` and ``input_tubes`` of :meth:`propagate`.
 
@@ -787,7 +823,7 @@ class ClosedLoopSystem:
 
         Parameters
         ----------
-        q0, p, reference, dt, n_steps, threads
+        q0, p, reference, dt, n_steps, threads, xi0
             As in :meth:`propagate`, batches included.
         uncertainty : Uncertainty
             The bounds and the set of :math:`\gamma = (p, q_0)`; only the columns with
@@ -810,13 +846,14 @@ class ClosedLoopSystem:
         """
         if not isinstance(uncertainty, Uncertainty):
             raise TypeError(f"uncertainty must be an Uncertainty, got {type(uncertainty).__name__}")
+        uncertainty = uncertainty.sized(self.n_q)
         if (uncertainty.n_p, uncertainty.n_q) != (self.n_p, self.n_q):
             raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and "
                              f"{uncertainty.n_q} initial-state bounds, but the system has "
                              f"n_p = {self.n_p} and n_q = {self.n_q}")
         order = _order(order)
         dt, n_steps = self._check_horizon(dt, n_steps)
-        Q0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps)
+        X0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps, xi0)
         columns_p, columns_q, seeds = self._tube_columns(uncertainty)
         plan = _kernel_tube_plan(uncertainty) if order == 1 else None
         if order == 2:
@@ -824,7 +861,7 @@ class ClosedLoopSystem:
             kernel = loop.closed_loop._kernel_for(columns_p, columns_q)
         else:
             kernel = self._kernel_for(columns_p, columns_q)
-        batch, steps, n_q, n_u = Q0.shape[0], n_steps + 1, self.n_q, self.n_u
+        batch, steps, n_q, n_u = X0.shape[0], n_steps + 1, self.n_q, self.n_u
         X = np.empty((batch, steps, self.n_x))
         U = np.empty((batch, steps, n_u))
         radii = np.empty((batch, steps, n_q + n_u))  # state rows, then input rows
@@ -832,10 +869,10 @@ class ClosedLoopSystem:
 
         def through_propagate(b):
             if order == 2:
-                trajectory = self._propagate_second_order(loop, Q0[b], P[b], stages[b], dt,
+                trajectory = self._propagate_second_order(loop, X0[b], P[b], stages[b], dt,
                                                           n_steps)
             else:
-                trajectory = self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                trajectory = self._propagate_one(kernel, X0[b], P[b], stages[b], dt, n_steps,
                                                  columns_p, columns_q)
             X[b] = np.concatenate([trajectory.q, trajectory.xi], axis=1)
             U[b] = trajectory.u
@@ -847,13 +884,12 @@ class ClosedLoopSystem:
                              batched)
         else:
             def in_kernel(b, halves_threads=1):  # threads for the halves of one run
-                x0 = np.concatenate([Q0[b], np.zeros(self.n_xi)])
-                bad = kernel.tubes(x0, stages[b], P[b], dt, n_steps, seeds, plan, X[b], U[b],
+                bad = kernel.tubes(X0[b], stages[b], P[b], dt, n_steps, seeds, plan, X[b], U[b],
                                    radii[b], halves_threads)
                 if bad == -2:
                     raise MemoryError("tubes: the kernel could not allocate its work space")
                 if bad >= 0:  # the full propagation names what went wrong there
-                    self._propagate_one(kernel, Q0[b], P[b], stages[b], dt, n_steps,
+                    self._propagate_one(kernel, X0[b], P[b], stages[b], dt, n_steps,
                                         columns_p, columns_q)
                     raise DivergenceError(bad, bad * dt)
 
@@ -863,8 +899,8 @@ class ClosedLoopSystem:
                 if batch > 1 and seeds.columns else None
             grouped = 0 if lanes_kernel is None else _grouped_runs(batch, lanes_kernel.lanes)
             if grouped:
-                x0 = np.hstack([Q0[:grouped], np.zeros((grouped, self.n_xi))])
-                bad = lanes_kernel.tubes(x0, stages[:grouped], P[:grouped], dt, n_steps, seeds,
+                bad = lanes_kernel.tubes(X0[:grouped], stages[:grouped], P[:grouped], dt, n_steps,
+                                         seeds,
                                          plan, X[:grouped], U[:grouped], radii[:grouped],
                                          threads)
                 diverged = np.flatnonzero(bad >= 0)
@@ -887,22 +923,25 @@ class ClosedLoopSystem:
                      state=radii[..., :n_q], input=radii[..., n_q:])
 
     # ------------------------------------------------------------------ batches
-    def _batch(self, q0, p, reference, dt, n_steps):
-        """``(q0 (B, n_q), p (B, n_p), stages, batched)``: ``stages[b]`` the stage
-        references of run ``b`` (one shared array when the reference is not batched)."""
+    def _batch(self, q0, p, reference, dt, n_steps, xi0=None):
+        """``(x0 (B, n_x), p (B, n_p), stages, batched)``: ``x0 = (q0, xi0)`` and
+        ``stages[b]`` the stage references of run ``b`` (one shared array when the
+        reference is not batched)."""
         Q0, batched_q = _vector_or_batch("q0", q0, self.n_q)
         P, batched_p = _vector_or_batch("p", p, self.n_p)
+        XI0, batched_xi = _vector_or_batch("xi0", np.zeros(self.n_xi) if xi0 is None else xi0,
+                                           self.n_xi)
         references = None
         if isinstance(reference, (list, tuple)) and reference and all(map(callable, reference)):
             references = list(reference)
         elif not callable(reference) and not isinstance(reference, (list, tuple)) \
                 and np.ndim(reference) == 3:
             references = list(np.asarray(reference))
-        sizes = {a.shape[0] for a in (Q0, P) if a.shape[0] > 1}
+        sizes = {a.shape[0] for a in (Q0, P, XI0) if a.shape[0] > 1}
         if references is not None and len(references) > 1:
             sizes.add(len(references))
         if len(sizes) > 1:
-            raise ValueError(f"batch sizes of q0, p and reference disagree: {sorted(sizes)}")
+            raise ValueError(f"batch sizes of q0, p, xi0 and reference disagree: {sorted(sizes)}")
         batch = sizes.pop() if sizes else 1
         if references is None:
             shared = self.reference_stages(reference, dt, n_steps)
@@ -910,11 +949,12 @@ class ClosedLoopSystem:
         else:
             stages = [self.reference_stages(r, dt, n_steps) for r in references]
             stages = stages * batch if len(stages) == 1 else stages
-        if Q0.shape[0] != batch:
-            Q0 = np.broadcast_to(Q0, (batch, self.n_q))
+        X0 = np.hstack([np.broadcast_to(Q0, (batch, self.n_q)),
+                        np.broadcast_to(XI0, (batch, self.n_xi))])
         if P.shape[0] != batch:
             P = np.broadcast_to(P, (batch, self.n_p))
-        return np.ascontiguousarray(Q0), np.ascontiguousarray(P), stages, batched_q or batched_p or references is not None
+        batched = batched_q or batched_p or batched_xi or references is not None
+        return np.ascontiguousarray(X0), np.ascontiguousarray(P), stages, batched
 
     @staticmethod
     def _over_batch(function, batch: int, threads: int | None, batched: bool,
@@ -980,9 +1020,8 @@ class ClosedLoopSystem:
             seeds = self._seeds[key] = Seeds(columns_p, columns_q, self.n_x, self.n_p, scales)
         return seeds
 
-    def _propagate_one(self, kernel, q0, p, stages, dt, n_steps, columns_p,
+    def _propagate_one(self, kernel, x0, p, stages, dt, n_steps, columns_p,
                        columns_q) -> Trajectory:
-        x0 = np.concatenate([q0, np.zeros(self.n_xi)])
         p = np.ascontiguousarray(p)
         if kernel is not None:
             fields = self._propagate_kernel(kernel, x0, p, stages, dt, n_steps, columns_p,
@@ -1007,17 +1046,16 @@ class ClosedLoopSystem:
                     loop = VariationalLoop(self, columns_p, columns_q)
                     loop.closed_loop = ClosedLoopSystem(
                         loop.dynamics, loop.control, loop.n_q, loop.n_u, self.n_p, self.n_r,
-                        controller_dynamics=loop.controller_dynamics if self.n_xi else None,
-                        n_xi=loop.n_xi, compile=self.compile)
+                        n_xi=loop.n_xi, compile=self.compile, **loop.keywords())
                     loops[key] = loop
         return loops[key]
 
-    def _propagate_second_order(self, loop, q0, p, stages, dt, n_steps) -> Trajectory:
-        """One run of ``propagate(order=2)``: the variational loop's nominal and its
-        tracked columns, unpacked (:meth:`VariationalLoop.unpack`)."""
+    def _propagate_second_order(self, loop, x0, p, stages, dt, n_steps) -> Trajectory:
+        """One run of ``propagate(order=2)`` from ``x0 = (q0, xi0)``: the variational
+        loop's nominal and its tracked columns, unpacked (:meth:`VariationalLoop.unpack`)."""
         p = np.ascontiguousarray(p)
         columns = loop.closed_loop._propagate_columns(
-            loop.initial_state(q0), p, stages, dt, n_steps, loop.columns_p, loop.columns_q)
+            loop.initial_state(x0), p, stages, dt, n_steps, loop.columns_p, loop.columns_q)
         return Trajectory(
             t=dt * np.arange(n_steps + 1), p=p, p_controller=p,
             state_names=self.state_names, input_names=self.input_names,
@@ -1025,11 +1063,12 @@ class ClosedLoopSystem:
             **loop.unpack(*columns),
         )
 
-    def _propagate_columns(self, q0, p, stages, dt, n_steps, columns_p, columns_q):
-        """The nominal ``X (N+1, n_x)``, ``U (N+1, n_u)`` and the tracked sensitivity
-        columns alone, in their order (parameters, then initial states), ``dX (N+1, n_x,
-        c)`` and ``dU (N+1, n_u, c)``: through the kernels, or CasADi's forward mode."""
-        x0 = np.concatenate([q0, np.zeros(self.n_xi)])
+    def _propagate_columns(self, x0, p, stages, dt, n_steps, columns_p, columns_q):
+        """From ``x0 (n_x,)``: the nominal ``X (N+1, n_x)``, ``U (N+1, n_u)`` and the
+        tracked sensitivity columns alone, in their order (parameters, then initial
+        states), ``dX (N+1, n_x, c)`` and ``dU (N+1, n_u, c)``: through the kernels, or
+        CasADi's forward mode."""
+        x0 = np.ascontiguousarray(x0, dtype=float)
         p = np.ascontiguousarray(p, dtype=float)
         kernel = self._kernel_for(columns_p, columns_q)
         seeds = self._seeds_for(columns_p, columns_q)
@@ -1061,28 +1100,17 @@ class ClosedLoopSystem:
 
     def _tangent_propagation(self, n_steps: int, columns: int) -> ca.Function:
         """``(x0, S0, Pseed, RR, p, dt) -> (X, U, dX, dU)``: the CasADi evaluation of
-        :meth:`_propagate_columns`, RK4 of the closed loop and of ``columns`` tangents
-        ``dS/dt = F_x S + F_p Pseed`` (forward mode), the inputs and ``h_x S`` on the grid."""
+        :meth:`_propagate_columns`, the steps of the closed loop and of ``columns``
+        tangents (forward mode, :meth:`Discretisation.tangent_step_function`), the inputs
+        and ``h_x S`` on the grid."""
         cache = self.__dict__.setdefault("_tangent_propagations", {})
         key = (n_steps, columns)
         if key in cache:
             return cache[key]
         kind = self._kind
-        x, r, p, p_n = self._symbols()
-        S, Pseed = kind.sym("S", self.n_x, columns), kind.sym("Pseed", self.n_p, columns)
-        rhs = self.closed_loop(x, r, p, p_n)  # only the plant's parameters are differentiated
-        dS = ca.jtimes(rhs, x, S)
-        if self.n_p:
-            dS = dS + ca.jtimes(rhs, p, Pseed)
-        tangents = ca.Function("tangents", [x, S, Pseed, r, p, p_n], [rhs, dS])
-        rr, refs, p_s, _, dt = self._stage_symbols()
-        x_s, S_s = kind.sym("x", self.n_x), kind.sym("S", self.n_x, columns)
-        P_s = kind.sym("Pseed", self.n_p, columns)
-        x_next, S_next = self._rk4(lambda state, ref: list(tangents(state[0], state[1], P_s,
-                                                                    ref, p_s, p_s)),
-                                   [x_s, S_s], refs, dt)
-        step = self._finish(ca.Function("rk4_tangent_step", [x_s, S_s, P_s, rr, p_s, dt],
-                                        [x_next, S_next]))
+        x, r, p, _ = self._symbols()
+        S = kind.sym("S", self.n_x, columns)
+        step = self.discretisation.tangent_step_function(self, columns)
         u = self.control_law(x, r, p)
         law = self._finish(ca.Function("law_tangents", [x, S, r, p], [u, ca.jtimes(u, x, S)]))
         steps = step.mapaccum("tangent_steps", n_steps, [0, 1], [0, 1])
