@@ -149,7 +149,13 @@ def controller_held_system(system: ClosedLoopSystem) -> ClosedLoopSystem:
     at ``p`` and the controller held at ``p_n``; its first ``n_p`` columns of Π are
     :math:`\partial q/\partial p`. (Its "input" carries ``(xi, r, 0)`` to the plant
     rows; its Θ and Φ mean nothing.)
+
+    A sampled-data loop keeps its structure: its plant and sensor read ``p``, its control
+    law and controller memory ``p_n``, with the same discretisation (its Θ and Φ are
+    those of the loop).
     """
+    if system.discretisation.sampled:
+        return _sampled_controller_held_system(system)
     F, n_q, n_p, n_xi, n_r = (system.closed_loop, system.n_q, system.n_p, system.n_xi,
                               system.n_r)
 
@@ -165,6 +171,32 @@ def controller_held_system(system: ClosedLoopSystem) -> ClosedLoopSystem:
     return ClosedLoopSystem(dynamics, carry, n_q, n_xi + n_r + 1, 2 * n_p, n_r,
                             controller_dynamics=controller_dynamics if n_xi else None,
                             n_xi=n_xi, state_names=system.state_names, compile=system.compile)
+
+
+def _sampled_controller_held_system(system: ClosedLoopSystem) -> ClosedLoopSystem:
+    """:func:`controller_held_system` of a sampled-data loop."""
+    n_p = system.n_p
+
+    def dynamics(q, u, p):
+        return system.plant(q, u, p[:n_p])
+
+    def control(q, xi, r, p):
+        return system.control_law(ca.vertcat(q, xi), r, p[n_p:])
+
+    def measurement(q, u, p):
+        return system.measurement(q, u, p[:n_p])
+
+    def update(q, xi, u, y, r, p):
+        return system.controller_update(q, xi, u, y, r, p[n_p:])
+
+    keywords = dict(system.discretisation.keywords())
+    if system.n_xi:
+        keywords["controller_update"] = update
+        if system.n_y:
+            keywords.update(measurement=measurement, n_y=system.n_y)
+    return ClosedLoopSystem(dynamics, control, system.n_q, system.n_u, 2 * n_p, system.n_r,
+                            n_xi=system.n_xi, state_names=system.state_names,
+                            compile=system.compile, **keywords)
 
 
 class _DeviationObjective:
@@ -277,6 +309,7 @@ def nonlinear_worst_case(
         raise TypeError(f"system must be a ClosedLoopSystem, got {type(system).__name__}")
     if not isinstance(uncertainty, Uncertainty):
         raise TypeError(f"uncertainty must be an Uncertainty, got {type(uncertainty).__name__}")
+    uncertainty = uncertainty.sized(system.n_q)
     if (uncertainty.n_p, uncertainty.n_q) != (system.n_p, system.n_q):
         raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and {uncertainty.n_q} "
                          f"initial-state bounds, the system n_p = {system.n_p}, n_q = {system.n_q}")

@@ -67,8 +67,11 @@ class Uncertainty:
     ----------
     parameter_bounds : array (n_p,)
         :math:`\Delta p_{\max}` (>= 0; 0 for an exactly known parameter).
-    initial_state_bounds : array (n_q,)
-        :math:`\Delta q_{0,\max}` (>= 0).
+    initial_state_bounds : array (n_q,) or None
+        :math:`\Delta q_{0,\max}` (>= 0). ``None`` (default): no initial state is
+        uncertain, whatever ``n_q``: the bounds are zeros of the size of the system or
+        trajectory it is used with (:meth:`sized`; the tube methods, ``system.tubes``,
+        Monte Carlo and worst cases size it themselves).
     include_initial_state : bool
         Whether tubes include :math:`\Psi`. ``False`` gives the tubes of Fig. 2b
         (parameters only). Sampling and worst cases always cover the full set.
@@ -105,7 +108,7 @@ class Uncertainty:
     """
 
     parameter_bounds: np.ndarray
-    initial_state_bounds: np.ndarray
+    initial_state_bounds: np.ndarray | None = None
     include_initial_state: bool = True
     _: KW_ONLY
     set: str = "ellipsoid"
@@ -113,14 +116,16 @@ class Uncertainty:
     initial_state_set: str | None = None
     signals: BoundedSignal | None = None
     _sets: tuple = field(init=False, repr=False, compare=False)
+    _sized: dict = field(init=False, repr=False, compare=False, default_factory=dict)
 
     def __post_init__(self):
 
         p = as_finite_array("parameter_bounds", self.parameter_bounds).reshape(-1)
-        q = as_finite_array("initial_state_bounds", self.initial_state_bounds).reshape(-1)
         object.__setattr__(self, "parameter_bounds", as_nonnegative_vector("parameter_bounds", p, p.size))
-        object.__setattr__(self, "initial_state_bounds",
-                           as_nonnegative_vector("initial_state_bounds", q, q.size))
+        if self.initial_state_bounds is not None:
+            q = as_finite_array("initial_state_bounds", self.initial_state_bounds).reshape(-1)
+            object.__setattr__(self, "initial_state_bounds",
+                               as_nonnegative_vector("initial_state_bounds", q, q.size))
         _set_kind("set", self.set)
         if self.initial_state_set is not None:
             _set_kind("initial_state_set", self.initial_state_set)
@@ -139,14 +144,53 @@ class Uncertainty:
         # own copies, read-only, so that neither an edit in place nor an edit of the
         # caller's array can leave the sets (and state_tubes) stale while W and
         # ClosedLoopSystem.tubes see the new bounds.
-        for name in ("parameter_bounds", "initial_state_bounds"):
-            object.__setattr__(self, name, _read_only_copy(getattr(self, name)))
+        object.__setattr__(self, "parameter_bounds", _read_only_copy(self.parameter_bounds))
+        if self.initial_state_bounds is None:  # sized where it is used (see sized)
+            object.__setattr__(self, "_sets", None)
+            return
+        object.__setattr__(self, "initial_state_bounds",
+                           _read_only_copy(self.initial_state_bounds))
         object.__setattr__(self, "_sets", (self._make_set(True), self._make_set(False)))
 
     def __setstate__(self, state):  # unpickled arrays are writeable again
         self.__dict__.update(state)
         for name in ("parameter_bounds", "initial_state_bounds"):
-            self.__dict__[name] = _read_only_copy(self.__dict__[name])
+            if self.__dict__[name] is not None:
+                self.__dict__[name] = _read_only_copy(self.__dict__[name])
+
+    @property
+    def is_sized(self) -> bool:
+        """Whether the number of initial states is known (``initial_state_bounds`` given)."""
+        return self.initial_state_bounds is not None
+
+    def sized(self, n_q: int) -> "Uncertainty":
+        """This uncertainty for a system of ``n_q`` states: itself when its
+        ``initial_state_bounds`` are given, else the same bounds with
+        ``initial_state_bounds`` zeros ``(n_q,)`` (no initial state is uncertain; made
+        once per ``n_q``)."""
+        if self.is_sized:
+            return self
+        n_q = int(n_q)
+        if n_q not in self._sized:
+            self._sized[n_q] = replace(self, initial_state_bounds=np.zeros(n_q))
+        return self._sized[n_q]
+
+    def _for(self, trajectory: Trajectory | None = None, rows=None) -> "Uncertainty":
+        """Sized against a propagated trajectory's ``Psi`` (or the initial-state columns
+        ``rows`` of an output's ``Psi_y``); itself when already sized."""
+        if self.is_sized:
+            return self
+        source = rows if rows is not None else getattr(trajectory, "Psi", None)
+        if source is None:
+            return self
+        return self.sized(np.shape(source)[-1])
+
+    def _require_size(self, what: str) -> None:
+        if not self.is_sized:
+            raise ValueError(
+                f"Uncertainty.{what} needs the number of initial states, but "
+                f"initial_state_bounds is None: use uncertainty.sized(n_q) (ClosedLoopSystem"
+                f".tubes, the tube methods, Monte Carlo and worst cases size it themselves)")
 
     def _kind_set(self, kind: str, semi_axes: np.ndarray):
         if kind == "ellipsoid":
@@ -172,12 +216,14 @@ class Uncertainty:
         return self.parameter_bounds.size
 
     @property
-    def n_q(self) -> int:
-        return self.initial_state_bounds.size
+    def n_q(self) -> int | None:
+        """The number of initial-state bounds (``None`` while not :meth:`sized`)."""
+        return None if self.initial_state_bounds is None else self.initial_state_bounds.size
 
     @property
     def semi_axes(self) -> np.ndarray:
         """:math:`\\Delta\\gamma_{\\max} = (\\Delta p_{\\max}, \\Delta q_{0,\\max})`."""
+        self._require_size("semi_axes")
         return np.concatenate([self.parameter_bounds, self.initial_state_bounds])
 
     @property
@@ -185,6 +231,7 @@ class Uncertainty:
         """Diagonal of the ellipsoid's W for the tubes (initial-state entries dropped when
         excluded). It describes the set only for ``set="ellipsoid"``."""
         if self.include_initial_state:
+            self._require_size("W")
             return self.semi_axes**2
         return self.parameter_bounds**2
 
@@ -192,12 +239,14 @@ class Uncertainty:
     def uncertainty_set(self):
         """The set of the full :math:`\\Delta\\gamma = (\\Delta p, \\Delta q_0)`, for
         :meth:`sample`, :meth:`worst_case` and :func:`sensitube.nonlinear_worst_case`."""
+        self._require_size("uncertainty_set")
         return self._sets[0]
 
     @property
     def tube_set(self):
         """The set whose support function the tubes are: :attr:`uncertainty_set`, or
         its parameter part when ``include_initial_state`` is ``False``."""
+        self._require_size("tube_set")
         return self._sets[1]
 
     def without_initial_state(self) -> "Uncertainty":
@@ -271,11 +320,13 @@ class Uncertainty:
 
     def gamma(self, trajectory: Trajectory) -> np.ndarray:
         """:math:`\\Gamma = [\\Pi\\ \\Psi]` ``(N+1, n_q, n_p + n_q)`` (or Π alone)."""
+        self = self._for(trajectory)
         self._check(trajectory, "Uncertainty.gamma")
         return self._join(trajectory.Pi, trajectory.Psi)
 
     def input_gamma(self, trajectory: Trajectory) -> np.ndarray:
         """:math:`[\\Theta\\ \\Phi]` ``(N+1, n_u, n_p + n_q)`` (or Θ alone)."""
+        self = self._for(trajectory)
         self._check(trajectory, "Uncertainty.input_gamma")
         return self._join(trajectory.Theta, trajectory.Phi)
 
@@ -296,6 +347,7 @@ class Uncertainty:
         ``directions`` is, as for the set's radius, one ``(n_q,)`` direction or ``(D, n_q)``
         directions at every time (result ``(N+1, D)``).
         """
+        self = self._for(trajectory)
         self._require_system(system, "state_tubes")
         second = _second_order(order, trajectory, "state_tubes", "state_hessian")
         return self._tubes(self.gamma(trajectory), directions, radius,
@@ -317,6 +369,7 @@ class Uncertainty:
         """Input tube radii ``(N+1, n_u)`` from :math:`[\\Theta\\ \\Phi]`, plus
         :meth:`BoundedSignal.input_radius` with :attr:`signals` (``system`` required);
         ``order=2`` as in :meth:`state_tubes`, with :math:`\\partial^2 u/\\partial\\gamma^2`."""
+        self = self._for(trajectory)
         self._require_system(system, "input_tubes")
         second = _second_order(order, trajectory, "input_tubes", "input_hessian")
         return self._tubes(self.input_gamma(trajectory), None, radius,
@@ -337,6 +390,7 @@ class Uncertainty:
         """
         if output.Pi_y is None:
             raise ValueError("output has no sensitivities: evaluate it on a propagated trajectory")
+        self = self._for(rows=output.Psi_y)
         self._require_system(system, "output_tubes")
         if self.signals is not None and (trajectory is None or output_function is None):
             raise ValueError("Uncertainty.output_tubes: trajectory and output_function must "
@@ -354,7 +408,8 @@ class Uncertainty:
 
     def sample(self, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
         """``count`` perturbations uniform in :attr:`uncertainty_set` (the γ-ellipsoid by
-        default): ``(Δp (count, n_p), Δq0 (count, n_q))``."""
+        default): ``(Δp (count, n_p), Δq0 (count, n_q))``; it needs the bounds sized
+        (:meth:`sized`)."""
         samples = self.uncertainty_set.sample(rng, count)
         return samples[:, : self.n_p], samples[:, self.n_p :]
 
@@ -366,6 +421,7 @@ class Uncertainty:
         ellipsoid :math:`\\sigma^* = W^{1/2}\\Gamma^T n / \\|W^{1/2}\\Gamma^T n\\|`.
         """
         trajectory.require_sensitivities("Uncertainty.worst_case")
+        self = self._for(trajectory)
         step = as_index("step", step, trajectory.Pi.shape[0])
         G = np.concatenate([trajectory.Pi[step], trajectory.Psi[step]], axis=-1)
         delta = self.uncertainty_set.worst_case(G, direction)
