@@ -460,3 +460,23 @@ def test_the_casadi_functions_are_those_of_the_discrete_map():
     np.testing.assert_allclose(np.array(X)[:2, -1], trajectory.q[-1], rtol=0, atol=1e-13)
     last = np.array(S)[:, -5:]
     np.testing.assert_allclose(last[:2, :3], trajectory.Pi[-1], rtol=0, atol=1e-13)
+
+
+# ---------------------------------------------------------------- the planner
+def test_the_planner_takes_a_sampled_loop_at_its_period():
+    system = system_for("rk4", 4, None)
+    bounds = st.Uncertainty(np.array([0.3, 0.0, 0.2]), np.array([0.02, 0.0]))
+    reference = st.PolynomialReference([0.0], [1.0], 1.0, order=7, n_free=2)
+    problem = st.RobustTrajectoryProblem(system, reference, P, Q0, bounds, dt=PERIOD,
+                                         n_steps=60)
+    problem.minimise(lambda q, u, p: -q[0])
+    problem.output_constraint(lambda q, p: q[0], upper=1.03, name="x")
+    c = np.array([0.3, -0.2])
+    g = np.array(problem.constraint_function(True)(c)).reshape(60, -1)
+    margins = problem.evaluate(c)["margins"][1:]  # through propagate and the exact tubes
+    np.testing.assert_allclose(g, margins, atol=1e-6 + 1e-11, rtol=0)
+    with pytest.raises(ValueError, match="does not match sample_period"):
+        st.RobustTrajectoryProblem(system, reference, P, Q0, bounds, dt=0.01, n_steps=60)
+    with pytest.raises(ValueError, match="sensitivity_stride = 2"):
+        st.RobustTrajectoryProblem(system, reference, P, Q0, bounds, dt=PERIOD, n_steps=60,
+                                   sensitivity_stride=2)

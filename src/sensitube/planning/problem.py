@@ -414,6 +414,7 @@ class RobustTrajectoryProblem:
                              f"n_r = {system.n_r}")
         if not isinstance(uncertainty, Uncertainty):
             raise TypeError(f"uncertainty must be an Uncertainty, got {type(uncertainty).__name__}")
+        uncertainty = uncertainty.sized(system.n_q)
         if (uncertainty.n_p, uncertainty.n_q) != (system.n_p, system.n_q):
             raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and {uncertainty.n_q} "
                              f"initial-state bounds, the system needs n_p = {system.n_p} and "
@@ -424,9 +425,13 @@ class RobustTrajectoryProblem:
         self.system, self.reference, self.uncertainty = system, reference, uncertainty
         self.p_nominal = as_vector("p_nominal", p_nominal, system.n_p)
         self.q0 = as_vector("q0", q0, system.n_q)
-        self.dt = as_positive_float("dt", dt)
+        self.dt = system.discretisation.check_step(as_positive_float("dt", dt))
         self.n_steps = as_count("n_steps", n_steps)
         self.sensitivity_stride = as_count("sensitivity_stride", sensitivity_stride)
+        if system.sample_period is not None and self.sensitivity_stride != 1:
+            raise ValueError(f"sensitivity_stride = {self.sensitivity_stride}: a sampled-data "
+                             f"loop's sensitivities are those of its one-period map, so they "
+                             f"step with dt = sample_period; use sensitivity_stride = 1")
         if self.n_steps % self.sensitivity_stride:
             raise ValueError(f"sensitivity_stride = {self.sensitivity_stride} must divide "
                              f"n_steps = {self.n_steps}")
