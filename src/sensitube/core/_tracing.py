@@ -82,3 +82,93 @@ def size_error(callables, sizes: dict[str, int], error: Exception) -> Exception:
                         f"{size} = {value} is too small for {name}: it reads beyond its "
                         f"argument {argument} of length {value} ({detail})")
     return error
+
+
+#: The argument names of each user callable of a closed loop, in call order.
+ARGUMENTS = {"control": ("q", "xi", "r", "p"), "dynamics": ("q", "u", "p"),
+             "controller_dynamics": ("q", "xi", "r", "p"),
+             "controller_update": ("q", "xi", "u", "y", "r", "p"),
+             "measurement": ("q", "u", "p")}
+
+
+def signatures(callables: dict):
+    """``(name, callable or None, argument names)`` of the user's callables."""
+    return [(name, callables[name], arguments) for name, arguments in ARGUMENTS.items()]
+
+
+def check_controller(sampled: bool, n_xi: int, n_y: int, callables: dict) -> None:
+    """Which controller the keywords of ``ClosedLoopSystem`` describe: a ValueError for a
+    combination that describes none (each message names the keywords)."""
+    dynamics, update = callables["controller_dynamics"], callables["controller_update"]
+    measurement = callables["measurement"]
+    if dynamics is not None and update is not None:
+        raise ValueError("controller_dynamics (a continuous controller state, dxi/dt) and "
+                         "controller_update (a sampled-data one, xi[k+1]) are mutually "
+                         "exclusive: give one")
+    if not sampled:
+        for name, value in (("controller_update", update), ("measurement", measurement)):
+            if value is not None:
+                raise ValueError(f"{name} belongs to a sampled-data loop: give "
+                                 f"sample_period (seconds) too")
+        if n_xi > 0 and dynamics is None:
+            raise ValueError(f"controller_dynamics is required when n_xi = {n_xi} > 0 (or, "
+                             "for a sampled-data controller, controller_update and "
+                             "sample_period)")
+    else:
+        if dynamics is not None:
+            raise ValueError("controller_dynamics is a continuous controller state; a "
+                             "sampled-data loop (sample_period) updates its controller state "
+                             "with controller_update")
+        if n_xi > 0 and update is None:
+            raise ValueError(f"controller_update is required when n_xi = {n_xi} > 0 in a "
+                             "sampled-data loop")
+        if n_xi == 0 and update is not None:
+            raise ValueError("controller_update needs a controller state: give n_xi > 0")
+    if (measurement is None) != (n_y == 0):
+        raise ValueError(f"measurement and n_y go together: got n_y = {n_y} and measurement "
+                         f"{'None' if measurement is None else 'given'}")
+    if measurement is not None and update is None:
+        raise ValueError("measurement is read by controller_update: give it too")
+
+
+def trace_loop(callables: dict, sizes: dict[str, int], sampled: bool, kind) -> dict:
+    """The CasADi functions of a closed loop from the user's callables, traced with
+    ``kind`` symbols of ``sizes``: ``control_law (x, r, p_n) -> u``, ``plant (q, u, p)
+    -> dq/dt``, and ``closed_loop (x, r, p, p_n) -> dx/dt`` of a continuous loop or, for a
+    sampled-data loop with a controller state, ``measurement (q, u, p) -> y`` and
+    ``controller_update (q, xi, u, y, r, p_n) -> xi_next`` (the others ``None``)."""
+    q, xi = kind.sym("q", sizes["q"]), kind.sym("xi", sizes["xi"])
+    r, p, p_n = kind.sym("r", sizes["r"]), kind.sym("p", sizes["p"]), kind.sym("p_n", sizes["p"])
+    u_in, y_in = kind.sym("u", sizes["u"]), kind.sym("y", sizes["y"])
+    x = ca.vertcat(q, xi)
+    u = column("control", call(callables["control"], q, xi, r, p_n), sizes["u"], kind)
+    f = column("dynamics", call(callables["dynamics"], q, u_in, p), sizes["q"], kind)
+    traced = dict(control_law=ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"],
+                                          ["u"]),
+                  plant=ca.Function("plant", [q, u_in, p], [f], ["q", "u", "p"], ["qdot"]),
+                  closed_loop=None, measurement=None, controller_update=None)
+    if sampled:
+        if sizes["xi"]:
+            measure = callables["measurement"]
+            y = (column("measurement", call(measure, q, u_in, p), sizes["y"], kind)
+                 if measure is not None else kind(0, 1))
+            traced["measurement"] = ca.Function("measurement", [q, u_in, p], [y],
+                                                ["q", "u", "p"], ["y"])
+            xi_next = column("controller_update",
+                             call(callables["controller_update"], q, xi, u_in, y_in, r, p_n),
+                             sizes["xi"], kind)
+            traced["controller_update"] = ca.Function(
+                "controller_update", [q, xi, u_in, y_in, r, p_n], [xi_next],
+                ["q", "xi", "u", "y", "r", "p_n"], ["xi_next"])
+        return traced
+    if sizes["xi"]:
+        xidot = column("controller_dynamics",
+                       call(callables["controller_dynamics"], q, xi, r, p_n), sizes["xi"], kind)
+    else:
+        xidot = kind(0, 1)
+    # The plant traced on the law's expression (not through the plant's Function): the
+    # closed loop's instruction list, hence its kernels, as they always were.
+    qdot = column("dynamics", call(callables["dynamics"], q, u, p), sizes["q"], kind)
+    traced["closed_loop"] = ca.Function("closed_loop", [x, r, p, p_n], [ca.vertcat(qdot, xidot)],
+                                        ["x", "r", "p", "p_n"], ["xdot"])
+    return traced

@@ -91,7 +91,8 @@ from ._checks import (
     as_vector,
     check_names,
 )
-from ._tracing import call, check_function_inputs, column, size_error
+from ._tracing import (check_controller, check_function_inputs, column, signatures,
+                       size_error, trace_loop)
 from .discretisation import discretisation as make_discretisation
 from .second_order import VariationalLoop
 from .trajectory import Trajectory
@@ -327,7 +328,7 @@ class ClosedLoopSystem:
         for name, value in callables.items():
             if (value is not None or name in ("dynamics", "control")) and not callable(value):
                 raise TypeError(f"{name} must be callable or a casadi.Function")
-        self._check_structure(controller_dynamics, controller_update, measurement)
+        check_controller(self.discretisation.sampled, self.n_xi, self.n_y, callables)
         self.state_names = check_names("state_names", state_names, self.n_q, "q")
         self.input_names = check_names("input_names", input_names, self.n_u, "u")
         self.parameter_names = check_names("parameter_names", parameter_names, self.n_p, "p")
@@ -336,7 +337,7 @@ class ClosedLoopSystem:
         #: ``True``, ``False`` or ``None`` (automatic), as requested (see above).
         self.compile = None if compile is None else bool(compile)
         sizes = self._argument_sizes()
-        for name, function, arguments in self._signatures(callables):
+        for name, function, arguments in signatures(callables):
             check_function_inputs(name, function, arguments, sizes)
         try:
             self._build(callables, ca.SX)
@@ -348,56 +349,11 @@ class ClosedLoopSystem:
             except (TypeError, ValueError):
                 raise
             except Exception as error:
-                raise size_error(self._signatures(callables), sizes, error) from error
-
-    def _check_structure(self, controller_dynamics, controller_update, measurement) -> None:
-        """Which controller the keywords describe: a ValueError for a combination that
-        describes none (each message names the keywords)."""
-        sampled = self.discretisation.sampled
-        if controller_dynamics is not None and controller_update is not None:
-            raise ValueError("controller_dynamics (a continuous controller state, dxi/dt) and "
-                             "controller_update (a sampled-data one, xi[k+1]) are mutually "
-                             "exclusive: give one")
-        if not sampled:
-            for name, value in (("controller_update", controller_update),
-                                ("measurement", measurement)):
-                if value is not None:
-                    raise ValueError(f"{name} belongs to a sampled-data loop: give "
-                                     f"sample_period (seconds) too")
-            if self.n_xi > 0 and controller_dynamics is None:
-                raise ValueError(f"controller_dynamics is required when n_xi = {self.n_xi} > 0 "
-                                 "(or, for a sampled-data controller, controller_update and "
-                                 "sample_period)")
-        else:
-            if controller_dynamics is not None:
-                raise ValueError("controller_dynamics is a continuous controller state; a "
-                                 "sampled-data loop (sample_period) updates its controller "
-                                 "state with controller_update")
-            if self.n_xi > 0 and controller_update is None:
-                raise ValueError(f"controller_update is required when n_xi = {self.n_xi} > 0 "
-                                 "in a sampled-data loop")
-            if self.n_xi == 0 and controller_update is not None:
-                raise ValueError("controller_update needs a controller state: give n_xi > 0")
-        if (measurement is None) != (self.n_y == 0):
-            raise ValueError(f"measurement and n_y go together: got n_y = {self.n_y} and "
-                             f"measurement {'None' if measurement is None else 'given'}")
-        if measurement is not None and controller_update is None:
-            raise ValueError("measurement is read by controller_update: give it too")
+                raise size_error(signatures(callables), sizes, error) from error
 
     def _argument_sizes(self) -> dict[str, int]:
         return {"q": self.n_q, "u": self.n_u, "p": self.n_p, "xi": self.n_xi, "r": self.n_r,
                 "y": self.n_y}
-
-    @staticmethod
-    def _signatures(callables: dict):
-        """``(name, callable, argument names)`` of the user's callables."""
-        arguments = {"dynamics": ("q", "u", "p"), "control": ("q", "xi", "r", "p"),
-                     "controller_dynamics": ("q", "xi", "r", "p"),
-                     "controller_update": ("q", "xi", "u", "y", "r", "p"),
-                     "measurement": ("q", "u", "p")}
-        return [(name, callables[name], arguments[name]) for name in
-                ("control", "dynamics", "controller_dynamics", "controller_update",
-                 "measurement")]
 
     # ------------------------------------------------------------------ symbolic model
     @property
@@ -416,48 +372,20 @@ class ClosedLoopSystem:
         return self.discretisation.sample_period
 
     def _build(self, callables: dict, kind):
-        q, xi = kind.sym("q", self.n_q), kind.sym("xi", self.n_xi)
-        r, p, p_n = kind.sym("r", self.n_r), kind.sym("p", self.n_p), kind.sym("p_n", self.n_p)
-        u_in, y_in = kind.sym("u", self.n_u), kind.sym("y", self.n_y)
-        u = column("control", call(callables["control"], q, xi, r, p_n), self.n_u, kind)
-        x = ca.vertcat(q, xi)
+        """Trace the callables with ``kind`` symbols into the system's CasADi functions."""
+        traced = trace_loop(callables, self._argument_sizes(), self.discretisation.sampled, kind)
         #: ``h(x, r, p_n) -> u``: the control law.
-        self.control_law = ca.Function("control_law", [x, r, p_n], [u], ["x", "r", "p_n"], ["u"])
+        self.control_law = traced["control_law"]
         #: ``f(q, u, p) -> dq/dt``: the robot alone (eq. 1).
-        self.plant = ca.Function("plant", [q, u_in, p],
-                                 [column("dynamics", call(callables["dynamics"], q, u_in, p),
-                                         self.n_q, kind)],
-                                 ["q", "u", "p"], ["qdot"])
+        self.plant = traced["plant"]
         #: ``F(x, r, p, p_n) -> dx/dt``: the continuous closed loop (``None`` for a
         #: sampled-data loop, whose controller state is not continuous).
-        self.closed_loop = None
-        #: ``m(q, u, p) -> y`` and ``g_d(q, xi, u, y, r, p_n) -> xi_next`` of a
-        #: sampled-data loop with a controller state (``None`` otherwise).
-        self.measurement = self.controller_update = None
-        if self.discretisation.sampled:
-            if self.n_xi:
-                measure = callables["measurement"]
-                y = (column("measurement", call(measure, q, u_in, p), self.n_y, kind)
-                     if measure is not None else kind(0, 1))
-                self.measurement = ca.Function("measurement", [q, u_in, p], [y],
-                                               ["q", "u", "p"], ["y"])
-                xi_next = column("controller_update",
-                                 call(callables["controller_update"], q, xi, u_in, y_in, r, p_n),
-                                 self.n_xi, kind)
-                self.controller_update = ca.Function(
-                    "controller_update", [q, xi, u_in, y_in, r, p_n], [xi_next],
-                    ["q", "xi", "u", "y", "r", "p_n"], ["xi_next"])
-        else:
-            qdot = self.plant(q, u, p)
-            if self.n_xi:
-                xidot = column("controller_dynamics",
-                               call(callables["controller_dynamics"], q, xi, r, p_n),
-                               self.n_xi, kind)
-            else:
-                xidot = kind(0, 1)
-            self.closed_loop = ca.Function("closed_loop", [x, r, p, p_n],
-                                           [ca.vertcat(qdot, xidot)],
-                                           ["x", "r", "p", "p_n"], ["xdot"])
+        self.closed_loop = traced["closed_loop"]
+        #: ``m(q, u, p) -> y`` of a sampled-data loop with a controller state (else ``None``).
+        self.measurement = traced["measurement"]
+        #: ``g_d(q, xi, u, y, r, p_n) -> xi_next`` of a sampled-data loop with a
+        #: controller state (else ``None``).
+        self.controller_update = traced["controller_update"]
         self._kind = kind
 
     def _symbols(self):
