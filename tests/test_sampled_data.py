@@ -354,6 +354,28 @@ def test_tubes_equal_the_tubes_of_the_propagated_trajectory(kind, compile):
                                atol=1e-16)
 
 
+def test_tubes_in_two_halves_are_bitwise_one_thread():
+    """16 parameters and 2 initial states fill several column blocks: the tube kernel
+    runs them in two halves on two threads, bitwise the run on one."""
+    extra = 13
+
+    def forced(q, u, p):  # the mass-spring-damper with 13 small uncertain forces
+        force = sum(p[3 + j] * ca.sin((j + 1) * q[0]) for j in range(extra))
+        return ca.vertcat(q[1], (u[0] + force - p[1] * q[0] - p[2] * q[1]) / p[0])
+
+    system = st.ClosedLoopSystem(forced, control, 2, 1, 3 + extra, 3, n_xi=3,
+                                 controller_update=update, measurement=sensor, n_y=2,
+                                 sample_period=PERIOD, integrator="euler")
+    p = np.r_[P, np.zeros(extra)]
+    bounds = st.Uncertainty(np.r_[0.05 * P, 0.1 * np.ones(extra)], np.array([0.01, 0.02]))
+    one = system.tubes(Q0, p, reference, PERIOD, N_STEPS, bounds, threads=1)
+    two = system.tubes(Q0, p, reference, PERIOD, N_STEPS, bounds, threads=2)
+    np.testing.assert_array_equal(one.state, two.state)
+    np.testing.assert_array_equal(one.input, two.input)
+    trajectory = system.propagate(Q0, p, reference, PERIOD, N_STEPS)
+    np.testing.assert_allclose(one.state, bounds.state_tubes(trajectory), rtol=1e-13, atol=1e-16)
+
+
 def test_monte_carlo_runs_stay_in_the_tubes():
     system = system_for("rk4", 4, None)
     bounds = st.Uncertainty(np.array([0.05, 0.2, 0.05]), np.array([0.01, 0.02]))
