@@ -318,8 +318,20 @@ def test_a_continuous_euler_loop_equals_an_euler_loop_written_out(compile):
                               controller_dynamics=msd_integrator, n_xi=1, compile=compile)
     assert rk4.discretisation == ContinuousRK4()
     assert relative_error(trajectory.Pi, rk4.propagate(Q0, P, reference, dt, n).Pi) > 1e-4
-    second = system.propagate(Q0, P, reference, dt, 40, order=2)
-    assert second.state_hessian.shape == (41, 2, 5, 5)
+    # order 2: the derivative of the Euler recursion's first order (controller held at P)
+    fixed = ca.DM(P)
+    held = st.ClosedLoopSystem(
+        msd_dynamics, lambda q, xi, r, p: msd_control(q, xi, r, fixed), 2, 1, 3, 3,
+        controller_dynamics=msd_integrator, n_xi=1, integrator="euler", compile=compile)
+    second, step = system.propagate(Q0, P, reference, dt, 40, order=2), 1e-5
+    expected = []
+    for j in range(5):
+        d = step * np.eye(5)[j]
+        plus, minus = (held.propagate(Q0 + sign * d[3:], P + sign * d[:3], reference, dt, 40)
+                       for sign in (1.0, -1.0))
+        expected.append((np.concatenate([plus.Pi, plus.Psi], axis=-1)
+                         - np.concatenate([minus.Pi, minus.Psi], axis=-1)) / (2 * step))
+    assert relative_error(second.hessian("state"), np.stack(expected, axis=-1)) < 1e-6
 
 
 # ---------------------------------------------------------------- xi0, tubes, Monte Carlo
