@@ -514,3 +514,17 @@ def test_the_planner_takes_a_sampled_loop_at_its_period():
     with pytest.raises(ValueError, match="sensitivity_stride = 2"):
         st.RobustTrajectoryProblem(system, reference, P, Q0, bounds, dt=PERIOD, n_steps=60,
                                    sensitivity_stride=2)
+
+
+def test_a_diverging_sampled_loop_names_the_step(compile):
+    def runaway(q, xi, u, y, r, p):  # the integral state grows by 1e10 a period
+        return ca.vertcat(1e10 * xi[0] + 1.0, y[1], u[0])
+
+    system = st.ClosedLoopSystem(plant, control, 2, 1, 3, 3, n_xi=3,
+                                 controller_update=runaway, measurement=sensor, n_y=2,
+                                 sample_period=PERIOD, integrator="euler", compile=compile)
+    for call in (lambda: system.simulate(Q0, P, reference, PERIOD, N_STEPS),
+                 lambda: system.propagate(Q0, P, reference, PERIOD, N_STEPS)):
+        with pytest.raises(st.DivergenceError) as error:
+            call()
+        assert 5 < error.value.step < N_STEPS

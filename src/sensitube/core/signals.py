@@ -29,8 +29,9 @@ constant-parameter radius :math:`b_j |c^T \Pi_j|`.
 
 Discrete time (what is computed)
 --------------------------------
-The engine integrates :math:`x_{k+1} = \Phi_{RK4}(x_k; r, p)` (:mod:`sensitube.core.system`).
-A signal is taken piecewise constant per RK4 step, :math:`w_j(t) = w_{j,s}` on
+The engine integrates :math:`x_{k+1} = \Phi_{RK4}(x_k; r, p)` (:mod:`sensitube.core.system`;
+for another scheme, :math:`\Phi` is its step, e.g. one period of a sampled-data loop:
+:mod:`sensitube.core.discretisation`). A signal is taken piecewise constant per step, :math:`w_j(t) = w_{j,s}` on
 :math:`[t_s, t_{s+1})`. Linearising the same RK4 map at the nominal,
 :math:`\delta x_{s+1} = A_s\,\delta x_s + B_s\, w_s` with
 :math:`A_s = \partial\Phi_{RK4}/\partial x` and :math:`B_s = \partial\Phi_{RK4}/\partial p_J`
