@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
+from .._engine.errors import KernelUnavailable
 from .._engine.program import StageProgram
 from ._checks import as_count, as_positive_float
 
@@ -261,8 +262,6 @@ class _OneStepMap(Discretisation):
         try:
             x_next, u = self.advance(system, x, w[: system.n_r], p, p_c, w[system.n_r])
         except Exception as error:  # MX-only functions cannot take SX arguments
-            from .._engine.errors import KernelUnavailable
-
             raise KernelUnavailable(f"the closed loop cannot be traced with SX: {error}") \
                 from None
         cse = getattr(ca, "cse", lambda e: e)
@@ -299,7 +298,7 @@ class SampledData(_OneStepMap):
         Integrator steps per period (>= 1), each :math:`T_s / \text{substeps}` long.
     """
 
-    sample_period: float = 0.0
+    sample_period: float
     integrator: str = "rk4"
     substeps: int = 1
 
