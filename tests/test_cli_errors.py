@@ -206,3 +206,88 @@ def test_json_into_a_closed_pipe_ends_quietly(tmp_path):
     assert child.wait(timeout=300) == 0, stderr
     assert stderr == ""
     assert (tmp_path / "o" / "summary.json").exists()
+
+
+# --------------------------------------------------------------------------- issue 25, 7 and 8
+@pytest.mark.parametrize("variable, value", [
+    ("SENSITUBE_CACHE_MAX_MB", "abc"), ("SENSITUBE_CACHE_MAX_MB", "-1"),
+    ("SENSITUBE_LANES", "3"), ("SENSITUBE_THREADS", "0"), ("SENSITUBE_THREADS", "two"),
+    ("SENSITUBE_COMPILE", "yes"), ("SENSITUBE_CFLAGS", "-O2 'unclosed"),
+    ("SENSITUBE_DASK_TIMEOUT", "-5"), ("SENSITUBE_DASK_TIMEOUT", "abc"),
+    ("SENSITUBE_DASK_TIMEOUT", "0"), ("SENSITUBE_DASK_TIMEOUT", "5 parsecs"),
+    ("SENSITUBE_SCHEDULER", "host:port"),
+])
+def test_every_variable_is_checked_at_start_and_named_alone(tmp_path, capsys, monkeypatch,
+                                                          variable, value):
+    """Before: SENSITUBE_CACHE_MAX_MB=abc, SENSITUBE_LANES=3 and SENSITUBE_THREADS=0 were
+    reported as "case 0 (...): ...", SENSITUBE_DASK_TIMEOUT=-5 passed silently."""
+    import sensitube.studies.validation as validation
+
+    monkeypatch.setattr(validation, "validate_case", lambda *a, **k: pytest.fail("worked"))
+    monkeypatch.setenv(variable, value)
+    error = one_line_error(capsys, ["validate"], tmp_path, TINY)
+    assert error.startswith("sensitube validate: error: " + variable), error
+    assert "case" not in error and "bad.toml" not in error
+
+
+@pytest.mark.parametrize("argv", [["validate"], ["residual"], ["plan"], ["demo", "--quick"],
+                                  ["bench", "--no-plan"], ["cache", "info"]])
+def test_every_verb_checks_the_variables_before_any_work(tmp_path, capsys, monkeypatch, argv):
+    monkeypatch.setenv("SENSITUBE_THREADS", "0")
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.splitlines() == [f"sensitube {argv[0]}: error: SENSITUBE_THREADS must be an "
+                                  "integer >= 1, got '0'"]
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("given", ["environment", "option"])
+def test_a_scheduler_without_dask_is_one_line(tmp_path, capsys, monkeypatch, given):
+    """Before: SENSITUBE_SCHEDULER=host:port without dask was a 21-line traceback."""
+    for name in ("distributed", "distributed.comm", "distributed.comm.addressing"):
+        monkeypatch.setitem(sys.modules, name, None)  # dask.distributed is not installed
+    argv = ["validate"]
+    if given == "environment":
+        monkeypatch.setenv("SENSITUBE_SCHEDULER", "tcp://127.0.0.1:8786")
+    else:
+        argv += ["--scheduler", "tcp://127.0.0.1:8786"]
+    error = one_line_error(capsys, argv, tmp_path, TINY)
+    assert "sensitube[dask]" in error and "case" not in error
+    assert ("SENSITUBE_SCHEDULER" in error) == (given == "environment")
+
+
+TWO_LINK = """<robot name="two_link">
+  <link name="base"/>
+  <link name="l1"><inertial><origin xyz="0 0 0.2" rpy="0 0 0"/><mass value="1.0"/>
+    <inertia ixx="0.01" iyy="0.01" izz="0.001" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l2"><inertial><origin xyz="0 0 0.2" rpy="0 0 0"/><mass value="0.5"/>
+    <inertia ixx="0.005" iyy="0.005" izz="0.0005" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="20" velocity="3"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0 0.4" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="10" velocity="3"/></joint>
+</robot>
+"""
+
+
+def test_a_urdf_scenario_without_the_urdf_extra_is_one_line(tmp_path, capsys, monkeypatch):
+    """Issue 25, 8 (the extra's absence simulated): before, a traceback ending in
+    ModuleNotFoundError, exit 1."""
+    for name in ("adam", "adam.casadi", "urdf_parser_py", "urdf_parser_py.urdf"):
+        monkeypatch.setitem(sys.modules, name, None)
+    (tmp_path / "arm.urdf").write_text(TWO_LINK)
+    error = one_line_error(capsys, ["validate"], tmp_path,
+                           TINY.split("[[case]]")[0] + '[robot]\nurdf = "arm.urdf"\n')
+    assert "sensitube[urdf]" in error and "not installed" in error
+    os.remove(tmp_path / "arm.urdf")
+
+
+def test_a_missing_module_of_an_extra_names_the_extra():
+    from sensitube.cli import _missing_module
+
+    assert "sensitube[dask]" in _missing_module(ModuleNotFoundError("x", name="distributed"))
+    assert "sensitube[urdf]" in _missing_module(ModuleNotFoundError("x", name="adam.casadi"))
+    assert _missing_module(ModuleNotFoundError("x", name="sensitube.nothing")) is None

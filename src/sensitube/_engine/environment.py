@@ -21,15 +21,21 @@ functions return ``None`` when the variable is unset.
                            (:func:`threads_setting`)
 ``SENSITUBE_SCHEDULER``    the default dask scheduler address of the CLI
                            (:func:`scheduler`)
-``SENSITUBE_DASK_TIMEOUT`` how long connecting to a scheduler may take
+``SENSITUBE_DASK_TIMEOUT`` how long connecting to a scheduler may take, a duration
+                           > 0 such as ``30s``, ``500ms``, ``2 minutes``
                            (:func:`dask_timeout`)
 =========================  ===========================================================
+
+:func:`check_all` reads every one of them: the CLI calls it before any work, so a
+value it cannot use is one line naming the variable, whether or not the run would
+have needed it.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import re
 import shlex
 from pathlib import Path
 
@@ -37,6 +43,7 @@ __all__ = [
     "LANE_CHOICES",
     "cache_dir",
     "cache_max_mb",
+    "check_all",
     "compile_setting",
     "compiler_command",
     "dask_timeout",
@@ -136,6 +143,53 @@ def scheduler() -> str | None:
     return raw("SENSITUBE_SCHEDULER") or None
 
 
+#: Units of :func:`dask_timeout` (those of ``dask.utils.parse_timedelta``), in seconds.
+DURATION_UNITS = {
+    "ns": 1e-9, "us": 1e-6, "ms": 1e-3, "s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0,
+    "w": 604800.0, "nanosecond": 1e-9, "microsecond": 1e-6, "millisecond": 1e-3,
+    "second": 1.0, "minute": 60.0, "hour": 3600.0, "day": 86400.0, "week": 604800.0,
+}
+_DURATION = re.compile(r"^(?P<number>(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?)"
+                       r"(?P<unit>[A-Za-z]*)$")
+
+
+def _duration_seconds(value: str) -> float | None:
+    match = _DURATION.match(value.replace(" ", ""))
+    if match is None:
+        return None
+    unit = match["unit"].lower() or "s"
+    if unit not in DURATION_UNITS and unit.endswith("s"):
+        unit = unit[:-1]
+    if unit not in DURATION_UNITS:
+        return None
+    seconds = float(match["number"]) * DURATION_UNITS[unit]
+    return seconds if math.isfinite(seconds) and seconds > 0 else None
+
+
 def dask_timeout() -> str:
-    """``$SENSITUBE_DASK_TIMEOUT`` (a dask duration such as ``30s``), default ``"30s"``."""
-    return raw("SENSITUBE_DASK_TIMEOUT") or "30s"
+    """``$SENSITUBE_DASK_TIMEOUT``: a duration > 0 as dask reads it (``30s``, ``30``
+    seconds, ``500ms``, ``2 minutes``), default ``"30s"``; checked here, so that a bad
+    value is refused even where dask is not installed."""
+    value = raw("SENSITUBE_DASK_TIMEOUT")
+    if not value:
+        return "30s"
+    if _duration_seconds(value) is None:
+        raise ValueError(f"SENSITUBE_DASK_TIMEOUT must be a duration > 0 such as 30s, 500ms "
+                         f"or 2 minutes, got {value!r}")
+    return value
+
+
+def check_all() -> None:
+    """Read every variable of the table above: the first one that cannot be used raises
+    its ``ValueError`` (which names only the variable). Connects to nothing, builds
+    nothing; the scheduler address itself is checked where dask is (the CLI)."""
+    compile_setting()
+    cache_max_mb()
+    compiler_command()
+    kernel_flags()
+    lanes_setting()
+    threads_setting()
+    dask_timeout()
+    for name in ("SENSITUBE_CACHE_DIR", "SENSITUBE_SCHEDULER"):
+        if "\0" in os.environ.get(name, ""):
+            raise ValueError(f"{name} holds a NUL character")

@@ -4,12 +4,19 @@ Each verb lives in its own module, which provides ``configure(parser)`` and
 ``run(args) -> int``; modules are imported only when their verb runs, so the command
 starts quickly.
 
-Before any work, :func:`main` checks what can be checked without running: that ``--out``
-may be written (:func:`sensitube.report.output.check_output_folder`) and that ``--scheduler``
-reads as an address. User mistakes and what the environment refuses (``ValueError``,
+Before any work, :func:`main` checks what can be checked without running: every
+``SENSITUBE_*`` variable (:func:`sensitube._engine.environment.check_all`; the error
+names the variable), that ``--out`` may be written
+(:func:`sensitube.report.output.check_output_folder`: not over a user's file, not a
+mount point, not the folder of the scenario being read), that ``--scheduler`` (or
+``$SENSITUBE_SCHEDULER``) reads as an address and dask.distributed is installed; then
+it takes the lock of ``--out`` (:func:`sensitube.report.output.output_lock`) for the
+whole run, so a second run into the same folder is refused at once, naming the first.
+User mistakes and what the environment refuses (``ValueError``,
 ``TypeError``, a closed loop that diverges, an unwritable or missing file, a name too
-long, memory that runs out) become one line on stderr, prefixed with what the run was
-doing (:func:`sensitube.report.output.working_on`), and exit code 2, never a traceback.
+long, memory that runs out, an optional extra that is not installed) become one line on
+stderr, prefixed with what the run was doing
+(:func:`sensitube.report.output.working_on`), and exit code 2, never a traceback.
 Ctrl-C exits with 130 and SIGTERM with 143, always, with nothing written
 (:mod:`sensitube.core.interrupts`); ``--json | head`` ends quietly.
 """
@@ -22,7 +29,7 @@ import importlib.util
 import os
 import sys
 
-__all__ = ["main", "VERBS"]
+__all__ = ["main", "VERBS", "EXTRAS"]
 
 #: verb -> (module, one-line help)
 VERBS = {
@@ -59,16 +66,74 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Optional extras, by the top-level module a missing one fails to import.
+EXTRAS = {"adam": "urdf", "liecasadi": "urdf", "urdf_parser_py": "urdf",
+          "example_robot_data": "urdf", "distributed": "dask", "dask": "dask",
+          "scipy": "test", "hypothesis": "test"}
+
+
+def _check_environment(args: argparse.Namespace) -> None:
+    """Every ``SENSITUBE_*`` variable, and the scheduler: ``--scheduler`` or else
+    ``$SENSITUBE_SCHEDULER`` (then set on ``args``), named as the user gave it."""
+    from .._engine import environment
+
+    environment.check_all()
+    if not hasattr(args, "scheduler"):
+        return
+    given = "--scheduler"
+    if args.scheduler is None:
+        args.scheduler = environment.scheduler()
+        given = "SENSITUBE_SCHEDULER"
+    if not args.scheduler:
+        return
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise ValueError(f"{given} {args.scheduler!r}: dask.distributed is not installed: "
+                         "pip install 'sensitube[dask]'"
+                         + (" (or unset SENSITUBE_SCHEDULER)" if given != "--scheduler"
+                            else " (or run without --scheduler)")) from None
+    from ..core._distributed import check_address
+
+    try:
+        check_address(args.scheduler)
+    except ValueError as error:
+        if given == "--scheduler":
+            raise
+        raise ValueError(f"SENSITUBE_SCHEDULER: {error}".replace("--scheduler ", "")) from None
+
+
 def _check_paths(args: argparse.Namespace) -> None:
     """What a verb needs from its environment, checked before it starts working."""
     from ..report.output import check_output_folder
 
     if getattr(args, "out", None) is not None:
-        check_output_folder(args.out)
-    if getattr(args, "scheduler", None):
-        from ..core._distributed import check_address
+        check_output_folder(args.out, inputs=[getattr(args, "scenario", None)])
 
-        check_address(args.scheduler)
+
+def _locked(args: argparse.Namespace):
+    """The lock of ``--out`` for the whole run (nothing without ``--out``)."""
+    import contextlib
+
+    from ..report.output import output_lock
+
+    if getattr(args, "out", None) is None:
+        return contextlib.nullcontext()
+    return output_lock(args.out, command=f"sensitube {args.verb}")
+
+
+def _missing_module(error: ModuleNotFoundError) -> str | None:
+    """The one line for a module that is not installed, or ``None`` for sensitube's own
+    (a broken installation: the traceback says more)."""
+    name = (error.name or "").split(".")[0]
+    if name == "sensitube":
+        return None
+    if not name:  # raised by sensitube with its own message and install hint
+        return str(error)
+    extra = EXTRAS.get(name)
+    if extra is not None:
+        return f"{name} is not installed, and this run needs it: pip install 'sensitube[{extra}]'"
+    return f"{name} is not installed, and this run needs it: pip install {name}"
 
 
 def _quiet_stdout() -> None:
@@ -119,8 +184,10 @@ def _run(argv: list[str] | None) -> int:
         return 2
 
     try:
+        _check_environment(args)
         _check_paths(args)
-        return int(importlib.import_module(args._module).run(args) or 0)
+        with _locked(args):
+            return int(importlib.import_module(args._module).run(args) or 0)
     except BrokenPipeError:
         _quiet_stdout()
         return 0
@@ -130,6 +197,11 @@ def _run(argv: list[str] | None) -> int:
         return fail(f"a number in the scenario is too large ({error})")
     except MemoryError:
         return fail("out of memory; reduce the samples, the duration or the batch size")
+    except ModuleNotFoundError as error:  # an optional extra that is not installed
+        message = _missing_module(error)
+        if message is None:
+            raise
+        return fail(message)
     except OSError as error:  # unwritable, missing, a file where a folder should be
         where = f": {error.filename}" if getattr(error, "filename", None) else ""
         return fail(f"{error.strerror or error}{where}")

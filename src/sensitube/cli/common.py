@@ -11,7 +11,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .._engine import environment
 from ..robots.tilthex import model as tilthex
 from ..studies.config import ControllerConfig, RobotConfig
 from ..studies.scenario import ScenarioError, resolve, source_of
@@ -94,8 +93,9 @@ def add_campaign_options(parser: argparse.ArgumentParser,
 
 
 def add_scheduler_option(parser: argparse.ArgumentParser) -> None:
-    """``--scheduler``: a dask.distributed address (default: $SENSITUBE_SCHEDULER)."""
-    parser.add_argument("--scheduler", default=environment.scheduler(),
+    """``--scheduler``: a dask.distributed address (default: $SENSITUBE_SCHEDULER, which
+    :func:`sensitube.cli.main` reads and checks before the verb runs)."""
+    parser.add_argument("--scheduler", default=None,
                         metavar="ADDRESS",
                         help="dask.distributed scheduler for the simulations "
                              "(default: $SENSITUBE_SCHEDULER, else in-process)")
