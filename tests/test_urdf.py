@@ -322,3 +322,146 @@ def test_input_and_residual_units_follow_the_joint_types(ur5):
     assert arm.input_unit == "N, " + ", ".join(["N m"] * 5)
     only = urdf.URDFArm(robot=dataclasses.replace(robot, joint_types=("prismatic",) * 6))
     assert only.input_unit == "N"
+
+
+# --------------------------------------------------------------------------- issue 25: files
+TWO_LINK = """<robot name="two_link">
+  <link name="base"/>
+  <link name="l1"><inertial><origin xyz="0 0 0.2" rpy="0 0 0"/><mass value="1.0"/>
+    <inertia ixx="0.01" iyy="0.01" izz="0.001" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l2"><inertial><origin xyz="0 0 0.2" rpy="0 0 0"/><mass value="0.5"/>
+    <inertia ixx="0.005" iyy="0.005" izz="0.0005" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="20" velocity="3"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0 0.4" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="10" velocity="3"/></joint>
+</robot>
+"""
+L1_INERTIA = 'ixx="0.01" iyy="0.01" izz="0.001" ixy="0" ixz="0" iyz="0"'
+LOOP = ('  <joint name="j3" type="revolute"><parent link="l2"/><child link="l1"/>'
+        '<axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="10" velocity="3"/></joint>\n'
+        '</robot>')
+
+
+def two_link(tmp_path, *replacements, name="arm.urdf"):
+    text = TWO_LINK
+    for old, new in replacements:
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def chain(n: int) -> str:
+    parts = ['<robot name="chain">', '<link name="base"/>']
+    for i in range(1, n + 1):
+        parts.append(f'<link name="l{i}"><inertial><mass value="0.1"/><inertia ixx="1e-4" '
+                     'iyy="1e-4" izz="1e-5" ixy="0" ixz="0" iyz="0"/></inertial></link>')
+        parts.append(f'<joint name="j{i}" type="revolute"><parent link="'
+                     f'{"base" if i == 1 else f"l{i - 1}"}"/><child link="l{i}"/>'
+                     '<origin xyz="0 0 0.1"/><axis xyz="0 1 0"/><limit lower="-3" upper="3" '
+                     'effort="10" velocity="3"/></joint>')
+    return "\n".join(parts + ["</robot>"])
+
+
+@pytest.mark.parametrize("replacements, message", [
+    ([("</robot>", LOOP)], r"not a tree: link l1 has two parents \(j1, j3\)"),
+    ([('<mass value="1.0"/>', '<mass value="nan"/>')],
+     r"link l1: mass nan is not a finite number > 0"),
+    ([('<mass value="1.0"/>', '<mass value="-2"/>')], r"link l1: mass -2 is not a finite"),
+    ([('<mass value="1.0"/>', '<mass value="heavy"/>')], r"link l1: mass = 'heavy' is not a"),
+    ([('ixx="0.01"', 'ixx="inf"')], r"link l1: inertia ixx = inf is not finite"),
+    ([('ixx="0.01"', 'ixx="-0.5"')], r"link l1: inertia ixx = -0.5 is negative: the inertia "
+                                     r"matrix must be positive semi-definite"),
+    ([('ixy="0"', 'ixy="0.5"')], r"link l1: inertia ixy = 0.5.*positive semi-definite"),
+    ([(L1_INERTIA, 'ixx="0.001" iyy="0.001" izz="1" ixy="0" ixz="0" iyz="0"')],
+     r"link l1: inertia ixx = 0.001, iyy = 0.001, izz = 1: the principal moments must "
+     r"satisfy the triangle inequality"),
+    ([('ixx="0.01" ', '')], r"link l1: inertia ixx is missing"),
+    ([('<origin xyz="0 0 0.2"', '<origin xyz="0 nan 0.2"')], r"link l1: inertial origin xyz"),
+    ([('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>')], r"joint j1: axis xyz = 0 0 0 is not a unit"),
+    ([('<axis xyz="0 1 0"/>', '<axis xyz="0 1"/>')], r"joint j1: axis xyz = '0 1' is not 3 numbers"),
+    ([('effort="20"', 'effort="-20"')], r"joint j1: limit effort = -20 is not a finite number >= 0"),
+    ([('lower="-3" upper="3" effort="20"', 'lower="3" upper="-3" effort="20"')],
+     r"joint j1: limit lower = 3 is above upper = -3"),
+    ([('<child link="l1"/>', '<child link="l9"/>')], r"joint j1: child link l9 is not a link"),
+    ([('<link name="l2">', '<link name="l1">')], r"link l1 is defined twice"),
+    ([('<joint name="j2"', '<joint name="j1"')], r"joint j1 is defined twice"),
+    ([('type="revolute"', 'type="hinge"')], r"joint j1: type 'hinge' is not one of"),
+    ([('<parent link="base"/>', '<parent link="l2"/>')],
+     r"not a tree: every link has a parent|not a tree: links .* form a loop"),
+    ([("</robot>", '<joint name="j9" type="dynamics"/></robot>')], r"joint j9: type"),
+    ([("</robot>", "<joint")], r"not a URDF"),
+])
+def test_a_urdf_that_is_not_what_it_claims_is_refused_by_file_link_and_attribute(
+        tmp_path, replacements, message):
+    """Issue 25, the URDF table: before, a joint loop ran out of memory, a NaN mass ended
+    in "mass matrix ... not positive definite", an infinite ixx in "closed loop
+    diverged", and a negative ixx or a broken triangle inequality were accepted."""
+    import re
+    import time
+
+    path = two_link(tmp_path, *replacements)
+    start = time.perf_counter()
+    with pytest.raises(ValueError) as raised:
+        urdf.make_urdf_system(path, compile=False)
+    assert time.perf_counter() - start < 2
+    error = str(raised.value)
+    assert error.startswith(f"path: {path}: "), error
+    assert re.search(message, error), error
+    assert "\n" not in error
+
+
+def test_a_pure_loop_is_not_a_tree(tmp_path):
+    # l1 -> l2 -> l1 apart from the root: every link has one parent, and no path to base
+    path = two_link(tmp_path, ('<parent link="base"/>', '<parent link="l2"/>'),
+                    ('</robot>', '<link name="tool"/><joint name="jt" type="fixed">'
+                     '<parent link="base"/><child link="tool"/></joint></robot>'))
+    with pytest.raises(ValueError, match=r"not a tree: links l1, l2 form a loop \(joints j1, "
+                                         r"j2\)"):
+        urdf.make_urdf_system(path, compile=False)
+
+
+def test_a_20000_link_chain_is_refused_at_once_with_its_count(tmp_path):
+    """Before: 45 s, then a RecursionError from adam-robotics."""
+    import time
+
+    path = tmp_path / "chain.urdf"
+    path.write_text(chain(20_000))
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match=rf"20000 joints, more than the {urdf.MAX_JOINTS} a "
+                                         "URDF may have"):
+        urdf.make_urdf_system(path, compile=False)
+    assert time.perf_counter() - start < 5
+    assert urdf.MAX_JOINTS >= 129  # the largest robot of example-robot-data
+
+
+def test_a_zero_effort_is_no_limit_with_one_warning(tmp_path, capsys):
+    """Issue 25: effort="0" (CAD exporters' "unset") ran the whole campaign, then failed
+    with "refusing to write a non-finite number (-inf) to JSON"."""
+    import json
+
+    from sensitube.cli import main
+
+    two_link(tmp_path, ('effort="20"', 'effort="0"'), ('effort="10"', 'effort="0"'))
+    scenario = tmp_path / "arm.toml"
+    scenario.write_text('duration = 0.2\ndt = 0.02\nsamples = 2\nworst_case_times = [0.2]\n'
+                        'compile = false\n[robot]\nurdf = "arm.urdf"\n')
+    capsys.readouterr()
+    assert main(["validate", "--scenario", str(scenario), "--out", str(tmp_path / "out"),
+                 "--quiet"]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "effort" in line]
+    assert len(warnings) == 1 and "j1, j2" in warnings[0] and "no effort limit" in warnings[0]
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    lower, upper = summary["input_limits"]
+    assert lower == -upper and upper >= 1e308  # the largest float: no limit
+    _, robot = urdf.make_urdf_system(tmp_path / "arm.urdf", compile=False)
+    assert np.all(np.isinf(robot.effort_limits))
+
+
+def test_the_shipped_arms_pass_the_checks():
+    for relative in (UR5, Z1, "so_arm_description/urdf/so101.urdf"):
+        urdf._check_urdf(urdf.example_robot_path(relative))
