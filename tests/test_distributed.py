@@ -109,3 +109,109 @@ def test_validate_on_a_cluster_matches_the_in_process_summary(cluster, tmp_path)
                      *extra]) == 0
         summaries.append(json.loads((out / "summary.json").read_text()))
     assert summaries[0]["cases"] == summaries[1]["cases"]
+
+
+# --------------------------------------------------------------------------- issue 25, 10
+CAMPAIGN = REDUCED.replace("samples = 9", "samples = 300\nbatch_size = 10")
+
+
+class RealCluster:
+    """`dask scheduler` and two `dask worker --no-nanny` processes on 127.0.0.1 (each a
+    process of its own, so that one can be SIGKILLed)."""
+
+    def __init__(self, folder, workers=2, timeout=60):
+        import os
+        import subprocess
+        import sys
+        import time
+
+        self.processes, self.workers = [], []
+        schedule = folder / "scheduler.json"
+        quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        env = dict(os.environ, PYTHONPATH=SRC)
+        self.scheduler = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+             "--port", "0", "--no-dashboard", "--scheduler-file", str(schedule)],
+            env=env, **quiet)
+        self.processes.append(self.scheduler)
+        deadline = time.monotonic() + timeout
+        while not schedule.exists() or not schedule.read_text().strip():
+            assert time.monotonic() < deadline and self.scheduler.poll() is None
+            time.sleep(0.05)
+        self.address = json.loads(schedule.read_text())["address"]
+        assert self.address.startswith("tcp://127.0.0.1:")
+        for i in range(workers):
+            worker = subprocess.Popen(
+                [sys.executable, "-m", "distributed.cli.dask_worker", self.address,
+                 "--nthreads", "1", "--no-nanny", "--no-dashboard", "--host", "127.0.0.1",
+                 "--name", f"w{i}"], env=env, **quiet)
+            self.workers.append(worker)
+            self.processes.append(worker)
+        with distributed.Client(self.address, set_as_default=False, timeout="30s") as client:
+            client.wait_for_workers(workers, timeout=timeout)
+
+    def close(self):
+        for process in self.processes:
+            if process.poll() is None:
+                process.kill()
+            process.wait(timeout=30)
+
+
+SRC = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "src")
+
+
+def kill_after_first_batch(monkeypatch, process):
+    """SIGKILL ``process`` once the cluster has handed over its first batch: mid-run."""
+    import signal
+
+    from sensitube.core import _distributed
+
+    original, killed = _distributed.iterate_batches, []
+
+    def iterate(*args, **kwargs):
+        for item in original(*args, **kwargs):
+            if not killed:
+                process.send_signal(signal.SIGKILL)
+                process.wait(timeout=30)
+                killed.append(item[0])
+            yield item
+
+    monkeypatch.setattr(_distributed, "iterate_batches", iterate)
+    return killed
+
+
+def test_a_worker_killed_mid_campaign_changes_nothing_and_a_lost_scheduler_is_one_line(
+        tmp_path, monkeypatch, capsys):
+    """Real processes: a scheduler and two workers on 127.0.0.1. One worker SIGKILLed
+    during `validate --scheduler`: the run finishes and its summary is the in-process
+    run's. Then the scheduler SIGKILLed during a run: exit 2, one line, nothing written."""
+    import os
+    import time
+
+    scenario = tmp_path / "campaign.toml"
+    scenario.write_text(CAMPAIGN)
+    argv = ["validate", "--scenario", str(scenario), "--quiet"]
+    assert main(argv + ["--out", str(tmp_path / "here")]) == 0
+    cluster = RealCluster(tmp_path)
+    try:
+        killed = kill_after_first_batch(monkeypatch, cluster.workers[0])
+        assert main(argv + ["--out", str(tmp_path / "there"), "--scheduler",
+                            cluster.address]) == 0
+        assert killed and cluster.workers[0].returncode == -9
+        here, there = (json.loads((tmp_path / name / "summary.json").read_text())
+                       for name in ("here", "there"))
+        assert here["cases"] == there["cases"] and here["totals"] == there["totals"]
+        capsys.readouterr()
+
+        kill_after_first_batch(monkeypatch, cluster.scheduler)
+        start = time.monotonic()
+        assert main(argv + ["--out", str(tmp_path / "lost"), "--scheduler",
+                            cluster.address]) == 2
+        assert time.monotonic() - start < 60
+        error = capsys.readouterr().err.strip()
+        assert len(error.splitlines()) == 1 and "Traceback" not in error, error
+        assert cluster.address in error and "scheduler" in error and "case" not in error
+        assert not (tmp_path / "lost").exists()
+        assert not [name for name in os.listdir(tmp_path) if name.startswith(".sensitube")]
+    finally:
+        cluster.close()

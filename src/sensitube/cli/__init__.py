@@ -24,6 +24,7 @@ Ctrl-C exits with 130 and SIGTERM with 143, always, with nothing written
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import os
@@ -113,13 +114,54 @@ def _check_paths(args: argparse.Namespace) -> None:
 
 def _locked(args: argparse.Namespace):
     """The lock of ``--out`` for the whole run (nothing without ``--out``)."""
-    import contextlib
-
     from ..report.output import output_lock
 
     if getattr(args, "out", None) is None:
         return contextlib.nullcontext()
     return output_lock(args.out, command=f"sensitube {args.verb}")
+
+
+def _cluster_errors() -> tuple:
+    """dask.distributed's errors for a cluster lost during a run (``()`` where dask was
+    never imported): the scheduler gone (its futures cancelled, the connection closed),
+    or a task whose workers kept dying (``KilledWorker``)."""
+    if "distributed" not in sys.modules or sys.modules["distributed"] is None:
+        return ()
+    try:
+        from distributed.client import FutureCancelledError
+        from distributed.comm.core import CommClosedError
+        from distributed.scheduler import KilledWorker
+    except ImportError:
+        return ()
+    return (FutureCancelledError, CommClosedError, KilledWorker)
+
+
+@contextlib.contextmanager
+def _quiet_cluster_logs(quiet: bool):
+    """dask.distributed logs a lost worker or scheduler in many lines; sensitube says
+    what matters in one (a lost worker's tasks are rescheduled: the run goes on). The
+    levels are restored at the end."""
+    if not quiet:
+        yield
+        return
+    import logging
+
+    silent = logging.CRITICAL + 1
+    names = [name for name in list(logging.root.manager.loggerDict)
+             if name.split(".")[0] in ("distributed", "tornado")]
+    saved = []
+    for name in {"distributed", "tornado", *names}:
+        logger = logging.getLogger(name)
+        saved.append((logger, logger.level))
+        logger.setLevel(silent)
+        for handler in logger.handlers:  # a child's record reaches these whatever its level
+            saved.append((handler, handler.level))
+            handler.setLevel(silent)
+    try:
+        yield
+    finally:
+        for item, level in saved:
+            item.setLevel(level)
 
 
 def _missing_module(error: ModuleNotFoundError) -> str | None:
@@ -176,9 +218,9 @@ def _run(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     working_on(None)
 
-    def fail(message) -> int:
+    def fail(message, blame: bool = True) -> int:
         interrupts.checkpoint()  # an error caused by Ctrl-C is an interrupt
-        work = current_work()
+        work = current_work() if blame else None
         prefix = f"{work}: " if work else ""
         print(f"sensitube {args.verb}: error: {prefix}{message}", file=sys.stderr)
         return 2
@@ -186,8 +228,14 @@ def _run(argv: list[str] | None) -> int:
     try:
         _check_environment(args)
         _check_paths(args)
-        with _locked(args):
+        with _locked(args), _quiet_cluster_logs(bool(getattr(args, "scheduler", None))):
             return int(importlib.import_module(args._module).run(args) or 0)
+    except _cluster_errors() as error:  # evaluated when an error arrives here
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        lost = ("a task's workers kept dying" if type(error).__name__ == "KilledWorker"
+                else "the connection to the scheduler was lost")
+        return fail(f"dask scheduler {args.scheduler}: {lost} ({type(error).__name__}: "
+                    f"{reason[:200]}); nothing was written", blame=False)
     except BrokenPipeError:
         _quiet_stdout()
         return 0
