@@ -291,3 +291,17 @@ def test_a_missing_module_of_an_extra_names_the_extra():
     assert "sensitube[dask]" in _missing_module(ModuleNotFoundError("x", name="distributed"))
     assert "sensitube[urdf]" in _missing_module(ModuleNotFoundError("x", name="adam.casadi"))
     assert _missing_module(ModuleNotFoundError("x", name="sensitube.nothing")) is None
+
+
+def test_an_error_is_one_line_whatever_the_scenario_holds(tmp_path, capsys):
+    """Found by the fuzz (issue 25, 11): a key holding a line break (or \\x1e, which
+    str.splitlines() also breaks on) made the "one line" two."""
+    error = one_line_error(capsys, ["validate"], tmp_path,
+                           '"bad\\nkey" = 1\n"x\\u001ey" = 2\n')
+    assert "unknown key 'bad\\nkey'" in error
+
+
+def test_one_line_escapes_what_is_not_printable():
+    from sensitube.cli import one_line
+
+    assert one_line("a\nb\u2028c\x1ed\u202ee ü 😀") == "a\\nb\\u2028c\\x1ed\\u202ee ü 😀"

@@ -154,3 +154,87 @@ def test_replace_remembers_the_robot_and_checked_applies_the_checks():
     assert config.checked(("mass", "inertia")) == config
     with pytest.raises(ScenarioError, match=r"<config>: key 'samples': must be >= 1"):
         Example(samples=0).checked()
+
+
+# --------------------------------------------------------------------------- issue 25, 11
+def scenario_seeds(folder):
+    """The scenarios the fuzz starts from: each study's defaults written out as a
+    scenario file (every key), the short campaigns of the test suite and the README's
+    [robot] tables (the quadrotor; a two-link URDF arm)."""
+    from fuzz_support import without_none
+    from sensitube.studies.plan_config import PlanConfig
+    from sensitube.studies.residual_config import ResidualConfig
+    from sensitube.studies.validation_config import ValidationConfig
+
+    (folder / "arm.urdf").write_text(TWO_LINK_ARM)
+    tiny = {"duration": 1.0, "dt": 0.02, "samples": 2, "worst_case_times": [1.0],
+            "case": [{"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                      "goal": [0.1, 0.0, 1.0, 0.0, 0.0, 0.0]}]}
+    arm = {"duration": 0.2, "dt": 0.02, "samples": 2, "worst_case_times": [0.2],
+           "compile": False, "robot": {"urdf": "arm.urdf"}}
+    return [("validate", without_none(ValidationConfig().as_dict())),
+            ("validate", tiny), ("validate", dict(tiny, robot={"name": "quadrotor"})),
+            ("validate", arm),
+            ("residual", without_none(ResidualConfig().as_dict())),
+            ("residual", {"robot": {"name": "quadrotor"}}),
+            ("plan", without_none(PlanConfig().as_dict()))]
+
+
+TWO_LINK_ARM = """<robot name="two_link">
+  <link name="base"/>
+  <link name="l1"><inertial><origin xyz="0 0 0.2" rpy="0 0 0"/><mass value="1.0"/>
+    <inertia ixx="0.01" iyy="0.01" izz="0.001" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l2"><inertial><origin xyz="0 0 0.2" rpy="0 0 0"/><mass value="0.5"/>
+    <inertia ixx="0.005" iyy="0.005" izz="0.0005" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="20" velocity="3"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0 0.4" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="10" velocity="3"/></joint>
+</robot>
+"""
+
+
+@pytest.mark.parametrize("slow", [False, pytest.param(True, marks=pytest.mark.slow)],
+                         ids=["default", "long"])
+def test_mutated_scenarios_run_or_exit_2_in_one_line(tmp_path, monkeypatch, capsys, request,
+                                                     slow):
+    """Issue 25, 11: the scenario readers under mutation (types, ranges, unknown keys,
+    unicode, huge and non-finite numbers, empty tables, broken bytes). Every mutation
+    is accepted (the CLI stops where the campaign would start: the studies are stubbed)
+    or refused with exit 2 and one line; never a traceback, a hang or 1 GB more."""
+    import collections
+
+    pytest.importorskip("hypothesis")
+    from hypothesis import given, strategies as st
+
+    import fuzz_support as fuzz
+
+    if slow and "slow" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("the long fuzz runs with -m slow (FUZZ_EXAMPLES examples)")
+    seeds = scenario_seeds(tmp_path)
+    fuzz.stub_studies(monkeypatch)
+    scenario, out = tmp_path / "scenario.toml", tmp_path / "out"
+    counts = collections.Counter()
+
+    @fuzz.fuzz_settings(fuzz.examples(request, 60), slow)
+    @given(st.data())
+    def check(data):
+        verb, seed = data.draw(st.sampled_from(seeds))
+        mutated, kind = fuzz.mutate(data.draw, seed)
+        text = fuzz.to_toml(mutated)
+        if data.draw(st.integers(0, 4)) == 0:
+            raw, kind = fuzz.text_mutation(data.draw, text)
+        else:
+            raw = text.encode("utf-8")
+        scenario.write_bytes(raw)
+        with fuzz.guarded():
+            outcome = fuzz.cli_outcome(capsys, [verb, "--scenario", str(scenario), "--out",
+                                                str(out), "--quiet"])
+        counts[outcome] += 1
+        assert not out.exists()
+
+    check()
+    fuzz.report("scenarios" + (" (long)" if slow else ""), counts)
+    assert sum(counts.values()) >= 10 and counts["accepted"] >= 1

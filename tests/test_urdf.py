@@ -465,3 +465,82 @@ def test_a_zero_effort_is_no_limit_with_one_warning(tmp_path, capsys):
 def test_the_shipped_arms_pass_the_checks():
     for relative in (UR5, Z1, "so_arm_description/urdf/so101.urdf"):
         urdf._check_urdf(urdf.example_robot_path(relative))
+
+
+# --------------------------------------------------------------------------- issue 25, 11
+@pytest.mark.parametrize("slow", [False, pytest.param(True, marks=pytest.mark.slow)],
+                         ids=["default", "long"])
+def test_mutated_urdf_files_run_or_exit_2_in_one_line(tmp_path, monkeypatch, capsys, request,
+                                                      slow):
+    """Issue 25, 11: URDF fixtures (the two-link arm, the slider arm and, with -m slow,
+    the SO-101 of example-robot-data) with attributes removed, non-finite, negative or malformed,
+    elements removed or duplicated, names duplicated, ends swapped, through `validate`
+    (the campaign stubbed): accepted, or exit 2 with one line; never a traceback, a hang
+    or 1 GB more."""
+    import collections
+
+    from hypothesis import given, strategies as st
+
+    import fuzz_support as fuzz
+
+    if slow and "slow" not in (request.config.getoption("markexpr") or ""):
+        pytest.skip("the long fuzz runs with -m slow (FUZZ_EXAMPLES examples)")
+    seeds = [TWO_LINK, SLIDER_ARM]
+    if slow:  # a real arm: 1 s per example
+        seeds.append(urdf.example_robot_path("so_arm_description/urdf/so101.urdf").read_text())
+    fuzz.stub_studies(monkeypatch)
+    arm, out = tmp_path / "arm.urdf", tmp_path / "out"
+    scenario = tmp_path / "arm.toml"
+    scenario.write_text('duration = 0.2\ndt = 0.02\nsamples = 2\nworst_case_times = [0.2]\n'
+                        'compile = false\n[robot]\nurdf = "arm.urdf"\n')
+    counts = collections.Counter()
+
+    @fuzz.fuzz_settings(fuzz.examples(request, 30), slow)
+    @given(st.data())
+    def check(data):
+        raw, kind = fuzz.urdf_mutation(data.draw, data.draw(st.sampled_from(seeds)))
+        arm.write_bytes(raw)
+        with fuzz.guarded():
+            outcome = fuzz.cli_outcome(capsys, ["validate", "--scenario", str(scenario),
+                                                "--out", str(out), "--quiet"])
+        counts[outcome] += 1
+        assert not out.exists()
+
+    check()
+    fuzz.report("urdf" + (" (long)" if slow else ""), counts)
+    assert sum(counts.values()) >= 10 and counts["accepted"] >= 1
+
+
+def test_optional_elements_left_out_get_their_urdf_defaults(tmp_path):
+    """Found by the fuzz (issue 25, 11): URDF makes a joint's <origin>, an inertial's
+    <origin> and a moving joint's <axis> optional, but adam-robotics 0.5 failed without
+    them ("'NoneType' object has no attribute 'xyz'"); a mass without <inertia> is
+    named."""
+    full = two_link(tmp_path, name="full.urdf")
+    bare = two_link(tmp_path, ('<origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/>',
+                               '<axis xyz="0 1 0"/>'),
+                    ('<origin xyz="0 0 0.2" rpy="0 0 0"/><mass value="1.0"/>',
+                     '<origin xyz="0 0 0.2"/><mass value="1.0"/>'), name="bare.urdf")
+    no_axis = two_link(tmp_path, ('<axis xyz="0 1 0"/>', ''), name="no_axis.urdf")
+    terms = {}
+    for path in (full, bare, no_axis):
+        _, robot = urdf.make_urdf_system(path, compile=False)
+        assert robot.path == path
+        terms[path.name] = robot.numeric_terms(np.array([0.3, -0.2]), np.array([0.1, 0.2]),
+                                               robot.nominal_parameters())
+    for a, b in zip(terms["full.urdf"], terms["bare.urdf"]):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
+    assert not np.allclose(terms["full.urdf"][0], terms["no_axis.urdf"][0])  # about x, not y
+    missing = two_link(tmp_path, (f'<inertia {L1_INERTIA}/>', ''), name="missing.urdf")
+    with pytest.raises(ValueError, match=r"missing.urdf: link l1: inertial has a mass but no "
+                                         r"<inertia>"):
+        urdf.make_urdf_system(missing, compile=False)
+
+
+def test_urdf_parser_warnings_stay_quiet(tmp_path, capfd):
+    """Found by the fuzz: a <material> without a colour made urdf_parser_py print a line
+    of its own ("Material has neither a color nor texture.") around sensitube's."""
+    path = two_link(tmp_path, ('<link name="base"/>', '<material name="m"/><link name="base"/>'))
+    capfd.readouterr()
+    urdf.make_urdf_system(path, compile=False)
+    assert capfd.readouterr().err == ""

@@ -30,7 +30,7 @@ import importlib.util
 import os
 import sys
 
-__all__ = ["main", "VERBS", "EXTRAS"]
+__all__ = ["main", "VERBS", "EXTRAS", "one_line"]
 
 #: verb -> (module, one-line help)
 VERBS = {
@@ -178,6 +178,14 @@ def _missing_module(error: ModuleNotFoundError) -> str | None:
     return f"{name} is not installed, and this run needs it: pip install {name}"
 
 
+def one_line(text: str) -> str:
+    """``text`` with every character that is not printable (line breaks of any kind,
+    other control characters, bidirectional overrides) written as its escape, so that
+    an error is one line whatever a scenario's keys or a file's names hold."""
+    return "".join(char if char.isprintable() else char.encode("unicode_escape").decode("ascii")
+                   for char in str(text))
+
+
 def _quiet_stdout() -> None:
     """After a broken pipe (``--json | head``): send what is left to /dev/null, so that
     the interpreter's final flush does not fail again."""
@@ -222,7 +230,7 @@ def _run(argv: list[str] | None) -> int:
         interrupts.checkpoint()  # an error caused by Ctrl-C is an interrupt
         work = current_work() if blame else None
         prefix = f"{work}: " if work else ""
-        print(f"sensitube {args.verb}: error: {prefix}{message}", file=sys.stderr)
+        print(one_line(f"sensitube {args.verb}: error: {prefix}{message}"), file=sys.stderr)
         return 2
 
     try:

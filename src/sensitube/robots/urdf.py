@@ -132,14 +132,21 @@ def ur5_path() -> Path:
 
 @contextlib.contextmanager
 def _quiet_urdf_parser():
-    """Silence urdf_parser_py's warnings about tags it does not know (transmissions...)."""
+    """Silence urdf_parser_py's warnings about tags it does not know (transmissions...)
+    and about incomplete ones (a material without a colour): they are printed through
+    ``on_error``, which ``xml_reflection`` re-exports from its ``core``."""
+    import urdf_parser_py.xml_reflection as reflection
     from urdf_parser_py.xml_reflection import core
 
-    previous, core.on_error = core.on_error, lambda message: None
+    modules = (core, reflection)
+    previous = [module.on_error for module in modules]
+    for module in modules:
+        module.on_error = lambda message: None
     try:
         yield
     finally:
-        core.on_error = previous
+        for module, handler in zip(modules, previous):
+            module.on_error = handler
 
 
 # --------------------------------------------------------------------------- gains, reference
@@ -633,8 +640,12 @@ def _check_urdf(path: Path) -> bytes:
     see it: its size and number of joints (:data:`MAX_JOINTS`), names, numbers (finite
     masses >= 0, inertias positive semi-definite with principal moments that satisfy
     the triangle inequality, finite origins, unit axes, limits, damping) and a tree
-    (one root, one parent per link, no loop). Returns the bytes; a problem is a
-    ``ValueError`` ``"path: FILE: link L: ATTRIBUTE ..."`` or ``"... joint J: ..."``."""
+    (one root, one parent per link, no loop). Returns the bytes to build from: the
+    file's, or where it leaves out an element that URDF makes optional and adam 0.5
+    cannot do without (a joint's or an inertial's ``<origin>``, a moving joint's
+    ``<axis>``), the file with those defaults written in (identity, ``1 0 0``). A
+    problem is a ``ValueError`` ``"path: FILE: link L: ATTRIBUTE ..."`` or
+    ``"... joint J: ..."``."""
     import xml.etree.ElementTree as ElementTree
 
     try:
@@ -658,6 +669,7 @@ def _check_urdf(path: Path) -> bytes:
             raise _URDFError(f"not a URDF: {error}") from None
         if root.tag != "robot":
             raise _URDFError(f"not a URDF: the top element is <{_shown(root.tag)}>, not <robot>")
+        filled = False  # defaults written in
         links = {}  # ordered, and fast to look up
         for index, link in enumerate(root.findall("link")):
             name = link.get("name")
@@ -669,6 +681,12 @@ def _check_urdf(path: Path) -> bytes:
             inertial = link.find("inertial")
             if inertial is not None:
                 _check_inertial(name, inertial)
+                if inertial.find("mass") is not None and inertial.find("inertia") is None:
+                    raise _URDFError(f"link {name}: inertial has a mass but no <inertia> "
+                                     "(ixx, iyy, izz, ixy, ixz, iyz)")
+                if inertial.find("origin") is None:
+                    ElementTree.SubElement(inertial, "origin", xyz="0 0 0", rpy="0 0 0")
+                    filled = True
         if not links:
             raise _URDFError("not a URDF: no link")
         parents, joints = {}, set()
@@ -696,6 +714,12 @@ def _check_urdf(path: Path) -> bytes:
                 raise _URDFError(f"not a tree: joint {name} joins link {ends['child']} to itself")
             parents.setdefault(ends["child"], []).append((name, ends["parent"]))
             _check_joint(name, joint, kind)
+            if joint.find("origin") is None:
+                ElementTree.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
+                filled = True
+            if kind not in ("fixed", "floating") and joint.find("axis") is None:
+                ElementTree.SubElement(joint, "axis", xyz="1 0 0")
+                filled = True
         for link, entries in parents.items():
             if len(entries) > 1:
                 raise _URDFError(f"not a tree: link {link} has two parents "
@@ -723,11 +747,12 @@ def _check_urdf(path: Path) -> bytes:
         raise ValueError(f"path: {path}: {error}") from None
     except OSError as error:
         raise ValueError(f"path: {path}: {error.strerror or error}") from None
-    return data
+    return ElementTree.tostring(root, encoding="utf-8") if filled else data
 
 
 # --------------------------------------------------------------------------- parsing
 def _parse(path: Path):
+    """``(urdf_parser_py's model, the checked bytes)`` of ``path`` (:func:`_check_urdf`)."""
     try:
         from urdf_parser_py.urdf import URDF
     except ModuleNotFoundError:
@@ -736,11 +761,30 @@ def _parse(path: Path):
     data = _check_urdf(path)
     try:
         with _quiet_urdf_parser():
-            return URDF.from_xml_string(data)
+            return URDF.from_xml_string(data), data
     except Exception as error:
         first = str(error).strip().splitlines()
         raise ValueError(f"path: {path} is not a URDF that urdf_parser_py can read: "
                          f"{' '.join(' '.join(first).split())[:300]}") from None
+
+
+@contextlib.contextmanager
+def _file_for_adam(path: Path, checked: bytes):
+    """``path``, or a temporary copy holding ``checked`` where it differs from the file
+    (the defaults :func:`_check_urdf` wrote in); adam reads it while it is built."""
+    try:
+        same = checked == path.read_bytes()
+    except OSError:
+        same = False
+    if same:
+        yield path
+        return
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="sensitube-urdf-") as folder:
+        copy = Path(folder) / path.name
+        copy.write_bytes(checked)
+        yield copy
 
 
 def _rpy_matrix(rpy) -> np.ndarray:
@@ -827,7 +871,7 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
         raise ValueError(f"path: URDF file {str(path)!r} does not exist")
     if not isinstance(gains, ComputedTorqueGains):
         raise TypeError(f"gains must be ComputedTorqueGains, got {type(gains).__name__}")
-    urdf = _parse(path)
+    urdf, checked = _parse(path)
     links = {link.name: _link_inertial(link) for link in urdf.links}
     parents = {joint.child: (joint, joint.parent) for joint in urdf.joints}
     tree_root = next((name for name in links if name not in parents), None)
@@ -887,8 +931,9 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
             moving.append(name)
 
     try:
-        with _quiet_urdf_parser(), contextlib.redirect_stdout(None):
-            kd = KinDynComputations(str(path), joints_name_list=joints,
+        with _quiet_urdf_parser(), contextlib.redirect_stdout(None), \
+                _file_for_adam(path, checked) as source:
+            kd = KinDynComputations(str(source), joints_name_list=joints,
                                     gravity=np.array([0.0, 0.0, -float(gravity), 0, 0, 0]))
         H, theta, dtheta = ca.SX.eye(4), ca.SX.sym("theta", n), ca.SX.sym("dtheta", n)
         M_full = kd.mass_matrix_fun()(H, theta)
@@ -914,7 +959,7 @@ def make_urdf_system(path, joints=None, root: str | None = None, tip: str | None
                          f"{str(error).splitlines()[0] if str(error) else ''}){known}") from None
     eigenvalues = np.linalg.eigvalsh(0.5 * (M0 + M0.T))
     if not np.all(np.isfinite(M0)) or eigenvalues[0] <= 0:
-        raise ValueError(f"path: the mass matrix of {path.name} at theta = 0 is not positive "
+        raise ValueError(f"path: the mass matrix of {path} at theta = 0 is not positive "
                          f"definite (smallest eigenvalue {eigenvalues[0]:.3g}); does every "
                          "joint in `joints` move a link with mass?")
 
@@ -1021,7 +1066,9 @@ def _default_cases(robot: URDFRobot) -> tuple:
     (0 where a side is unbounded) by +0.5 rad (or back by 0.5 rad where that leaves the
     range)."""
     lower, upper = robot.position_limits
-    start = np.where(np.isfinite(lower) & np.isfinite(upper), 0.5 * (lower + upper), 0.0)
+    bounded = np.isfinite(lower) & np.isfinite(upper)
+    start = np.where(bounded, 0.5 * (np.where(bounded, lower, 0.0) + np.where(bounded, upper, 0.0)),
+                     0.0)
     start = np.clip(start, lower, upper)
     goal = np.where(start + 0.5 <= upper, start + 0.5, start - 0.5)
     return ({"start": start.tolist(), "goal": goal.tolist()},)
