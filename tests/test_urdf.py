@@ -544,3 +544,12 @@ def test_urdf_parser_warnings_stay_quiet(tmp_path, capfd):
     capfd.readouterr()
     urdf.make_urdf_system(path, compile=False)
     assert capfd.readouterr().err == ""
+
+
+@pytest.mark.parametrize("inertia", [
+    'ixx="-5.4e-20" iyy="-5.4e-20" izz="0" ixy="0" ixz="0" iyz="0"',  # icub.urdf's r_hip_2
+    'ixx="0.00125" iyy="0.00125" izz="0.002501" ixy="0" ixz="0" iyz="0"',  # a disc, rounded
+    'ixx="0.0833" iyy="0.0833" izz="0" ixy="0" ixz="0" iyz="0"',  # a thin rod
+])
+def test_rounding_in_a_files_inertia_is_not_refused(tmp_path, inertia):
+    urdf._check_urdf(two_link(tmp_path, (L1_INERTIA, inertia)))

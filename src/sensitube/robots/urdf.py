@@ -578,7 +578,9 @@ def _check_inertial(link: str, inertial) -> None:
             raise _URDFError(f"link {link}: inertia {name} = {_shown(inertia.get(name))} is not "
                              "finite")
         values[name] = value
-    negative = [name for name in names[:3] if values[name] < 0]
+    largest = max(abs(values[name]) for name in names)
+    negative = [name for name in names[:3]
+                if values[name] < -max(_PSD_TOLERANCE * largest, _INERTIA_FLOOR)]
     if negative:
         raise _URDFError(f"link {link}: inertia " + ", ".join(
             f"{name} = {values[name]:g}" for name in negative) + " is negative: the inertia "
