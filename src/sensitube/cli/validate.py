@@ -28,6 +28,13 @@ link's origin (an output, tubes on [Π_y Ψ_y], eqs. 6 and 27). ``compile = fals
 through CasADi's virtual machine instead of generated C: for the UR5 that skips a kernel
 build of minutes (once; it is cached) and a 10-run campaign takes seconds.
 
+``[controller] kind = "indi"`` (the quadrotor only) flies the sampled-data INDI of
+:mod:`sensitube.robots.quadrotor_indi` instead of the continuous controller, with
+``sample_period`` (s, default 0.02), ``integrator`` (``"euler"``, the default, or
+``"rk4"``) and ``substeps`` (default 1) in the same table; the campaign's ``dt`` is the
+sample period (left out, it is derived; given, it must equal it). The runs start with
+INDI's memory at zero, which is the nominal hover at rest (``docs/sampled_data.md``).
+
 ``--tube-order 2`` (or ``tube_order = 2``) judges the runs against the second-order
 tubes and reports the first-order ones beside them
 (:mod:`sensitube.studies.validation`, issue 21); it builds the order-2 kernel of the

@@ -9,7 +9,7 @@ scenario's ``[robot]`` table.
 
 from collections.abc import Mapping
 
-from . import quadrotor, tilthex, urdf
+from . import quadrotor, quadrotor_indi, tilthex, urdf
 from .base import Robot
 from .quadrotor import QuadrotorRobot, make_system as make_quadrotor_system
 from .tilthex import (
@@ -20,14 +20,64 @@ from .tilthex import (
 from .tilthex.robot import TilthexRobot
 from .urdf import URDFArm, make_ur5_system, make_urdf_system
 
-__all__ = ["ROBOT_NAMES", "QuadrotorRobot", "Robot", "TilthexGains", "TilthexModel",
-           "TilthexRobot", "URDFArm", "get_robot", "make_quadrotor_system",
-           "make_tilthex_system", "make_ur5_system", "make_urdf_system", "quadrotor",
-           "tilthex", "urdf"]
+__all__ = ["CONTINUOUS", "ROBOT_NAMES", "QuadrotorRobot", "Robot", "TilthexGains",
+           "TilthexModel", "TilthexRobot", "URDFArm", "controller_kinds", "get_robot",
+           "make_quadrotor_system", "make_tilthex_system", "make_ur5_system",
+           "make_urdf_system", "quadrotor", "quadrotor_indi", "tilthex", "urdf",
+           "with_controller"]
 
 #: The robots :func:`get_robot` knows by name.
 ROBOT_NAMES = ("tilthex", "quadrotor", "ur5")
 _TABLE_KEYS = ("name", "urdf", "joints", "root", "tip")
+#: The controller kind every robot has: its own continuous controller (eqs. 1-3), with
+#: the triple poles of :meth:`Robot.with_poles`.
+CONTINUOUS = "continuous"
+#: The robots with more controller kinds than :data:`CONTINUOUS`, by :attr:`Robot.name`:
+#: the function that builds the robot with a kind (``f(robot, kind, **settings)``).
+_CONTROLLERS = {"quadrotor": quadrotor_indi.with_controller}
+#: The settings of a sampled-data controller (``[controller]`` keys besides the poles).
+_SAMPLING = ("sample_period", "integrator", "substeps")
+
+
+def controller_kinds(robot) -> tuple[str, ...]:
+    """The ``[controller] kind`` values ``robot`` flies: its ``controller_kinds``
+    attribute (the quadrotor's: ``("continuous", "indi")``), ``("continuous",)`` for a
+    robot without one."""
+    return tuple(getattr(robot, "controller_kinds", (CONTINUOUS,)))
+
+
+def with_controller(robot, kind: str = CONTINUOUS, *, position_pole: float | None = None,
+                    attitude_pole: float | None = None, **sampling) -> Robot:
+    """``robot`` with the controller of a scenario's ``[controller]`` table.
+
+    ``kind`` is one of :func:`controller_kinds`. ``"continuous"``: the robot's own
+    controller, with triple poles (rad/s) when both are given
+    (:meth:`Robot.with_poles`); the sampling keys (``sample_period``, ``integrator``,
+    ``substeps``) are refused. ``"indi"`` (the quadrotor):
+    :func:`sensitube.robots.quadrotor_indi.with_controller`. Errors are ``ValueError``
+    starting with the key at fault.
+    """
+    unknown = sorted(set(sampling) - set(_SAMPLING))
+    if unknown:
+        raise TypeError(f"with_controller() got an unexpected keyword argument {unknown[0]!r}")
+    kinds = controller_kinds(robot)
+    if kind not in kinds:
+        owner = {"indi": "quadrotor"}.get(kind)
+        where = f"; kind = {kind!r} is the {owner}'s" if owner and owner != robot.name else ""
+        raise ValueError(f"kind: the {robot.name} has no controller {kind!r} (its kinds: "
+                         f"{', '.join(kinds)}{where})")
+    build = _CONTROLLERS.get(robot.name)
+    if build is not None:
+        return build(robot, kind, position_pole=position_pole, attitude_pole=attitude_pole,
+                     **sampling)
+    given = [key for key in _SAMPLING if sampling.get(key) is not None]
+    if given:
+        raise ValueError(f"{given[0]}: only a sampled-data controller (kind = \"indi\") "
+                         f"takes {given[0]}")
+    if (position_pole is None) != (attitude_pole is None):
+        missing = "attitude_pole" if attitude_pole is None else "position_pole"
+        raise ValueError(f"{missing}: give both poles or neither")
+    return robot if position_pole is None else robot.with_poles(position_pole, attitude_pole)
 
 
 def get_robot(spec: "str | Mapping | None" = None) -> Robot:

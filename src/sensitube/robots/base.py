@@ -19,6 +19,12 @@ bodies also give their :math:`(M, h, F)` of :math:`M(q)\dot\nu + h(q, \nu) = F(q
 provide them), for a momentum observer of the residual wrench :math:`W`
 (:mod:`sensitube.observers.momentum`).
 
+A robot may fly more than its own continuous controller: its ``controller_kinds``
+attribute (optional; ``("continuous",)`` without it) lists the ``[controller] kind``
+values of the scenarios, and :func:`sensitube.robots.with_controller` builds the robot
+with one (the quadrotor's ``"indi"``, a sampled-data loop:
+:mod:`sensitube.robots.quadrotor_indi`, ``docs/sampled_data.md``).
+
 A robot that can also run the residual study of Sect. V-B is a :class:`ResidualRobot`:
 ``make_system(residual=True)`` appends its residual :math:`W` (eq. 24) to the plant's
 parameters, nominal zero, and :func:`sensitube.robots.truths.truth_model` gives its :class:`TruthPlant`, the

@@ -693,6 +693,10 @@ class QuadrotorRobot:
     input_unit = "rad^2/s^2"
     residual_names = RESIDUAL_WRENCH_NAMES
     residual_units = ("N", "N", "N", "N m", "N m", "N m")
+    #: The ``[controller] kind`` values the quadrotor flies: this continuous geometric
+    #: controller and the sampled-data INDI of :mod:`sensitube.robots.quadrotor_indi`
+    #: (:func:`sensitube.robots.with_controller` builds either).
+    controller_kinds = ("continuous", "indi")
 
     def with_poles(self, position_pole: float, attitude_pole: float) -> "QuadrotorRobot":
         return replace(self, gains=QuadrotorGains.critically_damped(position_pole, attitude_pole))

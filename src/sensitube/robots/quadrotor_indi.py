@@ -94,7 +94,6 @@ numbers (``examples/quadrotor_indi.py``), ``attitude="matrix"`` (the 18 states o
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -143,7 +142,6 @@ __all__ = [
     "hover_input_of",
     "make_system",
     "measurement",
-    "sampled_data_available",
     "with_controller",
 ]
 
@@ -172,9 +170,11 @@ INTEGRATORS = ("euler", "rk4")
 #: The sample period of clss-py's loop (s), the default.
 DEFAULT_SAMPLE_PERIOD = 1.0 / 50.0
 #: Controller kinds of the quadrotor, as ``[controller] kind`` names them:
-#: ``"geometric"`` (the continuous controller of :mod:`sensitube.robots.quadrotor`) and
-#: ``"indi"`` (this module).
-CONTROLLER_KINDS = ("geometric", "indi")
+#: ``"continuous"`` (the continuous geometric controller of
+#: :mod:`sensitube.robots.quadrotor`; :func:`with_controller` also takes the name
+#: ``"geometric"`` for it) and ``"indi"`` (this module).
+CONTROLLER_KINDS = ("continuous", "indi")
+_ALIASES = {"geometric": "continuous"}
 #: The ``[controller]`` keys of ``kind = "indi"`` besides the poles, with their defaults:
 #: ``sample_period`` (s, > 0; the study's ``dt`` must equal it), ``integrator`` (one of
 #: :data:`INTEGRATORS`) and ``substeps`` (plant steps per period, >= 1).
@@ -419,14 +419,6 @@ class QuinticReference:
 
 
 # --------------------------------------------------------------------------- the closed loop
-def sampled_data_available() -> bool:
-    """Whether :class:`~sensitube.ClosedLoopSystem` takes the sampled-data keywords
-    (``controller_update``, ``measurement``, ``sample_period``; issue 22)."""
-    keywords = inspect.signature(ClosedLoopSystem).parameters
-    return all(name in keywords for name in ("controller_update", "measurement",
-                                             "sample_period", "integrator", "substeps"))
-
-
 def _check_sampling(sample_period, integrator, substeps):
     if isinstance(sample_period, bool) or not isinstance(sample_period, (int, float)) \
             or not (math.isfinite(sample_period) and sample_period > 0):
@@ -449,8 +441,6 @@ def make_system(*, model: QuadrotorModel = NOMINAL_MODEL, gains: INDIGains = DEF
     residual wrench of :mod:`sensitube.robots.quadrotor`, which the sensor measures),
     ``n_r = 16``. The plant is integrated over each ``sample_period`` (s; the ``dt`` of
     ``propagate`` and ``simulate``) with ``substeps`` steps of ``integrator``.
-    Needs the sampled-data closed loop of issue 22 (:func:`sampled_data_available`);
-    without it, a ``NotImplementedError`` that says so.
     """
     if not isinstance(model, QuadrotorModel):
         raise TypeError(f"model must be a QuadrotorModel, got {type(model).__name__}")
@@ -458,10 +448,6 @@ def make_system(*, model: QuadrotorModel = NOMINAL_MODEL, gains: INDIGains = DEF
         raise TypeError(f"gains must be INDIGains, got {type(gains).__name__}")
     _check_choice("attitude", attitude, ATTITUDES)
     sample_period, integrator, substeps = _check_sampling(sample_period, integrator, substeps)
-    if not sampled_data_available():
-        raise NotImplementedError(
-            "the INDI quadrotor is a sampled-data loop: this ClosedLoopSystem does not take "
-            "controller_update/measurement/sample_period yet (issue 22)")
     names = parameter_names(bool(residual))
     n = N_PARAMETERS  # the controller's entries (a residual wrench is the plant's only)
     if attitude == "matrix":
@@ -527,16 +513,17 @@ class QuadrotorINDIRobot(QuadrotorRobot):
                            compile=compile, residual=residual)
 
 
-def with_controller(robot: QuadrotorRobot, kind: str = "geometric", *,
+def with_controller(robot: QuadrotorRobot, kind: str = "continuous", *,
                     position_pole: float | None = None, attitude_pole: float | None = None,
                     sample_period: float | None = None, integrator: str | None = None,
                     substeps: int | None = None) -> QuadrotorRobot:
     """The quadrotor ``robot`` (its model kept) with the controller of a scenario's
     ``[controller]`` table.
 
-    ``kind = "geometric"``: a :class:`~sensitube.robots.quadrotor.QuadrotorRobot`, triple
-    poles when both poles are given (:meth:`~sensitube.robots.quadrotor.QuadrotorRobot.
-    with_poles`), its gains otherwise; the sampling keys are refused. ``kind = "indi"``:
+    ``kind = "continuous"`` (or its other name ``"geometric"``): a
+    :class:`~sensitube.robots.quadrotor.QuadrotorRobot`, triple poles when both poles are
+    given (:meth:`~sensitube.robots.quadrotor.QuadrotorRobot.with_poles`), its gains
+    otherwise; the sampling keys are refused. ``kind = "indi"``:
     a :class:`QuadrotorINDIRobot` with ``sample_period`` (s), ``integrator`` and
     ``substeps`` (defaults :data:`INDI_SETTINGS`), double poles when both poles are
     given, clss-py's gains otherwise. Errors are ``ValueError`` starting with the key at
@@ -544,6 +531,7 @@ def with_controller(robot: QuadrotorRobot, kind: str = "geometric", *,
     """
     if not isinstance(robot, QuadrotorRobot):
         raise TypeError(f"robot must be a QuadrotorRobot, got {type(robot).__name__}")
+    kind = _ALIASES.get(kind, kind) if isinstance(kind, str) else kind
     if kind not in CONTROLLER_KINDS:
         raise ValueError(f"kind: unknown controller {kind!r} of the quadrotor (known: "
                          f"{', '.join(CONTROLLER_KINDS)})")
@@ -551,7 +539,7 @@ def with_controller(robot: QuadrotorRobot, kind: str = "geometric", *,
         missing = "attitude_pole" if attitude_pole is None else "position_pole"
         raise ValueError(f"{missing}: give both poles or neither")
     sampling = {"sample_period": sample_period, "integrator": integrator, "substeps": substeps}
-    if kind == "geometric":
+    if kind == "continuous":
         given = [key for key, value in sampling.items() if value is not None]
         if given:
             raise ValueError(f"{given[0]}: only kind = \"indi\" takes {given[0]}")

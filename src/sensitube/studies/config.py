@@ -29,30 +29,43 @@ a configuration gives their schema in :meth:`StudyConfig.open_schema`).
 A configuration whose schema depends on the robot (pose lengths, default cases, the
 uncertainty preset) overrides :meth:`StudyConfig.schema` and takes ``robot``; checks
 across keys (a duration that is a whole number of steps) go in
-:meth:`StudyConfig.check`, which gets the resolved mapping and the source.
+:meth:`StudyConfig.check`, which gets the resolved mapping and the source; checks that
+need the robot (a ``[controller] kind`` the robot flies) in :meth:`StudyConfig.check_for`.
+
+A value whose default depends on other keys (a study's ``dt`` that is its sampled-data
+controller's sample period, the poles of a controller kind) is *derived*: left out
+(``None``), it is filled in when the configuration is built and remembered as derived,
+so :meth:`StudyConfig.replace` and :meth:`StudyConfig.checked` derive it again from the
+new values instead of holding on to the old one; :meth:`StudyConfig.as_dict` echoes it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from ..robots import CONTINUOUS, controller_kinds, with_controller
+from ..robots.quadrotor_indi import INDI_POLES, INDI_SETTINGS, INTEGRATORS
 from ..robots.tilthex.model import (DEFAULT_ATTITUDE_POLE, DEFAULT_POSITION_POLE,
                                     TilthexGains)
-from .scenario import Field, TableList, read_scenario_file, resolve
+from .scenario import Field, ScenarioError, TableList, check_steps, read_scenario_file, resolve
 
 __all__ = ["StudyConfig", "setting", "table", "tables", "open_table", "ControllerConfig",
-           "RobotConfig", "gains_from", "schema_robot"]
+           "RobotConfig", "gains_from", "schema_robot", "study_dt", "check_study_steps",
+           "CONTROLLER_DEFAULTS"]
 
 _SETTING = "sensitube.setting"
 _OPEN = "sensitube.open_table"
 _CHECKS = ("minimum", "exclusive", "length", "min_length", "choices", "help")
 #: The attribute where a configuration keeps the robot its schema was built for.
 _ROBOT = "_schema_robot"
+#: The attribute where a configuration keeps the names of its derived fields.
+_DERIVED = "_derived_fields"
 
 
 def _frozen(value):
@@ -121,6 +134,34 @@ def _kind(annotation) -> tuple[str, Any]:
     raise TypeError(f"a configuration field cannot have the type {annotation!r}")
 
 
+def _derive(config, **values) -> None:
+    """Set the derived ``values`` of the (frozen) ``config`` and remember them as derived
+    (for a ``__post_init__``)."""
+    for name, value in values.items():
+        object.__setattr__(config, name, value)
+    object.__setattr__(config, _DERIVED, getattr(config, _DERIVED, frozenset()) | set(values))
+
+
+def _given(value):
+    """Plain data as :func:`_plain`, without the derived fields of configurations: what
+    rebuilding the configuration must derive again."""
+    if isinstance(value, StudyConfig):
+        derived = getattr(value, _DERIVED, frozenset())
+        plain: dict = {}
+        for field, _ in value._fields():
+            if field.name in derived:
+                continue
+            item = getattr(value, field.name)
+            if field.metadata.get(_OPEN):
+                plain.update(_plain(item))
+            else:
+                plain[field.name] = _given(item)
+        return plain
+    if isinstance(value, (tuple, list)):
+        return [_given(v) for v in value]
+    return _plain(value)
+
+
 def _present(data: Mapping) -> dict:
     """``data`` without its ``None`` values, in nested tables too: ``None`` is what an
     absent key echoes as (TOML has no null), so it means "the default"."""
@@ -184,6 +225,18 @@ class StudyConfig:
         :class:`~sensitube.studies.scenario.ScenarioError` naming ``source`` and the keys."""
 
     @classmethod
+    def check_for(cls, resolved: dict, source: str, robot, prefix: str = "") -> None:
+        """Checks of the resolved mapping that need ``robot`` (``None``: the Tilthex); the
+        keys are named with ``prefix`` (the table's path, e.g. ``"controller."``). The
+        default checks the nested tables; :meth:`from_mapping` calls it before
+        :meth:`check`."""
+        for field, annotation in cls._fields():
+            kind, inner = _kind(annotation) if not field.metadata.get(_OPEN) else ("", None)
+            if kind == "table":
+                inner.check_for(resolved[field.name], source, robot,
+                                f"{prefix}{field.name}.")
+
+    @classmethod
     def from_resolved(cls, resolved: Mapping, robot=None):
         """The configuration of a mapping already checked against :meth:`schema` (for
         ``robot``, which the configuration and its tables remember for :meth:`replace`)."""
@@ -212,6 +265,7 @@ class StudyConfig:
         names ``source`` and the key of the first problem. ``None`` values count as
         absent keys."""
         resolved = resolve(_present(data or {}), cls.schema(robot), source)
+        cls.check_for(resolved, source, robot)
         cls.check(resolved, source)
         return cls.from_resolved(resolved, robot)
 
@@ -240,8 +294,8 @@ class StudyConfig:
     def replace(self, **changes):
         """A copy with ``changes`` (field names to new values), checked like a file, for
         the robot the configuration was built for (:meth:`from_mapping`)."""
-        return type(self).from_mapping({**self.as_dict(), **{k: _plain(v) for k, v in
-                                                             changes.items()}},
+        return type(self).from_mapping({**_given(self), **{k: _given(v) for k, v in
+                                                           changes.items()}},
                                        robot=getattr(self, _ROBOT, None))
 
     def checked(self, robot=None, source: str = "<config>"):
@@ -249,23 +303,140 @@ class StudyConfig:
         field by field skips the checks of :meth:`from_mapping`): a copy, or a
         :class:`~sensitube.studies.scenario.ScenarioError` (a ``ValueError``) naming
         ``source`` and the key. A study calls it first."""
-        return type(self).from_mapping(self.as_dict(), source, robot=robot)
+        return type(self).from_mapping(_given(self), source, robot=robot)
+
+
+#: The defaults of each ``[controller] kind``: the poles (rad/s) and, for a sampled-data
+#: controller, its sample period (s), plant integrator and sub-steps. ``"continuous"``:
+#: the robot's own controller, triple poles at 2 and 6 rad/s; ``"indi"``: the quadrotor's
+#: INDI (:mod:`sensitube.robots.quadrotor_indi`), clss-py's gains as double poles
+#: (:data:`~sensitube.robots.quadrotor_indi.INDI_POLES`) at 50 Hz, one Euler step per
+#: period (:data:`~sensitube.robots.quadrotor_indi.INDI_SETTINGS`).
+CONTROLLER_DEFAULTS = {
+    CONTINUOUS: {"position_pole": DEFAULT_POSITION_POLE, "attitude_pole": DEFAULT_ATTITUDE_POLE},
+    "indi": {**INDI_POLES, **INDI_SETTINGS},
+}
+_SAMPLING_KEYS = ("sample_period", "integrator", "substeps")
 
 
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig(StudyConfig):
-    """The ``[controller]`` table of the Tilthex's studies: the triple real poles of
-    :meth:`~sensitube.robots.tilthex.model.TilthexGains.critically_damped` (rad/s)."""
+    """The ``[controller]`` table: which controller flies the robot and its settings.
 
-    position_pole: float = setting(DEFAULT_POSITION_POLE, minimum=0.0, exclusive=True,
-                                   help="triple pole of the position channels (rad/s)")
-    attitude_pole: float = setting(DEFAULT_ATTITUDE_POLE, minimum=0.0, exclusive=True,
-                                   help="triple pole of the attitude channels (rad/s)")
+    ``kind`` is ``"continuous"`` (the default: the robot's own continuous controller,
+    triple real poles, :meth:`~sensitube.robots.tilthex.model.TilthexGains.
+    critically_damped` for the Tilthex) or ``"indi"`` (the quadrotor only: the
+    sampled-data INDI of :mod:`sensitube.robots.quadrotor_indi`, double real poles).
+    A sampled-data kind also takes ``sample_period`` (s), ``integrator`` (``"euler"``
+    or ``"rk4"``) and ``substeps`` (plant steps per period); the study's ``dt`` is its
+    sample period (:func:`study_dt`). Keys left out take the kind's defaults
+    (:data:`CONTROLLER_DEFAULTS`), derived: changing ``kind`` with :meth:`replace`
+    changes them too."""
+
+    kind: str = setting(CONTINUOUS, choices=tuple(CONTROLLER_DEFAULTS),
+                        help="the robot's continuous controller, or \"indi\" (the quadrotor's "
+                             "sampled-data INDI)")
+    position_pole: float | None = setting(None, minimum=0.0, exclusive=True,
+                                          help="pole of the position channels (rad/s; "
+                                               "default 2, indi: sqrt 5)")
+    attitude_pole: float | None = setting(None, minimum=0.0, exclusive=True,
+                                          help="pole of the attitude channels (rad/s; "
+                                               "default 6, indi: sqrt 150)")
+    sample_period: float | None = setting(None, minimum=0.0, exclusive=True,
+                                          help="kind = \"indi\": sample period (s, default "
+                                               "0.02), the study's dt")
+    integrator: str | None = setting(None, choices=INTEGRATORS,
+                                     help="kind = \"indi\": plant integrator over a period "
+                                          "(default euler)")
+    substeps: int | None = setting(None, minimum=1,
+                                   help="kind = \"indi\": plant steps per period (default 1)")
+
+    def __post_init__(self):
+        defaults = CONTROLLER_DEFAULTS.get(self.kind, CONTROLLER_DEFAULTS[CONTINUOUS])
+        missing = {key: value for key, value in defaults.items()
+                   if getattr(self, key) is None}
+        if missing:
+            _derive(self, **missing)
+
+    @classmethod
+    def check_for(cls, resolved: dict, source: str, robot, prefix: str = "") -> None:
+        """``kind`` one the robot flies (:func:`~sensitube.robots.controller_kinds`), the
+        sampling keys only with a sampled-data kind."""
+        robot = schema_robot(robot)
+        kind, kinds = resolved["kind"], controller_kinds(robot)
+        if kind not in kinds:
+            owner = " (the quadrotor's)" if kind == "indi" else ""
+            raise ScenarioError(f"{source}: key '{prefix}kind': the {robot.name} has no "
+                                f"controller {kind!r}{owner}; its kinds: {', '.join(kinds)}")
+        for key in _SAMPLING_KEYS:
+            if resolved[key] is not None and key not in CONTROLLER_DEFAULTS[kind]:
+                raise ScenarioError(f"{source}: key '{prefix}{key}': only a sampled-data "
+                                    f"controller (kind = \"indi\") takes {key}, not kind = "
+                                    f"{kind!r}")
+
+    @classmethod
+    def sample_period_of(cls, resolved: Mapping) -> float | None:
+        """The sample period (s) of a resolved ``[controller]`` mapping, ``None`` for a
+        continuous controller."""
+        defaults = CONTROLLER_DEFAULTS.get(resolved["kind"], {})
+        if "sample_period" not in defaults:
+            return None
+        period = resolved.get("sample_period")
+        return float(defaults["sample_period"] if period is None else period)
+
+    @property
+    def sampled(self) -> bool:
+        """Whether the controller is a sampled-data one (it has a sample period)."""
+        return "sample_period" in CONTROLLER_DEFAULTS.get(self.kind, {})
+
+    def settings(self) -> dict:
+        """The keywords of :func:`sensitube.robots.with_controller` (without ``kind``):
+        the poles, and a sampled-data kind's sampling keys."""
+        keys = ("position_pole", "attitude_pole") + (_SAMPLING_KEYS if self.sampled else ())
+        return {key: getattr(self, key) for key in keys}
+
+    def apply_to(self, robot):
+        """``robot`` flown by this controller (:func:`sensitube.robots.with_controller`);
+        a ``ValueError`` naming the key (``controller.kind``, ...) if it cannot be."""
+        try:
+            return with_controller(robot, self.kind, **self.settings())
+        except ValueError as error:
+            raise ValueError(f"controller.{error}") from None
 
     def gains(self) -> TilthexGains:
         """The Tilthex's gains for these poles."""
         return TilthexGains.critically_damped(position_pole=self.position_pole,
                                               attitude_pole=self.attitude_pole)
+
+
+def study_dt(resolved: Mapping, source: str, default: float | None, key: str = "dt") -> float:
+    """The step (s) of a study whose resolved mapping has ``resolved[key]`` (``None``:
+    not given) and a ``controller`` table: with a sampled-data controller its sample
+    period, which a given ``dt`` must equal (else a :class:`ScenarioError` naming both
+    keys); with a continuous one the given ``dt`` or ``default``."""
+    period = ControllerConfig.sample_period_of(resolved["controller"])
+    dt = resolved.get(key)
+    if period is None:
+        return default if dt is None else dt
+    if dt is not None and not math.isclose(dt, period, rel_tol=1e-12, abs_tol=0.0):
+        raise ScenarioError(
+            f"{source}: keys '{key}' = {dt:g} s and 'controller.sample_period' = {period:g} s "
+            f"disagree: a sampled-data controller (kind = \"{resolved['controller']['kind']}\") "
+            f"steps once per sample period, so set {key} = {period:g} or leave {key} out")
+    return period
+
+
+def check_study_steps(resolved: Mapping, source: str, default: float | None,
+                      durations: tuple[str, ...] = ("duration",)) -> int:
+    """:func:`~sensitube.studies.scenario.check_steps` on the step of :func:`study_dt`,
+    named as the scenario gives it: ``'dt'``, or ``'controller.sample_period'`` when the
+    step is a sampled-data controller's sample period and ``dt`` was left out."""
+    dt = study_dt(resolved, source, default)
+    if resolved.get("dt") is None and ControllerConfig.sample_period_of(resolved["controller"]):
+        controller = {**resolved["controller"], "sample_period": dt}
+        return check_steps({**resolved, "controller": controller}, source, durations,
+                           dt="controller.sample_period")
+    return check_steps({**resolved, "dt": dt}, source, durations)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -297,5 +468,5 @@ def gains_from(scenario) -> TilthexGains:
     """The controller gains of a configuration with a ``controller`` table, or of a
     resolved scenario mapping's ``[controller]`` table (rad/s poles)."""
     controller = scenario.controller if isinstance(scenario, StudyConfig) else \
-        ControllerConfig.from_resolved(scenario["controller"])
+        ControllerConfig(**scenario["controller"])
     return controller.gains()

@@ -631,7 +631,7 @@ class ResidualResult:
 def _settings(config: ResidualConfig, robot) -> FlightSettings:
     """The :class:`FlightSettings` of a configuration for ``robot`` at its
     ``[controller]`` poles, with its ``[truth]`` values."""
-    robot = robot.with_poles(config.controller.position_pole, config.controller.attitude_pole)
+    robot = config.controller.apply_to(robot)
     truth = truth_model(robot, **{k: (tuple(v) if isinstance(v, (list, tuple)) else v)
                                   for k, v in config.truth.values.items()})
     return FlightSettings(duration=config.duration, hold=config.hold, dt=config.dt,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, fields
 
+from ..robots import CONTINUOUS
 from .config import ControllerConfig, RobotConfig, StudyConfig, open_table, setting, table, tables
 from .residual_setup import TILTHEX_DEFAULTS, residual_defaults
 from .scenario import Field, ScenarioError, TableList, check_steps
@@ -150,6 +151,15 @@ class ResidualConfig(StudyConfig):
 
     @classmethod
     def check(cls, resolved: dict, source: str) -> None:
+        """At least one test flight; ``duration + hold`` a whole number of steps ``dt``;
+        the robot's continuous controller (the truth plants of
+        :mod:`sensitube.robots.truths` fly it, not a sampled-data one)."""
+        kind = resolved["controller"]["kind"]
+        if kind != CONTINUOUS:
+            raise ScenarioError(f"{source}: key 'controller.kind': the residual study flies "
+                                f"the robot's continuous controller (its truth plants have "
+                                f"no sampled-data loop); kind = {kind!r} is for validate and "
+                                f"plan")
         if not resolved["mass_offsets_kg"]:
             raise ScenarioError(f"{source}: key 'mass_offsets_kg': give at least one flight")
         check_steps(resolved, None if source == "<defaults>" else source, ("duration", "hold"))

@@ -55,11 +55,11 @@ from ..core.trajectory import Trajectory, output_sensitivity
 from ..planning.polynomial import PolynomialReference
 from ..planning.problem import RobustTrajectoryProblem
 from ..planning.worst_case import adversarial_check
-from .config import (ControllerConfig, RobotConfig, StudyConfig, open_table, schema_robot,
-                     setting, table)
+from .config import (ControllerConfig, RobotConfig, StudyConfig, _derive, open_table,
+                     schema_robot, setting, check_study_steps, study_dt, table)
 from .input_limits import input_limit_report
 from .plan_config import SolverConfig
-from .scenario import Field, check_steps
+from .scenario import Field
 
 __all__ = ["SETTINGS", "PlanSetting", "RobotPlan", "RobotObstacleConfig",
            "RobotUncertaintyConfig", "RobotPlanConfig", "RobotPlanResult", "plan_robot",
@@ -276,7 +276,9 @@ class RobotPlanConfig(StudyConfig):
                                    "(default: when a compiler is found)")
     duration: float | None = setting(None, minimum=0.0, exclusive=True, help="T in s")
     dt: float | None = setting(None, minimum=0.0, exclusive=True,
-                               help="RK4 step and constraint grid (s)")
+                               help="step and constraint grid (s; default the robot's, or a "
+                                    "sampled-data controller's sample_period, which it must "
+                                    "equal)")
     samples: int = setting(500, minimum=1, help="perturbed runs per plan")
     seed: int = setting(2024, minimum=0)
     batch_size: int = setting(250, minimum=1, help="simulations per compiled call")
@@ -301,7 +303,6 @@ class RobotPlanConfig(StudyConfig):
         pose = dict(kind="vector", length=robot.pose_size, required=not known,
                     help=f"a pose of the {robot.name} ({robot.pose_size} numbers)")
         defaults = {"duration": default.duration if known else 3.0,
-                    "dt": default.dt if known else 0.01,
                     "body_radius": default.body_radius if known else 0.0}
         for key, value in defaults.items():
             schema[key] = dataclasses.replace(schema[key], default=value)
@@ -309,10 +310,34 @@ class RobotPlanConfig(StudyConfig):
         schema["goal"] = Field(**pose, default=list(default.goal) if known else None)
         return schema
 
+    @staticmethod
+    def _default_dt(robot) -> float:
+        """The step of the robot's setting (0.01 s without one)."""
+        default = setting_for(schema_robot(robot))
+        return default.dt if default is not None else 0.01
+
     @classmethod
-    def check(cls, resolved: dict, source: str) -> None:
-        """``duration`` a whole number of steps ``dt``."""
-        check_steps(resolved, source)
+    def _dt(cls, resolved: dict, source: str, robot) -> float:
+        """The step: the given ``dt``, the sample period of a sampled-data controller
+        (which a given ``dt`` must equal), or the robot's setting's (:func:`study_dt`)."""
+        return study_dt(resolved, source, cls._default_dt(robot))
+
+    @classmethod
+    def check_for(cls, resolved: dict, source: str, robot, prefix: str = "") -> None:
+        """The tables' checks; ``dt`` (:meth:`_dt`) and ``duration`` a whole number of
+        steps of it."""
+        super().check_for(resolved, source, robot, prefix)
+        check_study_steps(resolved, source, cls._default_dt(robot))
+
+    @classmethod
+    def from_resolved(cls, resolved, robot=None):
+        """:meth:`StudyConfig.from_resolved` with ``dt`` derived when it was left out."""
+        if resolved["dt"] is not None:
+            return super().from_resolved(resolved, robot)
+        config = super().from_resolved(
+            {**resolved, "dt": cls._dt(resolved, "<config>", robot)}, robot)
+        _derive(config, dt=config.dt)
+        return config
 
     @property
     def n_steps(self) -> int:
@@ -368,14 +393,17 @@ def run_robot_plan(config: RobotPlanConfig, robot, out=None, *, quiet: bool = Fa
     """The plan study of :class:`RobotPlanConfig` for ``robot`` (a
     :class:`~sensitube.robots.base.Robot`; see :mod:`sensitube.cli.robot_plan`): the
     configuration is checked for it (the fields left ``None`` take its setting), its
-    controller takes the poles of ``config.controller``. With ``out`` (a folder) it writes
+    controller is that of ``config.controller`` (:meth:`~sensitube.studies.config.
+    ControllerConfig.apply_to`: its poles, or the quadrotor's sampled-data INDI, whose
+    sensitivities the planner propagates with ``sensitivity_stride = 1``, one step per
+    sample period). With ``out`` (a folder) it writes
     ``out/summary.json`` (:meth:`RobotPlanResult.summary`) and ``out/plan.png`` through a
     staged folder. Returns the :class:`RobotPlanResult`."""
     from ..report.output import Stopwatch, staged_output, write_json
     from ..report.robot_plan import plot_robot_plan
 
     config = config.checked(robot)
-    robot = robot.with_poles(**config.controller.as_dict())
+    robot = config.controller.apply_to(robot)
     watch = Stopwatch()
     with watch("plan"):
         nominal, robust, description = plan_robot(

@@ -609,8 +609,9 @@ def run_validation(config: ValidationConfig | None = None, robot=None, out=None,
 
     ``robot`` is a :class:`~sensitube.robots.base.Robot` (default: the configuration's
     ``[robot]`` table through :func:`~sensitube.robots.get_robot`, the Tilthex when it is
-    empty); its controller takes the poles of ``config.controller``
-    (:meth:`Robot.with_poles`); the configuration is checked for it
+    empty); its controller is that of ``config.controller`` (its poles, or the quadrotor's
+    sampled-data INDI: :meth:`~sensitube.studies.config.ControllerConfig.apply_to`); the
+    configuration is checked for it
     (:meth:`~sensitube.studies.config.StudyConfig.checked`: poses of its size, bounds of
     its preset). The validated position is the robot's position rows, or its
     :meth:`Robot.position` output when it has none (an arm's tip). With ``out`` (a folder)
@@ -632,7 +633,7 @@ def run_validation(config: ValidationConfig | None = None, robot=None, out=None,
         if robot is None:
             robot = get_robot(config.robot.as_dict())
         config = config.checked(robot)
-        robot = robot.with_poles(**config.controller.as_dict())
+        robot = config.controller.apply_to(robot)
         system = robot.make_system(compile=config.compile)
         nominal_parameters = robot.nominal_parameters()
         uncertainty = with_set(robot.uncertainty, config.uncertainty)

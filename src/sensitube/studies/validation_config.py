@@ -24,13 +24,15 @@ from dataclasses import dataclass
 
 from ..core.uncertainty import SET_KINDS
 from ..robots.tilthex.robot import DEFAULT_CASES, PRESET
-from .config import (ControllerConfig, RobotConfig, StudyConfig, open_table, schema_robot, setting,
-                     table, tables)
-from .scenario import Field, TableList, check_at_most, check_steps
+from .config import (ControllerConfig, RobotConfig, StudyConfig, _derive, open_table,
+                     schema_robot, setting, check_study_steps, table, tables)
+from .scenario import Field, TableList, check_at_most
 
 __all__ = ["CaseConfig", "ValidationUncertaintyConfig", "ValidationConfig"]
 
 _POSE_HELP = "[x, y, z, roll, pitch, yaw] in m and rad"
+#: The step (s) of a campaign with a continuous controller, when ``dt`` is left out.
+DEFAULT_DT = 0.01
 
 
 @dataclass(frozen=True)
@@ -77,7 +79,9 @@ class ValidationConfig(StudyConfig):
 
     ``compile`` ``None`` builds C kernels when a compiler is found (``False``: CasADi's
     virtual machine, no build); ``worst_case_times`` are the times (s) of the linear worst
-    cases, within ``duration``, which must be a whole number of steps ``dt``;
+    cases, within ``duration``, which must be a whole number of steps ``dt`` (default
+    0.01 s; with a sampled-data ``[controller]``, ``kind = "indi"``, its
+    ``sample_period``, derived when ``dt`` is left out and an error when they differ);
     ``tube_order`` (1 or 2) the order of the tubes the campaign is judged against (with 2
     the nominal is propagated with its second-order sensitivities over the quantities of
     non-zero bound, and both orders are reported)."""
@@ -88,7 +92,9 @@ class ValidationConfig(StudyConfig):
                                    "is found); false: CasADi's virtual machine, no build (a UR5 "
                                    "kernel takes minutes to build once, then comes from the cache)")
     duration: float = setting(3.0, minimum=0.0, exclusive=True, help="T in s")
-    dt: float = setting(0.01, minimum=0.0, exclusive=True, help="RK4 step in s")
+    dt: float | None = setting(None, minimum=0.0, exclusive=True,
+                               help="step in s (default 0.01; a sampled-data controller's "
+                                    "sample_period, which it must equal)")
     samples: int = setting(500, minimum=1, help="perturbed simulations per case")
     seed: int = setting(2024, minimum=0)
     worst_case_times: tuple[float, ...] = setting([0.5, 1.0, 1.5, 2.0, 2.5, 3.0], minimum=0.0,
@@ -111,13 +117,19 @@ class ValidationConfig(StudyConfig):
         schema["case"] = TableList(schema["case"].schema, default=tuple(robot.default_cases))
         return schema
 
+    def __post_init__(self):
+        if self.dt is None:  # derived: the controller's sample period, or 0.01 s
+            period = self.controller.sample_period if self.controller.sampled else None
+            _derive(self, dt=DEFAULT_DT if period is None else float(period))
+
     @classmethod
     def check(cls, resolved: dict, source: str) -> None:
-        """``duration`` a whole number of steps ``dt``; ``worst_case_times`` within it."""
-        check_steps(resolved, source)
+        """``dt`` the sample period of a sampled-data controller (:func:`study_dt`);
+        ``duration`` a whole number of steps ``dt``; ``worst_case_times`` within it."""
+        check_study_steps(resolved, source, DEFAULT_DT)
         check_at_most(resolved, source, "worst_case_times", "duration")
 
     @property
     def n_steps(self) -> int:
-        """RK4 steps of each run, ``duration / dt``."""
+        """Steps of each run, ``duration / dt``."""
         return int(round(self.duration / self.dt))
