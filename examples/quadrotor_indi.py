@@ -16,11 +16,13 @@ reference values are issue 22's, from running clss-py at T = 2.5 s. Each period:
 input from the state and INDI's memory, the sensor (linear and angular acceleration of
 the true plant), one Euler step of the plant with the input held, the memory updated.
 
-With the sampled-data :class:`~sensitube.ClosedLoopSystem` (issue 22) the example uses
-``system.propagate``. Until that is in the tree it takes the same Euler loop from the
-module's CasADi callables and propagates its exact sensitivities itself
-(:math:`S_{k+1} = \partial x_{k+1}/\partial x_k\, S_k + \partial x_{k+1}/\partial p`,
-:math:`x = (q, \xi)`), which is what clss-py's scripts do too.
+Here it is the sampled-data :class:`~sensitube.ClosedLoopSystem` of
+:func:`sensitube.robots.quadrotor_indi.make_system` (``integrator="euler"``,
+``substeps=1``, ``sample_period=1/50``), and the numbers come from ``system.propagate``:
+its Π is the exact derivative of the discrete loop,
+:math:`S_{k+1} = \partial x_{k+1}/\partial x_k\, S_k + \partial x_{k+1}/\partial p`
+with :math:`x = (q, \xi)`, which is what clss-py's scripts propagate too
+(``docs/sampled_data.md``).
 
 Result: the 12-state Euler-angle loop reproduces the six numbers to better than 5e-6
 relative (the reference is given to five digits). The differences of model:
@@ -60,7 +62,6 @@ import json
 import sys
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 from sensitube.robots import quadrotor as quad
@@ -76,42 +77,16 @@ LABELS = {"x": "x(T) [m]", "z": "z(T) [m]", "dx/dm": "dx/dm [m/kg]",
           "dz/dk_f": "dz/dk_f [m/(N/(rad/s)^2)]"}
 
 
-def discrete_propagate(attitude, q0, p, reference):
-    """The Euler loop of the module's callables and its exact sensitivities, without the
-    sampled-data core: ``(q (N+1, n_q), Pi (N+1, n_q, n_p))``."""
-    model, gains = qi.CLSS_PY_MODEL, qi.CLSS_PY_GAINS
-    n_q = q0.size
-    x, r, pp = ca.SX.sym("x", n_q + 10), ca.SX.sym("r", 16), ca.SX.sym("p", p.size)
-    q, xi = x[:n_q], x[n_q:]
-    plant = qi.euler_dynamics if attitude == "euler" else quad.dynamics
-    u = qi.control(q, xi, r, p, model=model, gains=gains, attitude=attitude)  # nominal p_n
-    y = qi.measurement(q, u, pp, model=model, attitude=attitude)
-    following = ca.vertcat(q + DT * plant(q, u, pp, model=model),
-                           qi.controller_update(q, xi, u, y, r, p, model=model))
-    step = ca.Function("step", [x, r, pp], [following, ca.jacobian(following, x),
-                                            ca.jacobian(following, pp)])
-    state, S = np.concatenate([q0, np.zeros(10)]), np.zeros((n_q + 10, p.size))
-    qs, Pis = [q0], [S[:n_q]]
-    for k in range(N_STEPS):
-        following, J_x, J_p = (np.array(v) for v in step(state, reference(k * DT), p))
-        state, S = following.reshape(-1), J_x @ S + J_p
-        qs.append(state[:n_q]), Pis.append(S[:n_q])
-    return np.array(qs), np.array(Pis)
-
-
 def loop_numbers(attitude: str) -> dict:
     """The six quantities of the table for the loop on the ``attitude`` state."""
     p = quad.nominal_parameters(model=qi.CLSS_PY_MODEL)
     q0 = np.zeros(12) if attitude == "euler" else quad.hover_state()
     reference = qi.QuinticReference(START, GOAL, DURATION)
-    if qi.sampled_data_available():
-        system = qi.make_system(model=qi.CLSS_PY_MODEL, gains=qi.CLSS_PY_GAINS,
-                                sample_period=DT, integrator="euler", substeps=1,
-                                attitude=attitude)
-        trajectory = system.propagate(q0, p, reference, DT, N_STEPS)
-        q, Pi = trajectory.q, trajectory.Pi
-    else:
-        q, Pi = discrete_propagate(attitude, q0, p, reference)
+    system = qi.make_system(model=qi.CLSS_PY_MODEL, gains=qi.CLSS_PY_GAINS,
+                            sample_period=DT, integrator="euler", substeps=1,
+                            attitude=attitude)
+    trajectory = system.propagate(q0, p, reference, DT, N_STEPS)
+    q, Pi = trajectory.q, trajectory.Pi
     thrust = quad.PARAMETER_SLICES["thrust_coefficients"]
     x, z = 0, 2
     return {"x": float(q[-1, x]), "z": float(q[-1, z]),
@@ -124,8 +99,7 @@ def main(out: Path = Path("sensitube-out/examples")) -> dict:
     ``{"reference": ..., "euler": ..., "matrix": ..., "path": ...}``."""
     numbers = {"reference": REFERENCE, "euler": loop_numbers("euler"),
                "matrix": loop_numbers("matrix"),
-               "path": "ClosedLoopSystem.propagate" if qi.sampled_data_available()
-               else "discrete_propagate (no sampled-data ClosedLoopSystem yet)"}
+               "path": "ClosedLoopSystem.propagate"}
     print(f"clss-py's INDI loop at T = {N_STEPS * DT:g} s ({numbers['path']})")
     print(f"{'quantity':27s} {'clss-py':>10s} {'Euler angles':>13s} {'rel. diff':>10s} "
           f"{'vec(R)':>11s} {'rel. diff':>10s}")

@@ -10,7 +10,6 @@ once the sampled-data ClosedLoopSystem is in the tree, the system built by
 ``quadrotor_indi.make_system`` (states, and Pi, Theta, Psi against central differences).
 """
 
-import inspect
 import json
 import math
 import subprocess
@@ -38,11 +37,6 @@ MATRIX_TABLE = {"x": 0.484412, "z": 0.500597, "dx/dm": -0.0834616, "dx/dk_f": 61
                 "dz/dm": -0.00615999, "dz/dk_f": 46.1295}
 CLSS_PY = qi.CLSS_PY_MODEL
 GAINS = (5.0, 2.0 * math.sqrt(5.0), 150.0, 2.0 * math.sqrt(150.0))  # kp, kd, kR, k_omega
-
-needs_sampled_core = pytest.mark.skipif(
-    "controller_update" not in inspect.signature(st.ClosedLoopSystem).parameters,
-    reason="ClosedLoopSystem does not take controller_update yet: the sampled-data core of "
-           "issue 22 is not merged; this test runs once it is")
 
 
 # --------------------------------------------------------------------------- the numpy model
@@ -342,17 +336,18 @@ def test_indi_robot_conforms_and_selects_its_settings():
         assert value == pytest.approx(getattr(qi.CLSS_PY_GAINS, name), rel=1e-15), name
     back = robot.with_controller("geometric", position_pole=2.0, attitude_pole=6.0)
     assert type(back) is quad.QuadrotorRobot and back.gains == quad.QuadrotorGains()
+    assert robot.with_controller("continuous") == quad.QuadrotorRobot()  # its default gains
     assert robot.initial_state((0, 0, 1, 0)).shape == (18,)
-    if qi.sampled_data_available():
-        assert robot.make_system(compile=False).n_xi == 10
-    else:
-        with pytest.raises(NotImplementedError, match="issue 22"):
-            robot.make_system()
+    system = robot.make_system(compile=False)
+    assert (system.n_xi, system.n_y, system.sample_period) == (10, 6, 0.01)
+    assert system.discretisation.keywords() == {"integrator": "rk4", "sample_period": 0.01,
+                                                "substeps": 2}
 
 
 @pytest.mark.parametrize("kind, settings, message", [
     ("pid", {}, "^kind: unknown controller 'pid'"),
-    ("geometric", {"sample_period": 0.01}, "^sample_period: only kind"),
+    ("continuous", {"sample_period": 0.01}, "^sample_period: only kind"),
+    ("geometric", {"integrator": "rk4"}, "^integrator: only kind"),
     ("indi", {"sample_period": 0.0}, "^sample_period: must be a finite number > 0"),
     ("indi", {"integrator": "rk45"}, "^integrator: must be one of"),
     ("indi", {"substeps": 0}, "^substeps: must be an integer >= 1"),
@@ -379,7 +374,7 @@ def test_example_prints_the_numbers_of_the_numpy_loop(tmp_path):
         assert numbers["matrix"][key] == pytest.approx(value, rel=1e-4), key
 
 
-# --------------------------------------------------------------------------- once the core lands
+# --------------------------------------------------------------------------- the ClosedLoopSystem
 def _columns_relative_error(exact, differences, floor):
     """max over columns of |exact - differences| / max |differences| of that column; a
     column below ``floor`` (a sensitivity that is zero, e.g. to J_xx in a planar move,
@@ -391,7 +386,6 @@ def _columns_relative_error(exact, differences, floor):
     return np.max(error[used] / scale[used])
 
 
-@needs_sampled_core
 @pytest.mark.parametrize("case", ["clss-py euler", "hummingbird rk4"])
 def test_closed_loop_system_matches_the_numpy_loop(case):
     if case == "clss-py euler":
