@@ -219,3 +219,14 @@ def test_plan_quadrotor_with_indi(tmp_path, capsys):
     assert nominal["mc"]["violations"] > 0
     assert robust["min_margin_m"] > -1e-6
     assert (out / "plan.png").is_file()
+
+
+def test_bench_times_the_indi_quadrotor_per_step():
+    from sensitube.cli.bench import SAMPLED_ROBOTS, _robot_figures
+
+    assert SAMPLED_ROBOTS["quadrotor_indi"] == ("quadrotor", "indi")
+    figures = _robot_figures("quadrotor", 3, "indi")
+    assert (figures["n_steps"], figures["dt_s"], figures["n_uncertain"]) == (150, 0.02, 19)
+    assert figures["propagate_tubes_us_per_step"] == pytest.approx(
+        1e3 * figures["propagate_tubes_ms"] / 150)
+    assert figures["propagate_then_tubes_us_per_step"] > 0

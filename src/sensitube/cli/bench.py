@@ -55,9 +55,15 @@ RK4. It reports (``--json`` prints exactly these keys):
     first default validation case with its uncertainty preset, ``T = 3 s``,
     ``dt = 0.01 s``: ``propagate_tubes_ms`` and ``propagate_then_tubes_ms`` as above
     (medians of ``--runs``; before, the robots' ``propagate_tubes_ms`` was the two-step
-    figure), ``n_uncertain`` (its tracked columns) and ``build_s``; ``null`` with
-    ``--no-robots``.
+    figure), ``n_uncertain`` (its tracked columns), ``build_s``, ``n_steps``, ``dt_s`` and
+    both figures per integration step, ``propagate_tubes_us_per_step`` and
+    ``propagate_then_tubes_us_per_step``; ``null`` with ``--no-robots``.
     The UR5's first build compiles a large kernel (minutes, then cached).
+    ``quadrotor_indi`` (:data:`SAMPLED_ROBOTS`) is the quadrotor under the sampled-data
+    INDI of ``[controller] kind = "indi"`` at its defaults (50 Hz, one Euler step per
+    period, so ``dt`` = 0.02 s and 150 steps), on the same case and uncertainty, with
+    ``per_step_vs_continuous``: its ``propagate_tubes_us_per_step`` over the continuous
+    quadrotor's (issue 22's target: at most 1.5).
 ``machine``
     CPU, cores, versions, compiler, SIMD width, how the engine evaluated, and the date.
 
@@ -86,6 +92,9 @@ KEYS = ("propagate_tubes_ms", "build_s", "monte_carlo_1500_s", "plan_solve_s",
 BATCH, MEMORY_HORIZONS = 256, (300, 10_000)
 #: The robots besides the Tilthex whose propagation ``robots`` times.
 OTHER_ROBOTS = ("quadrotor", "ur5")
+#: Sampled-data loops ``robots`` also times, by key: ``(robot, [controller] kind)``, at
+#: the kind's default sample period (their ``dt``).
+SAMPLED_ROBOTS = {"quadrotor_indi": ("quadrotor", "indi")}
 DURATION, DT, SAMPLES, SEED = 3.0, 0.01, 1500, 2024
 #: Timed calls of ``propagate_tubes_order2_ms`` (each about 0.2 s).
 ORDER2_RUNS = 20
@@ -218,35 +227,52 @@ def _baselines(uncertainty, q0, p, stages, n_steps, columns) -> tuple[float, flo
     return vm_ms, c_ms
 
 
-def _robot_figures(name: str, runs: int) -> dict:
-    """``propagate_tubes_ms``, ``n_uncertain`` and ``build_s`` of one robot (see above)."""
-    from ..robots import get_robot
+def _robot_figures(name: str, runs: int, kind: str = "continuous") -> dict:
+    """The figures of one robot under its controller ``kind`` (see ``robots`` above)."""
+    from ..robots import get_robot, with_controller
 
     began = time.perf_counter()
-    robot = get_robot(name)
+    robot = with_controller(get_robot(name), kind)
     system = robot.make_system()
+    dt = DT if system.sample_period is None else system.sample_period
     case = robot.default_cases[0]
     uncertainty = robot.uncertainty()
     p, q0 = robot.nominal_parameters(), robot.initial_state(case["start"])
-    n_steps = int(round(DURATION / DT))
+    n_steps = int(round(DURATION / dt))
     stages = system.reference_stages(robot.reference(case["start"], case["goal"], DURATION),
-                                     DT, n_steps)
+                                     dt, n_steps)
     columns = dict(parameters=uncertainty.parameter_bounds > 0,
                    initial_states=uncertainty.initial_state_bounds > 0)
 
     def propagate_then_tubes():
-        nominal = system.propagate(q0, p, stages, DT, n_steps, **columns)
+        nominal = system.propagate(q0, p, stages, dt, n_steps, **columns)
         return uncertainty.state_tubes(nominal), uncertainty.input_tubes(nominal)
 
     def tubes():
-        return system.tubes(q0, p, stages, DT, n_steps, uncertainty)
+        return system.tubes(q0, p, stages, dt, n_steps, uncertainty)
 
     propagate_then_tubes()
     tubes()
     build_s = time.perf_counter() - began
-    return {"propagate_tubes_ms": 1e3 * median(tubes, runs),
-            "propagate_then_tubes_ms": 1e3 * median(propagate_then_tubes, runs),
-            "n_uncertain": int(np.count_nonzero(uncertainty.semi_axes)), "build_s": build_s}
+    tubes_ms, then_ms = 1e3 * median(tubes, runs), 1e3 * median(propagate_then_tubes, runs)
+    return {"propagate_tubes_ms": tubes_ms, "propagate_then_tubes_ms": then_ms,
+            "n_uncertain": int(np.count_nonzero(uncertainty.semi_axes)), "build_s": build_s,
+            "n_steps": n_steps, "dt_s": dt,
+            "propagate_tubes_us_per_step": 1e3 * tubes_ms / n_steps,
+            "propagate_then_tubes_us_per_step": 1e3 * then_ms / n_steps}
+
+
+def _robots(runs: int) -> dict:
+    """The ``robots`` entry: :data:`OTHER_ROBOTS`, then :data:`SAMPLED_ROBOTS` with their
+    per-step time over their continuous robot's."""
+    figures = {name: _robot_figures(name, runs) for name in OTHER_ROBOTS}
+    for key, (name, kind) in SAMPLED_ROBOTS.items():
+        sampled = _robot_figures(name, runs, kind)
+        continuous = figures.get(name) or _robot_figures(name, runs)
+        sampled["per_step_vs_continuous"] = (sampled["propagate_tubes_us_per_step"]
+                                             / continuous["propagate_tubes_us_per_step"])
+        figures[key] = sampled
+    return figures
 
 
 def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
@@ -294,7 +320,7 @@ def measure(runs: int = 100, plan: bool = True, baselines: bool = False,
     monte_carlo_s = median(lambda: simulate_batches(system, perturbations, stages, DT, n_steps),
                             3)
     plan_solve_s, plan_warm_solve_s, plan_note, warm_note = _plan_solve_s(not plan)
-    others = {name: _robot_figures(name, runs) for name in OTHER_ROBOTS} if robots else None
+    others = _robots(runs) if robots else None
     figures = dict(propagate_tubes_ms=propagate_tubes_ms,
                    propagate_tubes_one_thread_ms=one_thread_ms, build_s=build_s,
                    propagate_tubes_order2_ms=order2_ms,
@@ -333,8 +359,12 @@ def run(args: argparse.Namespace) -> int:
         note = notes.get(key, "")
         print(f"{key:30s} {text:>10s}   {note}")
     for name, values in (figures["robots"] or {}).items():
+        ratio = values.get("per_step_vs_continuous")
         print(f"{name + ' propagate_tubes_ms':30s} {values['propagate_tubes_ms']:>10.4g}   "
-              f"{values['n_uncertain']} tracked columns, build {values['build_s']:.3g} s")
+              f"{values['n_uncertain']} tracked columns, {values['n_steps']} steps of "
+              f"{values['dt_s']:g} s, {values['propagate_tubes_us_per_step']:.3g} us/step"
+              + ("" if ratio is None else f" ({ratio:.2f} x continuous)")
+              + f", build {values['build_s']:.3g} s")
     for key, value in figures["machine"].items():
         print(f"  {key}: {value}")
     return 0
