@@ -74,6 +74,22 @@ def fly(label: str) -> dict:
                                         <= tubes[None, :, 0] + 1e-12, axis=1)))}
 
 
+def indi_tube_at_poles(position_pole: float, attitude_pole: float) -> float:
+    """The median tube of x (m, t >= 0.5 s) of INDI (50 Hz, Euler) with double poles at
+    ``position_pole`` and ``attitude_pole`` (rad/s): how much of INDI's smaller tube is
+    its gains."""
+    robot = with_controller(get_robot("quadrotor"), "indi", position_pole=position_pole,
+                            attitude_pole=attitude_pole)
+    system, case, uncertainty = robot.make_system(), robot.default_cases[0], robot.uncertainty()
+    n_steps = int(round(DURATION / robot.sample_period))
+    nominal = system.propagate(robot.initial_state(case["start"]), robot.nominal_parameters(),
+                               robot.reference(case["start"], case["goal"], DURATION),
+                               robot.sample_period, n_steps,
+                               parameters=uncertainty.parameter_bounds > 0,
+                               initial_states=uncertainty.initial_state_bounds > 0)
+    return float(np.median(uncertainty.state_tubes(nominal)[nominal.t >= 0.5 - 1e-9, 0]))
+
+
 def sampled_geometric(period: float) -> ClosedLoopSystem:
     """The quadrotor's geometric law held over each ``period`` (zero-order hold), its
     position integral stepped as xi + T e_p, the plant by one RK4 step per period."""
@@ -163,7 +179,10 @@ def main(out: Path = Path("sensitube-out/examples")) -> dict:
         "runs_inside_x_tube": flight["inside"], "runs": RUNS,
         "distance_to_reference_max_m": float(np.linalg.norm(
             flight["q"][:, 0:3] - flight["reference"], axis=1).max()),
-    } for label, flight in flights.items()}, "zoh_pi_convergence": zoh_convergence()}
+    } for label, flight in flights.items()}, "zoh_pi_convergence": zoh_convergence(),
+        "indi_x_tube_median_m_at_double_poles": {
+            f"{lp:g}, {la:g} rad/s": indi_tube_at_poles(lp, la)
+            for lp, la in ((2.0, 6.0), (2.0, 150.0**0.5), (5.0**0.5, 150.0**0.5))}}
     out.mkdir(parents=True, exist_ok=True)
     plot(flights, out / "quadrotor_indi.png")
     (out / "quadrotor_indi_figure.json").write_text(json.dumps(numbers, indent=2) + "\n")
@@ -172,6 +191,8 @@ def main(out: Path = Path("sensitube-out/examples")) -> dict:
               f"(t >= 0.5 s), at T {100 * values['x_tube_final_m']:.2f} cm, "
               f"runs inside {values['runs_inside_x_tube']}/{RUNS}, distance to the "
               f"reference {100 * values['distance_to_reference_max_m']:.1f} cm")
+    for poles, median in numbers["indi_x_tube_median_m_at_double_poles"].items():
+        print(f"INDI with double poles at {poles}: tube of x, median {100 * median:.2f} cm")
     print("Pi of the sampled geometric loop vs the continuous loop (position rows):")
     for row in numbers["zoh_pi_convergence"]:
         print(f"  T = {row['sample_period_s']:<7g} s: {row['relative_difference']:.4f}")
