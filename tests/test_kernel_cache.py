@@ -144,6 +144,45 @@ def test_a_corrupt_library_is_rebuilt_with_one_warning_line(cache, monkeypatch, 
     assert capsys.readouterr().err == ""
 
 
+def test_a_library_whose_hash_matches_but_does_not_load_is_rebuilt(cache, monkeypatch, capsys):
+    """Issue 25, item 9: a file whose recorded hash matches it but that is not a library
+    (written whole, hash and all, by something else) is rebuilt with one warning line
+    naming the file; before, the loader's OSError ended the run, blamed on "case 0"."""
+    import hashlib
+    msd().simulate(Q0, P, sine_reference, DT, 30)
+    library = simulation_library(cache)
+    garbage = b"\x7fELF not a library" * 100
+    replace_file(library, garbage)
+    (cache / (library.name + ".sha256")).write_text(hashlib.sha256(garbage).hexdigest() + "\n")
+    new_process(monkeypatch)
+    q = msd().simulate(Q0, P, sine_reference, DT, 30).q
+    np.testing.assert_allclose(q, expected_q(), rtol=0, atol=1e-12)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and str(library) in lines[0], lines
+    assert "cannot be loaded" in lines[0] and "rebuilding it" in lines[0]
+    assert "case 0" not in lines[0]
+    assert library.read_bytes() != garbage  # rebuilt
+    new_process(monkeypatch)  # and the next run loads it quietly
+    msd().simulate(Q0, P, sine_reference, DT, 30)
+    assert capsys.readouterr().err == ""
+
+
+def test_a_library_that_does_not_load_even_rebuilt_names_the_cache_clear(cache, monkeypatch):
+    """If the rebuilt library does not load either, the error names the file and
+    `sensitube cache clear`, as a KernelUnavailable (the callers' one-line fallback)."""
+    msd().simulate(Q0, P, sine_reference, DT, 30)
+    library = simulation_library(cache)
+    new_process(monkeypatch)
+
+    def refuse(path):
+        raise OSError(f"{path}: invalid ELF header")
+
+    with pytest.raises(errors.KernelUnavailable) as caught:
+        engine_cache.load_library(library.name.rsplit("-", 1)[0], "int f(void) { return 0; }",
+                                  (), loader=refuse)
+    assert "sensitube cache clear" in str(caught.value) and "\n" not in str(caught.value)
+
+
 def test_a_library_writable_by_others_is_not_loaded(cache, monkeypatch, capsys):
     msd().simulate(Q0, P, sine_reference, DT, 30)
     library = simulation_library(cache)

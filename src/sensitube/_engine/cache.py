@@ -253,19 +253,55 @@ def load_library(name: str, source: str, flags: tuple[str, ...], loader=None,
         if key in _LOADED:
             return _LOADED[key]
     descriptor, reason = _open_verified(library)
-    if descriptor is None:
+    built = descriptor is None
+    if built:
         if reason is not None:
             warn_once(f"cached kernel {library} {reason}; rebuilding it")
-        _compile(name, source, command, flags, libraries, library)
-        descriptor, reason = _open_verified(library)
-        if descriptor is None:
-            raise KernelUnavailable(f"the kernel just built at {library} {reason}")
-        evict(library.parent, keep=library)
+        descriptor = _build(name, source, command, flags, libraries, library)
     else:
         try:  # the modification time is the last use, for the size cap
             os.utime(library)
         except OSError:
             pass
+    try:
+        return _load(key, library, descriptor, loader)
+    except Exception as error:  # noqa: BLE001 - a file that is not a library
+        failure = _one_line(error)
+        if built:
+            raise KernelUnavailable(
+                f"the kernel just built at {library} cannot be loaded ({failure}); "
+                f"run `sensitube cache clear` and try again") from None
+    # Its recorded hash matched, yet it is not a library this process can load (written
+    # whole by something else, or built for another system): rebuilt once (issue 25, 9).
+    warn_once(f"cached kernel {library} cannot be loaded ({failure}); rebuilding it")
+    for path in (library, _hash_path(library)):
+        _remove(path)
+    descriptor = _build(name, source, command, flags, libraries, library)
+    try:
+        return _load(key, library, descriptor, loader)
+    except Exception as error:  # noqa: BLE001
+        raise KernelUnavailable(
+            f"cached kernel {library} cannot be loaded, even rebuilt ({_one_line(error)}); "
+            f"run `sensitube cache clear` and try again") from None
+
+
+def _one_line(error: BaseException) -> str:
+    text = " ".join(str(error).split())
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+def _build(name: str, source: str, command, flags, libraries, library: Path) -> int:
+    """Compile ``library`` and return its verified descriptor."""
+    _compile(name, source, command, flags, libraries, library)
+    descriptor, reason = _open_verified(library)
+    if descriptor is None:
+        raise KernelUnavailable(f"the kernel just built at {library} {reason}")
+    evict(library.parent, keep=library)
+    return descriptor
+
+
+def _load(key, library: Path, descriptor: int, loader):
+    """Load the verified ``library`` (open as ``descriptor``) and remember it."""
     proc = f"/proc/self/fd/{descriptor}"
     through_descriptor = loader is None and os.path.exists(proc)
     try:
