@@ -17,7 +17,8 @@ User mistakes and what the environment refuses (``ValueError``,
 long, memory that runs out, an optional extra that is not installed) become one line on
 stderr, prefixed with what the run was doing
 (:func:`sensitube.report.output.working_on`), and exit code 2, never a traceback.
-Ctrl-C exits with 130 and SIGTERM with 143, always, with nothing written
+A run that finished but holds a plan IPOPT did not solve writes its results and exits
+with :data:`EXIT_PLAN_FAILED` (3). Ctrl-C exits with 130 and SIGTERM with 143, always, with nothing written
 (:mod:`sensitube.core.interrupts`); ``--json | head`` ends quietly.
 """
 
@@ -30,7 +31,11 @@ import importlib.util
 import os
 import sys
 
-__all__ = ["main", "VERBS", "EXTRAS", "one_line"]
+__all__ = ["main", "VERBS", "EXTRAS", "EXIT_PLAN_FAILED", "one_line"]
+
+#: Exit code of a run that finished and wrote its results, but a plan in it failed
+#: (IPOPT did not converge): ``plan`` (issue 25, item 4).
+EXIT_PLAN_FAILED = 3
 
 #: verb -> (module, one-line help)
 VERBS = {

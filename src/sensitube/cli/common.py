@@ -114,6 +114,15 @@ def report_summary(args: argparse.Namespace, summary: dict,
     return 0
 
 
+def failed_exit_code(summary: dict, code: int) -> int:
+    """:data:`sensitube.cli.EXIT_PLAN_FAILED` (3) when the summary lists plans that
+    failed (``failed_plans``; the results are written and each was said in a warning
+    line), else ``code``."""
+    from . import EXIT_PLAN_FAILED
+
+    return EXIT_PLAN_FAILED if summary.get("failed_plans") else code
+
+
 @dataclass(frozen=True)
 class StudySizes:
     """The sizes :func:`memory_estimate` needs: the closed loop's state ``n_x`` (plant

@@ -64,7 +64,7 @@ import sys
 
 from ..studies.plan_config import PlanConfig
 from .common import (add_campaign_options, add_output_options, add_robot_option, check_memory,
-                     report_summary, robot_from)
+                     failed_exit_code, report_summary, robot_from)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -95,10 +95,17 @@ def run(args: argparse.Namespace) -> int:
                  config.verification_steps, 2 * config.samples, trajectories_held=4)
     from ..studies.plan import run_plan
     from ..studies.plan_by_set import plans_by_set
+    from ..studies.plan_failures import EndpointInObstacle
 
-    result = run_plan(config, args.out, quiet=args.quiet, scheduler=args.scheduler,
-                      by_set=plans_by_set if config.by_set else None)
-    return report_summary(args, result.summary(), print_table)
+    try:
+        result = run_plan(config, args.out, quiet=args.quiet, scheduler=args.scheduler,
+                          by_set=plans_by_set if config.by_set else None)
+    except EndpointInObstacle as error:  # before any solve: the scenario's key
+        raise ValueError(f"{args.scenario}: {error}" if args.scenario else str(error)) \
+            from None
+    summary = result.summary()
+    code = report_summary(args, summary, print_table)
+    return failed_exit_code(summary, code)
 
 
 def print_table(summary: dict) -> None:

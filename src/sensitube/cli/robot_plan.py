@@ -16,7 +16,7 @@ import argparse
 import sys
 
 from ..studies.robot_plan import RobotPlanConfig
-from .common import check_memory, report_summary
+from .common import check_memory, failed_exit_code, report_summary
 
 
 def run(args: argparse.Namespace, robot, table: dict) -> int:
@@ -27,10 +27,18 @@ def run(args: argparse.Namespace, robot, table: dict) -> int:
                                                   "robot": table}, robot=robot)
     check_memory(args.scenario, "'samples', 'duration', 'dt'", config.n_steps,
                  2 * config.samples, trajectories_held=4, robot=robot)
+    from ..studies.plan_failures import EndpointInObstacle
     from ..studies.robot_plan import run_robot_plan
 
-    result = run_robot_plan(config, robot, args.out, quiet=args.quiet, scheduler=args.scheduler)
-    return report_summary(args, result.summary(), print_table)
+    try:
+        result = run_robot_plan(config, robot, args.out, quiet=args.quiet,
+                                scheduler=args.scheduler)
+    except EndpointInObstacle as error:  # before any solve: the scenario's key
+        raise ValueError(f"{args.scenario}: {error}" if args.scenario else str(error)) \
+            from None
+    summary = result.summary()
+    code = report_summary(args, summary, print_table)
+    return failed_exit_code(summary, code)
 
 
 def print_table(summary: dict) -> None:

@@ -134,6 +134,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -153,7 +154,26 @@ from ..core.trajectory import Trajectory, output_function, output_sensitivity
 from ..core.uncertainty import Uncertainty
 
 __all__ = ["DEFAULT_OPTIONS", "WARM_SCREEN_SLACK", "WARM_START_OPTIONS", "Plan",
-           "RobustTrajectoryProblem", "smooth_tube_radius"]
+           "PlanNotConverged", "RobustTrajectoryProblem", "not_converged_message",
+           "smooth_tube_radius"]
+
+
+class PlanNotConverged(UserWarning):
+    """Issued by :meth:`RobustTrajectoryProblem.solve` when IPOPT did not report success
+    (the plan is returned, ``converged`` False): its status and the worst violation."""
+
+
+def not_converged_message(plan: "Plan") -> str:
+    """``the robust plan did not converge: IPOPT <status> after <n> iterations; worst
+    violation <v> (<row> at t = <t> s)`` (tube-tightened rows for a robust plan)."""
+    margins = plan.margins if plan.robust else plan.nominal_margins
+    text = (f"the {'robust' if plan.robust else 'nominal'} plan did not converge: IPOPT "
+            f"{plan.status} after {plan.iterations} iterations")
+    if not margins.size or margins.min() >= 0:
+        return text + "; worst violation 0 (every constraint holds)"
+    k, i = np.unravel_index(np.argmin(margins), margins.shape)
+    return (text + f"; worst violation {-margins[k, i]:.3g} ({plan.row_names[i]} at "
+            f"t = {plan.trajectory.t[k]:.3g} s)")
 
 #: IPOPT options used unless ``solve(options=...)`` overrides them.
 DEFAULT_OPTIONS = {
@@ -926,6 +946,9 @@ class RobustTrajectoryProblem:
         are re-computed after each solve until they stop moving
         (:mod:`sensitube.planning.tube_order`; ``Plan.offset_change``,
         ``Plan.offsets_converged``).
+
+        A plan IPOPT did not solve is returned with ``converged`` False, and a
+        :class:`PlanNotConverged` warning gives its status and worst violation.
         """
         if not isinstance(robust, (bool, np.bool_)):
             raise TypeError(f"robust must be True or False, got {robust!r}")
@@ -985,13 +1008,16 @@ class RobustTrajectoryProblem:
         elapsed = time.perf_counter() - began
         reference = self.reference.with_coefficients(np.array(result["x"]).reshape(-1))
         evaluation = self.evaluate(reference)
-        return Plan(robust=robust, reference=reference, converged=bool(stats["success"]),
+        plan = Plan(robust=robust, reference=reference, converged=bool(stats["success"]),
                     status=str(stats["return_status"]), iterations=iterations,
                     solve_time_s=elapsed - building, setup_s=setup_s + building,
                     multipliers=np.array(result["lam_g"]).reshape(-1),
                     tube_offsets=offsets.T.copy(), repair_rounds=rounds,
                     tube_order=self.tube_order, offset_change=change,
                     offsets_converged=bool(settled), **evaluation)
+        if not plan.converged:  # issue 25, item 4: never a failed plan without a word
+            warnings.warn(PlanNotConverged(not_converged_message(plan)), stacklevel=2)
+        return plan
 
     @staticmethod
     def _run(solver, start, multipliers, offsets, counter):

@@ -29,7 +29,8 @@ _VIOLATING = "tab:orange"
 def _title(name: str, entry: dict) -> str:
     counts = [f"{entry[key]['violations']}/{entry[key]['samples']} runs violate ({label})"
               for key, (label, _) in _RUNS.items() if entry.get(key)]
-    return (f"{_PLANS[name]}\nclearance {100 * entry['clearance_m']:.2f} cm, tube there "
+    failed = "" if entry.get("converged", True) else f"FAILED ({entry['status']}): "
+    return (f"{failed}{_PLANS[name]}\nclearance {100 * entry['clearance_m']:.2f} cm, tube there "
             f"{100 * entry['tube_radius_at_closest_m']:.2f} cm\n" + "; ".join(counts))
 
 

@@ -38,7 +38,8 @@ def plot_robot_plan(robot_name: str, nominal, robust, path: Path, *, shown: int 
     for name, result in (("nominal", nominal), ("robust", robust)):
         colour, t = _COLOURS[name], result.plan.trajectory.t
         view = (result.path - result.obstacle[:3]) @ plane.T
-        top.plot(view[:, 0], view[:, 1], color=colour, label=f"{name} plan: position")
+        failed = "" if result.plan.converged else f" (FAILED: {result.plan.status})"
+        top.plot(view[:, 0], view[:, 1], color=colour, label=f"{name} plan{failed}: position")
         clearance = result.distances - result.safe_distance
         closest = np.argmin(clearance, axis=1)
         rows = np.arange(t.size)

@@ -72,6 +72,7 @@ from ..planning.worst_case import adversarial_check
 from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.reference import body_rates_from_rpy
 from .plan_config import PlanConfig
+from .plan_failures import api_warnings_silenced, check_endpoints, failed_plans
 
 __all__ = [
     "Obstacle",
@@ -452,6 +453,7 @@ def _plan_summary(name: str, plan: Plan, evaluation: PlanEvaluation,
                          * tilthex.NOMINAL_MODEL.hover_speed**3)
     return {
         "converged": plan.converged,
+        "failed": not plan.converged,
         "status": plan.status,
         "setup_s": plan.setup_s,
         "solve_time_s": plan.solve_time_s,
@@ -531,6 +533,8 @@ class PlanResult:
             "kept_sensitivity_columns": list(self.kept_columns),
         }
         summary["tube_order"] = config.tube_order
+        summary["failed_plans"] = [name for name, plan in self.plans.items()
+                                   if not plan.converged]
         summary["uncertainty"] = self.uncertainty_summary
         summary["controller"] = {**config.controller.as_dict(), "gains": asdict(self.gains)}
         summary["input_limits"] = [float(b[0]) for b in tilthex.input_bounds()]
@@ -562,6 +566,12 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
        when ``config.by_set``), its result under ``by_set``.
     5. With ``out`` (a folder), the figures and ``out/summary.json``
        (:meth:`PlanResult.summary`), written whole. Returns the :class:`PlanResult`.
+
+    A start or goal inside the obstacle with its tube (at the straight line's nominal
+    closed loop) is refused before IPOPT runs
+    (:func:`~sensitube.studies.plan_failures.check_endpoints`); a plan IPOPT did not
+    solve is said in one warning line, ``failed: true`` in its entry and listed in
+    ``failed_plans`` (issue 25, item 4).
     """
     from ..core.campaign import Perturbations, sample_deviations
     from ..report.output import Stopwatch, staged_output, write_json
@@ -581,18 +591,20 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
     iterations = options["max_iter"]
     with watch("nominal_solve"):
         planner = trajectory_problem(problem, uncertainty, system, tube_order=config.tube_order)
+        check_endpoints(planner, problem.reference())  # before IPOPT (issue 25, item 4)
         with progress("plan: nominal TO, IPOPT iterations", iterations, quiet,
-                      at_most=True) as advance:
+                      at_most=True) as advance, api_warnings_silenced():
             nominal = planner.solve(robust=False, options=options, advance=advance)
     warm = config.solver.warm_start == "nominal"
     _say(f"robust TO (from the {'nominal plan' if warm else 'straight line'})", quiet)
     with watch("robust_solve"):
         with progress("plan: robust TO, IPOPT iterations", iterations, quiet,
-                      at_most=True) as advance:
+                      at_most=True) as advance, api_warnings_silenced():
             robust = planner.solve(robust=True, start=nominal if warm else None, options=options,
                                    advance=advance)
     guesses = {"robust": "nominal plan" if warm else _STRAIGHT_LINE, "nominal": _STRAIGHT_LINE}
     plans = {"robust": robust, "nominal": nominal}
+    failed_plans(plans)  # one warning line per plan that did not converge
 
     dt = config.verification_dt
     with watch("evaluate"):
@@ -633,8 +645,9 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
         entries[name] = entry
     by_set_summary = None
     if by_set is not None:  # issue 12 item 3, e.g. sensitube.studies.plan_by_set.plans_by_set
-        by_set_summary = by_set(config, problem, system, uncertainty, robust, runs["mc"][1],
-                                options=options, scheduler=scheduler)
+        with api_warnings_silenced():
+            by_set_summary = by_set(config, problem, system, uncertainty, robust, runs["mc"][1],
+                                    options=options, scheduler=scheduler)
     result = PlanResult(
         config=config, problem=problem, plans=plans, evaluations=evaluations,
         straight_line=straight, distances=distances, views=views, entries=entries,

@@ -59,6 +59,7 @@ from .config import (ControllerConfig, RobotConfig, StudyConfig, _derive, open_t
                      schema_robot, setting, check_study_steps, study_dt, table)
 from .input_limits import input_limit_report
 from .plan_config import SolverConfig
+from .plan_failures import api_warnings_silenced, check_endpoints, failed_plans
 from .scenario import Field
 
 __all__ = ["SETTINGS", "PlanSetting", "RobotPlan", "RobotObstacleConfig",
@@ -127,7 +128,8 @@ class RobotPlan:
         k, i = np.unravel_index(np.argmin(clearance), clearance.shape)
         margins = clearance - self.tubes
         return {
-            "converged": bool(plan.converged), "iterations": int(plan.iterations),
+            "converged": bool(plan.converged), "failed": not plan.converged,
+            "iterations": int(plan.iterations),
             "status": plan.status, "setup_s": float(plan.setup_s),
             "solve_time_s": float(plan.solve_time_s), "cost": float(plan.cost),
             "clearance_m": float(clearance[k, i]),
@@ -186,8 +188,11 @@ def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: flo
                               name="distance")
     problem.input_constraint(lower=lower, upper=upper)
     options = {"tol": tol, "max_iter": max_iter}
-    nominal = problem.solve(robust=False, options=options)
-    robust = problem.solve(robust=True, start=nominal, options=options)
+    check_endpoints(problem, reference)  # before IPOPT (issue 25, item 4)
+    with api_warnings_silenced():
+        nominal = problem.solve(robust=False, options=options)
+        robust = problem.solve(robust=True, start=nominal, options=options)
+    failed_plans({"robust": robust, "nominal": nominal}, prefix=f"plan {robot.name}")
 
     d_p, d_q0 = sample_deviations(uncertainty, np.random.default_rng(seed), samples)
     runs = Perturbations.around(q0, p, d_q0, d_p)
@@ -381,6 +386,9 @@ class RobotPlanResult:
         config = self.config
         return to_jsonable({
             "robot": self.robot, "tube_order": config.tube_order,
+            "failed_plans": [name for name, plan in (("robust", self.robust),
+                                                     ("nominal", self.nominal))
+                             if not plan.plan.converged],
             "robust": self.robust.summary(),
             "nominal": self.nominal.summary(), "problem": self.problem,
             "controller": {**config.controller.as_dict(), "gains": asdict(self.gains)},
