@@ -131,13 +131,24 @@ def test_the_memory_estimate_follows_the_robot():
     assert estimate < memory_estimate(10, 5)  # a smaller closed loop than the Tilthex's
 
 
-def test_a_diverging_case_is_named_in_one_line(tmp_path, capsys):
-    # A mass fraction of 5 lets some plant masses go negative: the closed loop diverges.
-    error = one_line_error(capsys, ["validate"], tmp_path, TINY.replace("duration = 0.2", "duration = 1.0")
-                           .replace("[0.2]", "[1.0]").replace("samples = 2", "samples = 6")
-                           + "[uncertainty]\nmass = 5.0\n")
-    assert re.search(r"case 0 \(.*\): closed loop diverged for sample \d+: non-finite state "
-                     r"at step \d+ \(t = [\d.]+ s\)", error), error
+def test_a_diverging_case_is_counted_and_named_in_one_warning_line(tmp_path, capsys):
+    """A mass fraction of 5 lets some plant masses go negative: those runs diverge. They
+    are counted and named (issue 25, item 6), the run finishes; before, the first one
+    ended the campaign ("case 0 (...): closed loop diverged for sample 2 ...", exit 2)."""
+    import json
+
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(TINY.replace("samples = 2", "samples = 6")
+                        + "[uncertainty]\nmass = 5.0\n")
+    out = tmp_path / "out"
+    assert main(["validate", "--scenario", str(scenario), "--out", str(out), "--quiet"]) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if "diverged" in line]
+    (case,) = json.loads((out / "summary.json").read_text())["cases"]
+    assert case["diverged"] >= 1 and case["set_too_large"] is True
+    assert len(lines) == 1 and re.search(
+        rf"validate case 0: {case['diverged']} of 6 runs diverged \(runs [\d, ]+\): the "
+        r"uncertainty set is too large", lines[0]), lines
+    assert case["diverged_runs"][0] == int(re.search(r"runs (\d+)", lines[0]).group(1))
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0,

@@ -173,7 +173,10 @@ def test_order_one_is_the_summary_and_the_figures_of_a_run_without_the_flag(arm)
     # no --adversarial here: no adversarial keys
     assert set(plain) == (TOP_KEYS_BEFORE - {"adversarial_inputs_within_limits"}) | {"tube_order"}
     (case,) = plain["cases"]
-    assert set(case) - {"undefined_ratio_reasons"} == CASE_KEYS_BEFORE - {"adversarial"}
+    # plus the count of the runs that diverged (issue 25, item 6)
+    assert set(case) - {"undefined_ratio_reasons"} == (CASE_KEYS_BEFORE - {"adversarial"}) | {
+        "diverged", "diverged_runs", "diverged_worst_cases", "set_too_large"}
+    assert case["diverged"] == 0 and case["set_too_large"] is False
     for key in PER_TUBE:
         assert set(case[key]) == {*TUBE_KINDS, "legacy_position_ellipsoid", "first_order",
                                   "second_order"}

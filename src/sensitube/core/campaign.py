@@ -102,6 +102,8 @@ def reduce_batches(
     scheduler=None,
     advance: Callable[[int], None] = lambda n: None,
     max_batch_bytes: int = MAX_BATCH_BYTES,
+    *,
+    diverged: str = "raise",
 ) -> None:
     """Simulate every run, batch by batch, and hand each batch to ``reducer``.
 
@@ -129,27 +131,39 @@ def reduce_batches(
             inside[0] += int(np.all(q[:, :, 0] < 1.0, axis=1).sum())
         reduce_batches(system, runs, reference, dt, n_steps, count)
 
+    ``diverged="nan"`` hands the runs that diverge to ``reducer`` as rows of NaN (their
+    batch is simulated again one run at a time) instead of ending the campaign, so that
+    a reducer can count them (issue 25, item 6).
+
     Raises
     ------
     DivergenceError
-        For the first diverging batch; ``sample`` is the run's index in
-        ``perturbations``.
+        For the first diverging batch (with ``diverged="raise"``, the default);
+        ``sample`` is the run's index in ``perturbations``.
     """
+    if diverged not in ("raise", "nan"):
+        raise ValueError(f"diverged must be 'raise' or 'nan', got {diverged!r}")
     stages, bounds = _batches(system, perturbations, reference, dt, n_steps, batch_size,
                               max_batch_bytes)
     interrupts.checkpoint()
+    as_nan = diverged == "nan"
     if scheduler:
+        from functools import partial
+
         from ._distributed import iterate_batches
 
-        for index, (q, u) in iterate_batches(simulate_rows, system, perturbations, bounds,
+        run_batch = partial(simulate_rows, diverged=diverged) if as_nan else simulate_rows
+        for index, (q, u) in iterate_batches(run_batch, system, perturbations, bounds,
                                              stages, dt, n_steps, advance, scheduler):
             reducer(bounds[index][0], q, u)
         return
-    for start, q, u in _in_process(system, perturbations, bounds, stages, dt, n_steps, advance):
+    for start, q, u in _in_process(system, perturbations, bounds, stages, dt, n_steps, advance,
+                                   as_nan=as_nan):
         reducer(start, q, u)
 
 
-def _in_process(system, perturbations, bounds, stages, dt, n_steps, advance, into=None):
+def _in_process(system, perturbations, bounds, stages, dt, n_steps, advance, into=None,
+                as_nan: bool = False):
     """``(start, q, u)`` of each batch ``bounds[i] = (start, stop)``, simulated here, in order.
 
     The kernel writes the state, controller states included, into one array that every
@@ -164,7 +178,7 @@ def _in_process(system, perturbations, bounds, stages, dt, n_steps, advance, int
         u = (np.empty((stop - start, n_steps + 1, system.n_u)) if into is None
              else into[1][start:stop])
         _simulate_into(system, runs.q0, runs.p, runs.p_controller, stages, dt, n_steps,
-                       start, x, u)
+                       start, x, u, as_nan=as_nan)
         if into is None:
             q = np.ascontiguousarray(x[..., : system.n_q])
         else:
@@ -228,20 +242,37 @@ def simulate_batches(
 
 
 def simulate_rows(system: ClosedLoopSystem, q0, p, p_controller, stages, dt, n_steps,
-                  offset: int = 0):
+                  offset: int = 0, diverged: str = "raise"):
     """One batch: ``q (b, N+1, n_q)``, ``u (b, N+1, n_u)`` from arrays only (this is what
-    a dask worker runs). A divergence names the run as ``offset`` + its row."""
-    x, u = _simulate_into(system, q0, p, p_controller, stages, dt, n_steps, offset)
+    a dask worker runs). A divergence names the run as ``offset`` + its row; with
+    ``diverged="nan"`` the runs that diverge are rows of NaN instead."""
+    x, u = _simulate_into(system, q0, p, p_controller, stages, dt, n_steps, offset,
+                          as_nan=diverged == "nan")
     return np.ascontiguousarray(x[..., : system.n_q]), u
 
 
-def _simulate_into(system, q0, p, p_controller, stages, dt, n_steps, offset, x=None, u=None):
+def _simulate_into(system, q0, p, p_controller, stages, dt, n_steps, offset, x=None, u=None,
+                   as_nan: bool = False):
     """``x (b, N+1, n_x)`` (controller states included) and ``u`` of one batch, written
-    into ``x`` and ``u`` when given; a divergence names the run as ``offset`` + its row."""
+    into ``x`` and ``u`` when given; a divergence names the run as ``offset`` + its row,
+    or, with ``as_nan``, the batch is simulated again run by run and the runs that
+    diverge are rows of NaN."""
     q0 = np.atleast_2d(q0)
     x0 = np.hstack([q0, np.zeros((q0.shape[0], system.n_xi))])
     try:
         return system.simulate_stages(x0, p, p_controller, stages, dt, n_steps, out=(x, u))
     except DivergenceError as error:
-        raise DivergenceError(error.step, error.time, offset + (error.sample or 0),
-                              error.quantity) from None
+        if not as_nan:
+            raise DivergenceError(error.step, error.time, offset + (error.sample or 0),
+                                  error.quantity) from None
+    rows = x0.shape[0]
+    x = np.empty((rows, n_steps + 1, system.n_x)) if x is None else x
+    u = np.empty((rows, n_steps + 1, system.n_u)) if u is None else u
+    p, p_controller = np.atleast_2d(p), np.atleast_2d(p_controller)
+    for r in range(rows):
+        try:
+            system.simulate_stages(x0[r: r + 1], p[r: r + 1], p_controller[r: r + 1], stages,
+                                   dt, n_steps, out=(x[r: r + 1], u[r: r + 1]))
+        except DivergenceError:
+            x[r], u[r] = np.nan, np.nan
+    return x, u

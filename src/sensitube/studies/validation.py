@@ -40,6 +40,14 @@ uncertain) counts as outside in ``inside``. When every radius a ratio would divi
 is 0 (on a long horizon with integral action the position sensitivities decay to 0),
 the ratio is ``null`` and ``undefined_ratio_reasons`` says why.
 
+A run whose states stop being finite (it diverged: the set holds parameters for which
+the closed loop is unstable) is outside every tube, left out of the ratios, the input
+extremes and the figures, and counted: ``diverged`` (how many random runs),
+``diverged_runs`` (the first 20, by index), ``diverged_worst_cases`` and
+``set_too_large``, with one warning line per case saying that the set is too large for
+the tube to mean anything (issue 25, item 6; before, the campaign ended at the first
+such run).
+
 The runs are reduced batch by batch (:class:`_CampaignReduction`,
 :func:`sensitube.core.campaign.reduce_batches`): memory O(batch), not O(samples), with
 the numbers of the whole campaign held at once. :func:`adversarial_check` adds the
@@ -218,6 +226,7 @@ class _CampaignReduction:
         self.drawn = {name: [0, 0] for name in figure_tubes}  # (inside, outside) kept so far
         self.worst_q = np.empty((len(worst),) + centre.shape)
         self.u_min, self.u_max, self.runs_within_limits = np.inf, -np.inf, 0
+        self.diverged: list[int] = []  # random runs whose states are not finite (NaN rows)
 
     def __call__(self, start: int, q: np.ndarray, u: np.ndarray) -> None:
         random = max(0, min(len(q), self.samples - start))
@@ -231,15 +240,22 @@ class _CampaignReduction:
     def _random(self, start: int, q: np.ndarray, u: np.ndarray) -> None:
         deviation = np.abs(q - self.centre)
         rows = slice(start, start + len(q))
+        # A run that diverged (a NaN row, issue 25 item 6) is outside every tube, left
+        # out of the ratios, the input extremes and the figures, and counted.
+        finite = np.isfinite(deviation).all(axis=(1, 2)) & np.isfinite(u).all(axis=(1, 2))
+        self.diverged += (start + np.flatnonzero(~finite)).tolist()
         for name, radius in self.tubes.items():
-            within = _within(deviation, radius)
+            within = _within(deviation, radius) & finite[:, None, None]
             self.inside_runs[name][rows] = np.all(within, axis=(1, 2))
             self.inside_points[name] += int(within.sum())
-            ratio = _largest_ratio(deviation, radius)
+            ratio = _largest_ratio(deviation[finite], radius) if finite.any() else None
             if ratio is not None:
                 old = self.sampled_ratio[name]
                 self.sampled_ratio[name] = ratio if old is None else max(old, ratio)
+        u = u[finite]
         for r in range(len(q)):
+            if not finite[r]:
+                continue
             keep = False
             for name, counts in self.drawn.items():
                 side = 0 if self.inside_runs[name][start + r] else 1
@@ -248,7 +264,7 @@ class _CampaignReduction:
                     keep = True
             if keep:
                 self.kept[start + r] = q[r].copy()
-        if self.limits is not None:
+        if self.limits is not None and u.size:
             lower, upper = self.limits
             self.u_min, self.u_max = min(self.u_min, float(u.min())), max(self.u_max, float(u.max()))
             self.runs_within_limits += int(np.all((u >= lower) & (u <= upper), axis=(1, 2)).sum())
@@ -258,11 +274,19 @@ class _CampaignReduction:
         return np.array([sign * (self.worst_q[i, k, axis] - self.centre[k, axis])
                          for i, (k, axis, sign) in enumerate(self.worst)])
 
+    @property
+    def diverged_worst_cases(self) -> int:
+        """How many linear worst cases diverged (left out of ``worst_ratio``)."""
+        return int(np.sum(~np.isfinite(self.signed_worst())))
+
     def tube_summary(self, name: str, n_points: int) -> dict:
         """``inside``, ``inside_fraction_of_points``, ``sampled_worst_ratio``,
-        ``worst_ratio`` and ``worst_ratio_min`` of one tube."""
+        ``worst_ratio`` and ``worst_ratio_min`` of one tube (over the worst cases that
+        did not diverge)."""
         signed = self.signed_worst()
         radii = np.array([self.tubes[name][k, axis] for k, axis, _ in self.worst])
+        finite = np.isfinite(signed)
+        signed, radii = signed[finite], radii[finite]
         worst_ratio = _largest_ratio(signed, radii)
         return {"inside": int(self.inside_runs[name].sum()),
                 "inside_fraction_of_points": self.inside_points[name] / n_points,
@@ -390,7 +414,7 @@ def validate_case(
         q, runs.p[start: start + len(q)]), all_tubes, samples, worst, input_limits,
         figure_tubes, SHOWN_RUNS)
     reduce_batches(system, runs, reference, dt, n_steps, reduction, batch_size=batch_size,
-                   scheduler=scheduler, advance=advance)
+                   scheduler=scheduler, advance=advance, diverged="nan")
 
     late = nominal.t >= MEDIAN_FROM_S - 1e-9 * dt
     summary = {"samples": int(samples), "set": uncertainty.set,
@@ -416,6 +440,7 @@ def validate_case(
             summary[key]["second_order"] = None
     if reasons:
         summary["undefined_ratio_reasons"] = reasons
+    summary.update(_divergence_summary(name, reduction, samples, len(worst)))
     summary["by_set"] = _by_set_summary(reduction, by_set, n_points)
     summary["worst_case_times_s"] = [float(k * dt) for k in steps]
     if input_limits is not None:
@@ -442,6 +467,30 @@ def validate_case(
                           uncertainty.set, all_tubes[sampled_tube],
                           reduction.inside_runs[sampled_tube]),
                       tube_order=tube_order, first_order_tubes=first_order_tubes)
+
+
+#: Diverged runs named in a case's ``diverged_runs`` (and its warning line), at most.
+NAMED_DIVERGED_RUNS = 20
+
+
+def _divergence_summary(name: str, reduction: _CampaignReduction, samples: int,
+                        worst: int) -> dict:
+    """``diverged`` (random runs whose states are not finite), ``diverged_runs`` (the
+    first :data:`NAMED_DIVERGED_RUNS` of them), ``diverged_worst_cases`` and
+    ``set_too_large`` of a case, with one warning line when any diverged (issue 25,
+    item 6): a loop unstable in part of the set has no tube worth the name there."""
+    runs, cases = reduction.diverged, reduction.diverged_worst_cases
+    if runs or cases:
+        named = ", ".join(map(str, runs[:NAMED_DIVERGED_RUNS])) + (
+            ", ..." if len(runs) > NAMED_DIVERGED_RUNS else "")
+        print(f"sensitube: warning: {name}: {len(runs)} of {samples} runs diverged"
+              + (f" (runs {named})" if runs else "")
+              + (f" and {cases} of {worst} linear worst cases" if cases else "")
+              + ": the uncertainty set is too large for this closed loop (it is unstable in"
+              " part of the set), so the tube, a linearisation about the nominal, means "
+              "nothing there; shrink the bounds", file=sys.stderr, flush=True)
+    return {"diverged": len(runs), "diverged_runs": runs[:NAMED_DIVERGED_RUNS],
+            "diverged_worst_cases": cases, "set_too_large": bool(runs or cases)}
 
 
 def _by_set_summary(reduction: _CampaignReduction, by_set: dict, n_points: int) -> dict:
@@ -667,6 +716,9 @@ def run_validation(config: ValidationConfig | None = None, robot=None, out=None,
                 with watch("figures"):
                     title = f"case {index}: {start} -> {goal}" + (
                         "" if config.tube_order == 1 else ", tubes of order 2 and 1")
+                    if result.summary["set_too_large"]:
+                        title += (f"\n{result.summary['diverged']} of {samples} runs diverged: "
+                                  "the set is too large for the tube to mean anything")
                     plot_case(result, folder / f"case{index}.png", title=title)
                     plot_deviation(result, folder / f"case{index}_deviation.png", title=title)
             results.append(replace(result, nominal=_without_sensitivities(result.nominal)))
