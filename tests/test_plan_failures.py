@@ -34,11 +34,12 @@ residual_wrench = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
 GOAL = "[1.2, 0.0, 1.0, 0.0, 0.0, 0.2]"
 
 
-def run(tmp_path, capsys, text: str, *flags):
+def run(tmp_path, capsys, text: str, *flags, quiet: bool = True):
     scenario = tmp_path / "plan.toml"
     scenario.write_text(text)
     out = tmp_path / "out"
-    code = main(["plan", "--scenario", str(scenario), "--out", str(out), "--quiet", *flags])
+    code = main(["plan", "--scenario", str(scenario), "--out", str(out), *flags]
+                + (["--quiet"] if quiet else []))
     return code, capsys.readouterr().err, out
 
 
@@ -97,8 +98,8 @@ def test_a_goal_inside_the_obstacle_is_refused_before_solving(tmp_path, capsys, 
     """The obstacle's centre, and a goal whose body is outside the sphere but whose
     propellers (with their radius) are not: refused at once, not after IPOPT's 24 s."""
     began = time.perf_counter()
-    code, err, out = run(tmp_path, capsys, REDUCED.format(goal=goal))
-    lines = err.strip().splitlines()
+    code, err, out = run(tmp_path, capsys, REDUCED.format(goal=goal), quiet=False)
+    lines = err.strip().splitlines()  # not even the progress lines: refused before them
     assert code == 2 and len(lines) == 1, err
     assert "key 'goal'" in lines[0] and "inside the obstacle" in lines[0]
     assert "plan.toml" in lines[0] and "Traceback" not in err

@@ -587,11 +587,11 @@ def run_plan(config: PlanConfig | None = None, out=None, *, quiet: bool = False,
     with watch("build"):
         gains, system, truth_system = _study_systems(config)
 
-    _say(f"nominal TO ({problem.n_steps} steps of {problem.dt} s)", quiet)
     iterations = options["max_iter"]
     with watch("nominal_solve"):
         planner = trajectory_problem(problem, uncertainty, system, tube_order=config.tube_order)
         check_endpoints(planner, problem.reference())  # before IPOPT (issue 25, item 4)
+        _say(f"nominal TO ({problem.n_steps} steps of {problem.dt} s)", quiet)
         with progress("plan: nominal TO, IPOPT iterations", iterations, quiet,
                       at_most=True) as advance, api_warnings_silenced():
             nominal = planner.solve(robust=False, options=options, advance=advance)
