@@ -1,4 +1,4 @@
-r"""Second-order closed-loop sensitivities: the variational closed loop (issue 21).
+r"""Second-order closed-loop sensitivities: the variational closed loop.
 
 The first-order sensitivities :math:`S = \partial x/\partial\gamma` of Sect. II obey,
 column by column, the variational equations (eqs. 5, 8, 12)
