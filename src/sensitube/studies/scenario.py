@@ -44,8 +44,9 @@ class Field:
     ``kind`` is ``"float"``, ``"int"``, ``"bool"``, ``"str"``, ``"vector"`` (a list
     of floats of ``length`` entries, any length of at least ``min_length`` when
     ``length`` is ``None``) or ``"strings"`` (a list of at least ``min_length`` strings). ``minimum`` bounds numbers and vector entries from below;
-    ``exclusive`` makes the bound strict. A ``required`` key has no
-    default: leaving it out is an error.
+    ``exclusive`` makes the bound strict. ``choices`` lists the values a ``"str"``,
+    ``"int"`` or ``"float"`` may take. A ``required`` key has no default: leaving it out
+    is an error.
     """
 
     kind: str
