@@ -120,3 +120,10 @@ def check_names(name: str, names, size: int, default_prefix: str) -> tuple[str, 
     if len(names) != size or not all(isinstance(n, str) for n in names):
         raise ValueError(f"{name} must be {size} strings, got {names!r}")
     return names
+
+
+def as_order(order) -> int:
+    """The order of the sensitivities or tubes asked for: 1 or 2 (a ValueError otherwise)."""
+    if isinstance(order, bool) or order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order!r}")
+    return int(order)

@@ -87,6 +87,7 @@ from ._checks import (
     as_batch,
     as_count,
     as_finite_array,
+    as_order,
     as_positive_float,
     as_vector,
     check_names,
@@ -222,13 +223,6 @@ def _grouped_runs(batch: int, lanes: int) -> int:
     one at a time (the results are the same either way)."""
     whole, rest = divmod(batch, lanes)
     return batch if rest > _BATCHED_RUN_COST * lanes else whole * lanes
-
-
-def _order(order) -> int:
-    """The order of the sensitivities or tubes asked for: 1 or 2 (a ValueError otherwise)."""
-    if isinstance(order, bool) or order not in (1, 2):
-        raise ValueError(f"order must be 1 or 2, got {order!r}")
-    return int(order)
 
 
 def stage_times(dt: float, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -705,7 +699,7 @@ class ClosedLoopSystem:
             When the state, the input or a tracked sensitivity becomes non-finite; it
             names the step and which of them (and, for a batch, the first such sample).
         """
-        order = _order(order)
+        order = as_order(order)
         dt, n_steps = self._check_horizon(dt, n_steps)
         X0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps, xi0)
         columns_p = self._selection("parameters", parameters, self.n_p)
@@ -786,7 +780,7 @@ class ClosedLoopSystem:
             raise ValueError(f"uncertainty has {uncertainty.n_p} parameter and "
                              f"{uncertainty.n_q} initial-state bounds, but the system has "
                              f"n_p = {self.n_p} and n_q = {self.n_q}")
-        order = _order(order)
+        order = as_order(order)
         dt, n_steps = self._check_horizon(dt, n_steps)
         X0, P, stages, batched = self._batch(q0, p, reference, dt, n_steps, xi0)
         columns_p, columns_q, seeds = self._tube_columns(uncertainty)

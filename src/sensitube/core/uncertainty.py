@@ -18,7 +18,7 @@ from dataclasses import KW_ONLY, dataclass, field, replace
 
 import numpy as np
 
-from ._checks import as_finite_array, as_index, as_nonnegative_vector
+from ._checks import as_finite_array, as_index, as_nonnegative_vector, as_order
 from .sets import Box, Ellipsoid, ProductSet, Superquadric, _as_exponent
 from .signals import BoundedSignal
 from .trajectory import OutputSensitivity, Trajectory
@@ -38,16 +38,10 @@ def _set_kind(name: str, kind) -> str:
     return kind
 
 
-def _order(order) -> int:
-    if isinstance(order, bool) or order not in (1, 2):
-        raise ValueError(f"order must be 1 or 2, got {order!r}")
-    return int(order)
-
-
 def _second_order(order, trajectory: Trajectory, method: str, field: str):
     """``None`` for ``order=1``; for ``order=2`` the ``(H, columns)`` of ``trajectory``
     (a ValueError that says how to get them when it has none)."""
-    if _order(order) == 1:
+    if as_order(order) == 1:
         return None
     trajectory.require_second_order(f"Uncertainty.{method}")
     return getattr(trajectory, field), trajectory.hessian_columns
@@ -396,7 +390,7 @@ class Uncertainty:
             raise ValueError("Uncertainty.output_tubes: trajectory and output_function must "
                              "be given when signals are set")
         second = None
-        if _order(order) == 2:
+        if as_order(order) == 2:
             if output.hessian is None:
                 raise ValueError("output_tubes with order=2 needs the output's second-order "
                                  "sensitivities: evaluate output_sensitivity on a trajectory "
