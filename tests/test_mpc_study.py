@@ -159,3 +159,42 @@ def test_a_dask_cluster_flies_the_same_runs(result):
     for remote, local in zip(flights, result.flights["robust"][:2]):
         np.testing.assert_allclose(remote.position, local.position, atol=1e-9)
         np.testing.assert_array_equal(remote.failed, local.failed)
+
+
+def test_both_mpcs_minimise_the_propeller_power(result):
+    """The running cost of the quadrotor's MPCs is the rotors' power sum k_tau omega^3 =
+    sum k_tau u^1.5, with the Hummingbird's k_tau = 0.016 m x 8.54858e-6 N/(rad/s)^2
+    written here (not the plan study's squared speed, docs/mpc.md "The quadrotor")."""
+    import casadi as ca
+
+    setup = result.setup
+    cost = setup.problem._running_cost
+    q = np.array(setup.q0, dtype=float)
+    q[12:15] = [0.8, -0.3, 0.2]  # a velocity: the squared speed would see it
+    u = np.array([1.9e5, 2.1e5, 2.3e5, 1.7e5])
+    value = float(ca.Function("cost", [], [cost(ca.DM(q), ca.DM(u), ca.DM(setup.p))])()["o0"])
+    k_tau = 0.016 * 8.54858e-6
+    assert value == pytest.approx(k_tau * np.sum(u ** 1.5), rel=1e-12)
+
+
+def test_the_robust_quadrotor_mpc_keeps_the_rotor_limits_where_the_squared_speed_left_them():
+    """Runs 4 and 9 of the quadrotor's default scenario (seed 2024) commanded squared rotor
+    speeds of -4.7e4 and 16 rad^2/s^2 at the end of the move when both MPCs minimised the
+    squared speed (its plans rode the tightened lower limit through the deceleration, and
+    the truth's motor lag took them below it). Flown again on the truth model by the
+    robust MPC, their commanded inputs stay within the Hummingbird's rotor speeds, 100 to
+    838 rad/s, written here."""
+    from sensitube.core.campaign import sample_deviations
+    from sensitube.studies.mpc import _setup, fly
+
+    robot = QuadrotorRobot()
+    config = MPCConfig.from_mapping({"robot": {"name": "quadrotor"}, "samples": 10},
+                                    robot=robot).checked(robot)
+    assert config.seed == 2024 and config.goal == (2.5, 0.0, 1.0, 0.0)
+    setup = _setup(config)
+    d_p, d_q0 = sample_deviations(setup.uncertainty, np.random.default_rng(config.seed), 10)
+    for i in (4, 9):
+        flight = fly(setup, "robust", i, d_q0[i], d_p[i, :setup.p_robot.size], keep=True)
+        assert not flight.input_violation
+        assert flight.inputs.min() >= 100.0**2 and flight.inputs.max() <= 838.0**2, i
+        assert flight.final_error <= config.goal_tolerance

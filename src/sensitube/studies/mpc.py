@@ -5,9 +5,9 @@ What it does
 1. The problem: the robot's closed loop with W_residual as parameters, the nominal
    parameters, the experiment uncertainty with the state estimate as the initial-state
    set (:class:`~sensitube.studies.mpc_config.MPCUncertaintyConfig`), the nominal start,
-   the planner's grid ``dt``, the running cost of the robot's plan study (the Tilthex's
-   propeller power of Sect. VI, :func:`~sensitube.studies.plan_problem.propeller_power`; the
-   squared pose speed of :mod:`sensitube.studies.plan_problem` for another robot), the
+   the planner's grid ``dt``, the running cost :data:`MPC_COST` (the propeller power of
+   Sect. VI, :func:`~sensitube.studies.plan_problem.propeller_power`, for every robot
+   the study flies, docs/mpc.md says why), the
    input limits, and the rest-to-rest reference of order 7 with two free shapes per
    coordinate mapped by :meth:`Robot.reference_output`: one
    :class:`~sensitube.RobustTrajectoryProblem`, and on it two
@@ -51,7 +51,7 @@ from ..planning.problem import RobustTrajectoryProblem
 from .execution import ExecutionOptions, check_robot_argument, execution_options
 from .mpc_config import MPCConfig
 
-__all__ = ["MPCConfig", "MPCSetup", "Flight", "MPCResult", "run_mpc", "fly", "fly_rows",
+__all__ = ["MPC_COST", "MPCConfig", "MPCSetup", "Flight", "MPCResult", "run_mpc", "fly", "fly_rows",
            "count_flights", "benchmark_mpc"]
 
 #: Flights kept whole (states, records) for the figures and the replay, per MPC.
@@ -66,13 +66,22 @@ def _robot_of(config: MPCConfig):
     return robot.with_poles(config.controller.position_pole, config.controller.attitude_pole)
 
 
+#: The running cost of both MPCs, for every robot in :data:`~sensitube.studies.mpc_config.
+#: ROBOTS`: the propeller power :math:`\sum_i k_{\tau,i}\,\omega_i^3` (W) of Sect. VI.
+#: Not the quadrotor's plan-study cost, the squared speed: a rest-to-rest move of fixed
+#: duration minimises :math:`\int\|\dot p\|^2` by accelerating and braking as hard as
+#: the constraints allow, so its plans ride the (tightened) input limits through the
+#: whole deceleration, where the truth's motor lag, which the tubes do not cover, took
+#: 2 of 10 runs below the rotors' lower limit (docs/mpc.md, "The quadrotor").
+MPC_COST = "propeller_power"
+
+
 def _running_cost(robot, system):
-    """The plan studies' cost of ``robot`` (:func:`~sensitube.studies.plan_problem.
-    running_cost`: the propeller power of the case study's robot, else the squared pose
-    speed)."""
+    """:data:`MPC_COST` of ``system``, ``robot``'s closed loop
+    (:func:`~sensitube.studies.plan_problem.running_cost`)."""
     from .plan_problem import running_cost
 
-    return running_cost(system, robot)
+    return running_cost(system, robot, MPC_COST)
 
 
 def _residual_bounds(config: MPCConfig, robot) -> tuple[np.ndarray, str]:
@@ -403,7 +412,7 @@ class MPCResult:
             "duration_s": config.duration, "hold_s": config.hold, "dt_s": config.dt,
             "verification_dt_s": config.verification_dt, "horizon_steps":
                 setup.mpcs["robust"].n_steps,
-            "free_coefficients": setup.mpcs["robust"].n_z,
+            "free_coefficients": setup.mpcs["robust"].n_z, "cost": MPC_COST,
             "obstacles": [o.as_dict() for o in config.obstacle],
             "body_radius_m": config.body_radius, "body_points": setup.n_points,
             "input_limits": [float(setup.input_limits[0].min()),
