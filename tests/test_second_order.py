@@ -11,6 +11,7 @@ import pytest
 
 import sensitube as st
 from conftest import DT, msd_control, msd_dynamics, msd_integrator, sine_reference
+from sensitube._engine.spectral import RELATIVE_TOLERANCE
 
 N_STEPS = 80
 STEP = 1e-5
@@ -192,10 +193,14 @@ def test_order_two_tube_is_first_order_plus_the_exact_ellipsoid_term(msd_both):
     np.testing.assert_allclose(inputs, uncertainty.input_tubes(trajectory)
                                + 0.5 * np.abs(np.linalg.eigvalsh(A_u)).max(axis=-1),
                                rtol=1e-12, atol=1e-15)
-    # ClosedLoopSystem.tubes(order=2) gives the same radii
+    # ClosedLoopSystem.tubes(order=2) gives the same radii: with the kernels, its second-
+    # order term is the C bound on rho, never below the exact one and within its tolerance
     tubes = system.tubes(q0, p, reference, DT, N_STEPS, uncertainty, order=2)
-    np.testing.assert_allclose(tubes.state, second, rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(tubes.input, inputs, rtol=1e-12, atol=1e-15)
+    for got, first_order, exact in ((tubes.state, first, second),
+                                    (tubes.input, uncertainty.input_tubes(trajectory), inputs)):
+        term, exact_term = got - first_order, exact - first_order
+        assert np.all(term >= exact_term * (1 - 1e-12) - 1e-15)
+        assert np.all(term <= exact_term * (1 + RELATIVE_TOLERANCE) + 1e-15)
 
 
 def test_second_order_tubes_bound_the_nonlinear_runs_where_first_order_ones_do_not(msd_both):

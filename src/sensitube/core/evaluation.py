@@ -250,16 +250,27 @@ class Evaluation:
         state, inputs = radii[..., :n_q], radii[..., n_q:]
 
         def through_propagate(b):
-            if order == 2:
+            if order == 2 and kernel is None:  # CasADi's second order, unpacked
                 trajectory = self._propagate_second_order(X0[b], P[b], stages[b], dt, n_steps,
-                                                          columns_p, columns_q, parts)
+                                                          columns_p, columns_q)
+                state[b] = uncertainty.state_tubes(trajectory, order=2)
+                inputs[b] = uncertainty.input_tubes(trajectory, order=2)
+            elif order == 2:  # packed from the pair kernel, bounded in C
+                trajectory, (PX, PU) = self._propagate_second_order(
+                    X0[b], P[b], stages[b], dt, n_steps, columns_p, columns_q, parts, True)
+                columns = np.concatenate([columns_p, self.n_p + columns_q])
+                split = dict(submit=pool().submit, parts=parts)
+                state[b] = uncertainty.state_tubes(trajectory) + \
+                    uncertainty._packed_second_order_radius(PX, columns, n_q, **split)
+                inputs[b] = uncertainty.input_tubes(trajectory) + \
+                    uncertainty._packed_second_order_radius(PU, columns, n_u, **split)
             else:
                 trajectory = self._propagate_one(kernel, X0[b], P[b], stages[b], dt, n_steps,
                                                  columns_p, columns_q)
+                state[b] = uncertainty.state_tubes(trajectory)
+                inputs[b] = uncertainty.input_tubes(trajectory)
             X[b] = np.concatenate([trajectory.q, trajectory.xi], axis=1)
             U[b] = trajectory.u
-            state[b] = uncertainty.state_tubes(trajectory, order=order)
-            inputs[b] = uncertainty.input_tubes(trajectory, order=order)
 
         if kernel is None or plan is None:
             self._over_batch(through_propagate, batch, threads if kernel is not None else 1,
@@ -386,13 +397,20 @@ class Evaluation:
         )
 
     def _propagate_second_order(self, x0, p, stages, dt, n_steps, columns_p, columns_q,
-                                parts: int = 1) -> Trajectory:
+                                parts: int = 1, packed: bool = False):
         """One run of ``propagate(order=2)`` from ``x0 = (q0, xi0)``
         (:func:`~sensitube.core.second_order.propagate_second_order`), its pairs split into
-        ``parts`` calls on the thread pool."""
+        ``parts`` calls on the thread pool; with ``packed`` (the kernel only), the
+        trajectory of order 1 and the packed second-order columns."""
         p = np.ascontiguousarray(p)
         fields = propagate_second_order(self, x0, p, stages, dt, n_steps, columns_p, columns_q,
-                                        pool().submit, parts)
+                                        pool().submit, parts, packed)
+        if packed:
+            fields, second = fields
+            return self._trajectory(fields, p, stages, dt, n_steps), second
+        return self._trajectory(fields, p, stages, dt, n_steps)
+
+    def _trajectory(self, fields: dict, p, stages, dt, n_steps) -> Trajectory:
         return Trajectory(
             t=dt * np.arange(n_steps + 1), p=p, p_controller=p,
             state_names=self.state_names, input_names=self.input_names,

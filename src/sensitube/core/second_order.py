@@ -50,6 +50,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from .._engine.pairs import unpack_pairs
 from .errors import DivergenceError, first_non_finite
 
 __all__ = ["VariationalLoop", "propagate_second_order", "second_order_fields",
@@ -221,7 +222,8 @@ def second_order_fields(system, columns_p: np.ndarray, columns_q: np.ndarray, X,
     ``columns_p``, then initial states ``columns_q``) and the second-order ones
     ``HX (N+1, n_x, m, m)``, ``HU (N+1, n_u, m, m)``: the first-order sensitivities over
     all of γ (untracked columns zero) and the second-order ones over the tracked columns
-    alone, with ``hessian_columns`` their indices in γ."""
+    alone, with ``hessian_columns`` their indices in γ (first order alone when ``HX`` is
+    ``None``)."""
     n_q, n_p = system.n_q, system.n_p
     steps = X.shape[0]
     columns = np.concatenate([columns_p, n_p + columns_q])
@@ -232,13 +234,15 @@ def second_order_fields(system, columns_p: np.ndarray, columns_q: np.ndarray, X,
         return spread
 
     S_x, S_u = full(dX.reshape(steps, -1, columns.size)), full(dU)
-    return dict(
+    fields = dict(
         q=X[:, :n_q], xi=X[:, n_q:], u=U,
         Pi=S_x[:, :n_q, :n_p], Psi=S_x[:, :n_q, n_p:], Pi_xi=S_x[:, n_q:, :n_p],
         Psi_xi=S_x[:, n_q:, n_p:], Theta=S_u[..., :n_p], Phi=S_u[..., n_p:],
-        state_hessian=HX[:, :n_q], xi_hessian=HX[:, n_q:], input_hessian=HU,
-        hessian_columns=columns,
     )
+    if HX is None:
+        return fields
+    return dict(fields, state_hessian=HX[:, :n_q], xi_hessian=HX[:, n_q:], input_hessian=HU,
+                hessian_columns=columns)
 
 
 def variational_loop(system, columns_p: np.ndarray, columns_q: np.ndarray) -> VariationalLoop:
@@ -257,27 +261,39 @@ def variational_loop(system, columns_p: np.ndarray, columns_q: np.ndarray) -> Va
 
 
 def propagate_second_order(system, x0, p, stages, dt, n_steps, columns_p, columns_q,
-                           submit=None, parts: int = 1) -> dict:
+                           submit=None, parts: int = 1, packed: bool = False):
     """The fields of a :class:`~sensitube.Trajectory` of order 2 (:func:`second_order_fields`)
     from one run of ``system`` from ``x0 = (q0, xi0)``: through its second-order kernel
-    (:class:`~sensitube._engine.pairs.PairKernel`, the pairs split into ``parts`` calls by
-    ``submit``), or its variational loop through CasADi. Raises
-    :class:`~sensitube.DivergenceError` at the first non-finite value."""
+    (:class:`~sensitube._engine.pairs.PairKernel`, the pair vectors split into ``parts``
+    calls by ``submit``), or its variational loop through CasADi. Raises
+    :class:`~sensitube.DivergenceError` at the first non-finite value.
+
+    ``packed=True`` (the kernel only) returns ``(fields, (PX, PU))`` instead: fields of
+    order 1 and the second-order columns packed, ``(N+1, n_x | n_u, m (m + 1) / 2)``
+    (:meth:`~sensitube._engine.pairs.PairKernel.packed`), which the tubes bound without
+    unpacking them."""
     kernel = system._pair_kernel()
     if kernel is None:
+        if packed:
+            raise ValueError("packed second-order sensitivities need the second-order kernel")
         loop = variational_loop(system, columns_p, columns_q)
         return loop.unpack(*loop.closed_loop._propagate_columns(
             loop.initial_state(x0), p, stages, dt, n_steps, loop.columns_p, loop.columns_q))
     seeds = system._seeds_for(columns_p, columns_q)
-    bad, (X, U, dX, dU, HX, HU) = kernel.run(x0, stages, p, dt, n_steps, seeds.S0, seeds.pseed,
-                                             submit, parts)
+    bad, (X, U, dX, dU, PX, PU) = kernel.packed(x0, stages, p, dt, n_steps, seeds.S0,
+                                                seeds.pseed, submit, parts)
     if bad >= 0:  # rows up to the bad step are written: name what went wrong there
         error = first_non_finite({"state": X[None, : bad + 1],
                                   "state sensitivity": dX[None, : bad + 1],
-                                  "second-order state sensitivity": HX[None, : bad + 1],
+                                  "second-order state sensitivity": PX[None, : bad + 1],
                                   "input": U[None, : bad + 1],
                                   "input sensitivity": dU[None, : bad + 1],
-                                  "second-order input sensitivity": HU[None, : bad + 1]},
+                                  "second-order input sensitivity": PU[None, : bad + 1]},
                                  dt, False)
         raise error if error is not None else DivergenceError(bad, bad * dt)
-    return second_order_fields(system, columns_p, columns_q, X, U, dX, dU, HX, HU)
+    if packed:
+        fields = second_order_fields(system, columns_p, columns_q, X, U, dX, dU, None, None)
+        return fields, (PX, PU)
+    m = dX.shape[-1]
+    return second_order_fields(system, columns_p, columns_q, X, U, dX, dU,
+                               unpack_pairs(PX, m), unpack_pairs(PU, m))

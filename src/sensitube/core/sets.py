@@ -60,6 +60,9 @@ from abc import ABC, abstractmethod
 import casadi as ca
 import numpy as np
 
+from .._engine.errors import KernelUnavailable
+from .._engine.pairs import unpack_pairs
+from .._engine.spectral import symmetric_bounds
 from ._checks import as_count, as_finite_array, as_nonnegative_vector
 from .sampling import linear_worst_case, sample_ellipsoid
 from .tubes import legacy_tube_radius, tube_radius
@@ -257,6 +260,43 @@ class UncertaintySet(ABC):
         bound = 0.5 * self._quadratic_bound(self._active_block(A))
         return bound[..., 0] if single else bound
 
+    def packed_second_order_radius(self, packed, rows: int | None = None, submit=None,
+                                   parts: int = 1) -> np.ndarray:
+        r""":meth:`second_order_radius` ``(H)`` (a bound per row) from the upper triangles of
+        symmetric Hessians, ``packed (..., R, m (m + 1) / 2)`` row by row (as
+        :func:`~sensitube._engine.pairs.pair_layout`), for the first ``rows`` (default
+        all) of the axis ``R``: ``(..., rows)``.
+
+        For the sets whose :math:`\kappa` is made of :math:`\rho(A)` and
+        :math:`\sum_{ij}|A_{ij}|` (ellipsoid, box, superquadric) both come from
+        :func:`~sensitube._engine.spectral.symmetric_bounds` in C, never unpacked; its
+        :math:`\rho` is an upper bound within
+        :data:`~sensitube._engine.spectral.RELATIVE_TOLERANCE` of the exact one that
+        :meth:`second_order_radius` takes. Other sets, or no compiler, unpack.
+        ``submit``/``parts`` split the work over threads."""
+        packed = np.asarray(packed, dtype=float)  # checked finite by the bound itself
+        m = self.size
+        if packed.ndim < 2 or packed.shape[-1] != m * (m + 1) // 2:
+            raise ValueError(f"packed must have shape (..., rows, {m * (m + 1) // 2}) (the upper "
+                             f"triangles of {m} x {m} Hessians), got {packed.shape}")
+        rows = packed.shape[-2] if rows is None else int(rows)
+        if self._SPECTRAL:
+            try:
+                rho, entrywise = symmetric_bounds(packed, m, rows, self.semi_axes, submit, parts)
+            except KernelUnavailable:
+                pass
+            else:
+                return 0.5 * self._bound_of_spectrum(rho, entrywise)
+        return self.second_order_radius(unpack_pairs(packed[..., :rows, :], m))  # checks
+
+    #: Whether :meth:`_bound_of_spectrum` gives :math:`\kappa`.
+    _SPECTRAL = False
+
+    def _bound_of_spectrum(self, rho: np.ndarray, entrywise: np.ndarray) -> np.ndarray:
+        r""":math:`\kappa` from :math:`\rho(A)` and :math:`\sum_{ij} |A_{ij}|`, for the
+        sets with :data:`_SPECTRAL`."""
+        raise NotImplementedError
+
     def quadratic_bound(self, A) -> np.ndarray:
         r"""An upper bound :math:`\kappa(A) \ge \max_{\|\sigma\| \le 1} |\sigma^T A \sigma|`
         over the unit ball of the set's norm, in the normalised coordinates σ.
@@ -398,7 +438,12 @@ class Ellipsoid(UncertaintySet):
         By the Rayleigh quotient :math:`\lambda_{min} \|\sigma\|^2 \le \sigma^T A\sigma \le
         \lambda_{max} \|\sigma\|^2`, attained at the unit eigenvector of the eigenvalue of
         largest magnitude. (Zero rows/columns of ``A`` add zero eigenvalues only.)"""
-        return _spectral_radius(A)
+        return self._bound_of_spectrum(_spectral_radius(A), None)
+
+    _SPECTRAL = True
+
+    def _bound_of_spectrum(self, rho, entrywise):
+        return rho
 
 
 class Box(UncertaintySet):
@@ -470,7 +515,12 @@ class Box(UncertaintySet):
         :math:`\mathrm{sign}(A_{ij}) = \mathrm{sign}(s_i s_j)`; the second when a vertex
         is an eigenvector of the extreme eigenvalue. The exact maximum is NP-hard in
         general (a MAX-CUT-like problem)."""
-        return np.minimum(_entrywise(A), self._active_count * _spectral_radius(A))
+        return self._bound_of_spectrum(_spectral_radius(A), _entrywise(A))
+
+    _SPECTRAL = True
+
+    def _bound_of_spectrum(self, rho, entrywise):
+        return np.minimum(entrywise, self._active_count * rho)
 
 
 def _as_exponent(p) -> float:
@@ -623,8 +673,12 @@ class Superquadric(UncertaintySet):
         :math:`|\sigma^T A\sigma| \le \rho(A)\|\sigma\|_2^2 \le m^{1-2/p}\rho(A)`. For
         ``p = 2`` this is the ellipsoid's exact :math:`\rho(A)`; it grows to the box's bound
         as :math:`p \to \infty`."""
-        m = self._active_count
-        return np.minimum(_entrywise(A), m ** (1.0 - 2.0 / self.p) * _spectral_radius(A))
+        return self._bound_of_spectrum(_spectral_radius(A), _entrywise(A))
+
+    _SPECTRAL = True
+
+    def _bound_of_spectrum(self, rho, entrywise):
+        return np.minimum(entrywise, self._active_count ** (1.0 - 2.0 / self.p) * rho)
 
     def __repr__(self) -> str:
         return f"Superquadric({self.semi_axes.tolist()}, p={self.p:g})"

@@ -292,21 +292,40 @@ class Uncertainty:
         second-order sensitivities ``H (..., rows, m, m)`` over the γ columns
         ``columns (m,)`` (those of the trajectory); a ValueError when a quantity with a
         non-zero bound in the tubes has no second-order sensitivity."""
+        tube_set, kept = self._second_order_set(columns)
+        if kept is not None:
+            H = H[..., kept, :][..., kept]
+        return tube_set.second_order_radius(H, directions)
+
+    def _packed_second_order_radius(self, packed: np.ndarray, columns: np.ndarray, rows: int,
+                                    submit=None, parts: int = 1) -> np.ndarray:
+        """:meth:`_second_order_radius` (one bound per row) from packed Hessians ``(...,
+        R, m (m + 1) / 2)`` of the first ``rows`` rows
+        (:meth:`UncertaintySet.packed_second_order_radius`), ``columns`` as the tubes
+        take them (sorted, every bounded one)."""
+        tube_set, kept = self._second_order_set(columns)
+        if kept is not None:
+            raise ValueError("packed Hessians must be over the tubes' columns, sorted")
+        return tube_set.packed_second_order_radius(packed, rows, submit, parts)
+
+    def _second_order_set(self, columns: np.ndarray):
+        """``(set, kept)``: :attr:`tube_set` over the γ columns ``columns`` of some
+        second-order sensitivities, and the indices of those columns it takes, in its
+        order (``None``: all, as they are)."""
         bounded = np.flatnonzero(self.semi_axes > 0)
+        kept = np.arange(columns.size)
         if not self.include_initial_state:
-            keep = columns < self.n_p
-            columns, H = columns[keep], H[..., keep, :][..., keep]
+            kept = kept[columns < self.n_p]
             bounded = bounded[bounded < self.n_p]
-        missing = np.setdiff1d(bounded, columns)
+        missing = np.setdiff1d(bounded, columns[kept])
         if missing.size:
             raise ValueError(
                 f"the trajectory's second-order sensitivities leave out the γ columns "
                 f"{missing.tolist()}, which have non-zero bounds: propagate with order=2 and "
                 f"parameters=, initial_states= covering them (e.g. parameter_bounds > 0)")
-        order = np.argsort(columns, kind="stable")
-        if np.any(order != np.arange(columns.size)):
-            columns, H = columns[order], H[..., order, :][..., order]
-        return self._make_set(False, columns).second_order_radius(H, directions)
+        kept = kept[np.argsort(columns[kept], kind="stable")]
+        tube_set = self._make_set(False, columns[kept])
+        return tube_set, (None if np.array_equal(kept, np.arange(columns.size)) else kept)
 
     def _require_system(self, system, method: str):
         if self.signals is not None and system is None:
