@@ -349,3 +349,14 @@ def test_a_run_split_over_threads_is_the_run_on_one(msd_both):
     for name in ("state", "xi", "input"):
         np.testing.assert_array_equal(one.hessian(name), two.hessian(name))
     np.testing.assert_array_equal(one.Pi, two.Pi)
+
+
+def test_order_two_tubes_with_nothing_uncertain_are_zero(msd_both):
+    """No column with a non-zero bound: no pair, and tubes of zero (both paths)."""
+    system, q0, p, reference = msd_both
+    nothing = st.Uncertainty(np.zeros(3), np.zeros(2))
+    tubes = system.tubes(q0, p, reference, DT, N_STEPS, nothing, order=2)
+    assert np.array_equal(tubes.state, np.zeros_like(tubes.state))
+    assert np.array_equal(tubes.input, np.zeros_like(tubes.input))
+    np.testing.assert_allclose(tubes.q, system.simulate(q0, p, reference, DT, N_STEPS).q,
+                               rtol=0, atol=1e-12)

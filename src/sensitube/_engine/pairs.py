@@ -135,7 +135,9 @@ int sensitube_pairs(const double* x0, const double* S0, const double* RR, const 
     const double* pseed, double dt, int N, int M, int npv, const int* pa, const int* pb,
     int scheme, int write_first, double* X, double* U, double* dX, double* dU, double* ddX,
     double* ddU) {
-  const int NV = (M + LANES - 1) / LANES, mpad = (NV + 1) * LANES, P = M * (M + 1) / 2;
+  /* NV vectors of columns, one at least: the first pass also gives the nominal */
+  const int NV = M > 0 ? (M + LANES - 1) / LANES : 1, mpad = (NV + 1) * LANES;
+  const int P = M * (M + 1) / 2;
   const int stages = scheme == 1 ? 1 : 4;
   work_t w = {NULL, NULL};
   double *cf = NULL, *F = NULL;

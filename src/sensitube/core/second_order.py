@@ -233,7 +233,7 @@ def second_order_fields(system, columns_p: np.ndarray, columns_q: np.ndarray, X,
         spread[:, :, columns] = tracked
         return spread
 
-    S_x, S_u = full(dX.reshape(steps, -1, columns.size)), full(dU)
+    S_x, S_u = full(dX.reshape(steps, X.shape[1], columns.size)), full(dU)
     fields = dict(
         q=X[:, :n_q], xi=X[:, n_q:], u=U,
         Pi=S_x[:, :n_q, :n_p], Psi=S_x[:, :n_q, n_p:], Pi_xi=S_x[:, n_q:, :n_p],
