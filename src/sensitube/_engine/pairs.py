@@ -56,7 +56,7 @@ from .cache import load_library
 from .errors import KernelUnavailable
 from .program import FLAT, PARTIALS, SCALAR, StageProgram
 from .tangents import _literal
-from .toolchain import kernel_flags, lanes
+from .toolchain import lanes, second_order_flags
 
 __all__ = ["PairKernel", "SECOND", "pair_layout", "pair_vectors", "unpack_pairs"]
 
@@ -611,7 +611,7 @@ class PairKernel:
                      n_cf=max(len(emitter.coefficients), 1), n_f=max(len(emitter.stored), 1))
         source = _PRELUDE % sizes + body + _DRIVER % sizes
         digest = hashlib.sha256(source.encode()).hexdigest()[:12]
-        self._library = load_library(f"sensitube_pairs_{digest}", source, kernel_flags())
+        self._library = load_library(f"sensitube_pairs_{digest}", source, second_order_flags())
         run = self._library.sensitube_pairs
         run.restype = ctypes.c_int
         run.argtypes = ([ctypes.c_void_p] * 5 + [ctypes.c_double] + [ctypes.c_int] * 3

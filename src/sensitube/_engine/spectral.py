@@ -43,7 +43,7 @@ import numpy as np
 
 from . import environment
 from .cache import load_library
-from .toolchain import kernel_flags, lanes
+from .toolchain import lanes, second_order_flags
 
 __all__ = ["BISECTIONS", "NEWTON", "RELATIVE_TOLERANCE", "symmetric_bounds"]
 
@@ -277,7 +277,7 @@ def _transpose(width: int) -> str:
 
 def _library():
     """``(entry point, lanes)``, built once per setting of the width and the flags."""
-    setting = (environment.lanes_setting(), kernel_flags())
+    setting = (environment.lanes_setting(), second_order_flags())
     if setting not in _LIBRARIES:
         width = lanes()
         source = _SOURCE % dict(lanes=width, bisections=BISECTIONS, newton=NEWTON,

@@ -34,6 +34,7 @@ __all__ = [
     "first_error",
     "kernel_flags",
     "lanes",
+    "second_order_flags",
     "target_flags",
     "threads",
 ]
@@ -67,6 +68,14 @@ TARGETS = {"avx2": Target("x86-64-v3", 4, ("avx2", "fma", "bmi2"))}
 def kernel_flags() -> tuple[str, ...]:
     """``$SENSITUBE_CFLAGS`` (split as a shell splits it) or :data:`KERNEL_FLAGS`."""
     return environment.kernel_flags() or KERNEL_FLAGS
+
+
+def second_order_flags() -> tuple[str, ...]:
+    """:func:`kernel_flags` with ``-O1`` raised to ``-O2``: the flags of the second-order
+    kernels (:mod:`~sensitube._engine.pairs`, :mod:`~sensitube._engine.spectral`), whose
+    loops over pair vectors and matrices run about 8 % faster so, in the same build time
+    (the Tilthex's and the UR5's, measured on 2026-12-24)."""
+    return tuple("-O2" if flag == "-O1" else flag for flag in kernel_flags())
 
 
 def target_flags(target: str) -> tuple[str, ...]:
