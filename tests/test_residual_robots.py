@@ -299,6 +299,64 @@ def test_a_robot_without_a_residual_study_is_named():
         ResidualSetup(Spring())
 
 
+@dataclasses.dataclass(frozen=True)
+class _OwnDefaultsQuadrotor(qd.QuadrotorRobot):
+    """A quadrotor whose residual defaults (and observer model) are its own."""
+
+    def residual_defaults(self):
+        q, u, p = ca.SX.sym("q", 18), ca.SX.sym("u", 4), ca.SX.sym("p", 16)
+        still = ca.Function("still", [q, u, p], [ca.DM.zeros(6), ca.DM.zeros(6)])
+        return dataclasses.replace(super().residual_defaults(), observer_gain=7.0,
+                                   duration=2.5, momentum=lambda: still)
+
+
+def _quadrotor_flight(robot):
+    system = robot.make_system(compile=False)
+    start, goal = [0.0, 0.0, 1.0, 0.0], [0.5, -0.3, 1.2, 0.3]
+    run = system.simulate(robot.initial_state(start), robot.nominal_parameters(),
+                          robot.reference(start, goal, 1.0), 0.01, 100)
+    return run.q, run.u, robot.nominal_parameters()
+
+
+def test_the_study_asks_the_robot_for_its_defaults_and_its_observer_model():
+    """The configuration and the setup take what the robot's residual_defaults() gives:
+    its observer gain and duration, and its momentum model (here one that sees nothing,
+    so the estimate is zero where the generic model's is not)."""
+    robot = _OwnDefaultsQuadrotor()
+    config = ResidualConfig.from_mapping({}, robot=robot)
+    assert config.observer_gain == 7.0 and config.duration == 2.5
+    q, u, p = _quadrotor_flight(robot)
+    own = ResidualSetup(robot).observe(q, u, 0.01, 20.0, p)
+    generic = ResidualSetup(qd.QuadrotorRobot()).observe(q, u, 0.01, 20.0, p)
+    np.testing.assert_array_equal(own, 0.0)
+    assert np.abs(generic).max() > 1e-3  # the flight's accelerations, as W's lag
+
+
+def test_the_tilthex_observer_is_its_closed_form():
+    """The Tilthex's defaults carry the closed-form momentum, and the setup's estimate is
+    exactly that of estimate_residual (the closed form), so its summaries are unchanged."""
+    from sensitube.observers.momentum import estimate_residual
+    from sensitube.robots.tilthex.momentum import momentum_function
+
+    robot = get_robot("tilthex")
+    assert residual_defaults(robot).momentum is momentum_function
+    system = robot.make_system(compile=False)
+    start, goal = [0.0] * 6, [0.4, -0.2, 0.3, 0.05, -0.05, 0.3]
+    run = system.simulate(robot.initial_state(start), robot.nominal_parameters(),
+                          robot.reference(start, goal, 1.0), 0.01, 100)
+    p = robot.nominal_parameters()
+    np.testing.assert_array_equal(ResidualSetup(robot).observe(run.q, run.u, 0.01, 20.0, p),
+                                  estimate_residual(run.q, run.u, 0.01, 20.0, p))
+
+
+def test_a_robot_without_residual_defaults_is_named():
+    class Spring:
+        name = "spring"
+
+    with pytest.raises(ValueError, match="'spring' has no residual study"):
+        residual_defaults(Spring())
+
+
 def test_config_takes_the_robots_defaults():
     robot = qd.QuadrotorRobot()
     config = ResidualConfig.from_mapping({}, robot=robot)

@@ -58,34 +58,16 @@ not as a loop over steps.
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import casadi as ca
 import numpy as np
 
 from ..core._checks import as_finite_array, as_positive_float
 from ..robots.tilthex import model as tilthex
 from ..robots.tilthex.model import NOMINAL_MODEL, TilthexModel
+from ..robots.tilthex.momentum import momentum_function
 
 __all__ = ["momentum_terms", "rigid_body_momentum", "estimate_residual",
            "estimate_rigid_body_residual", "first_order_filter"]
-
-
-@lru_cache(maxsize=8)
-def _momentum_function(model: TilthexModel) -> ca.Function:
-    """``(q (18), u (6), p (22)) -> (p_g (6), sigma (6))`` of the nominal model."""
-    q, u, p = ca.SX.sym("q", 18), ca.SX.sym("u", 6), ca.SX.sym("p", 22)
-    R = ca.reshape(q[3:12], 3, 3)
-    v, w = q[12:15], q[15:18]
-    m, r_c = p[0], p[1:4]
-    nu = ca.vertcat(v, w)
-    momentum = ca.mtimes(tilthex.mass_matrix(q, p, model=model), nu)
-    m_dot_nu = ca.vertcat(-m * ca.mtimes(R, ca.cross(w, ca.cross(r_c, w))),
-                          -m * ca.cross(r_c, ca.cross(w, ca.mtimes(R.T, v))))
-    sigma = (ca.mtimes(tilthex.input_wrench_matrix(q, p, model=model), u)
-             - tilthex.bias_wrench(q, p, model=model) + m_dot_nu)
-    return ca.Function("momentum_terms", [q, u, p], [momentum, sigma], ["q", "u", "p"],
-                       ["p_g", "sigma"])
 
 
 def rigid_body_momentum(robot, n_u: int, n_p: int) -> ca.Function:
@@ -143,7 +125,7 @@ def momentum_terms(q, u, p=None, *, model: TilthexModel = NOMINAL_MODEL):
         raise ValueError(f"p must have 22 or 28 entries, got {params.size}")
     lead = q.shape[:-1]
     count = int(np.prod(lead))
-    momentum, sigma = _momentum_function(model).map(count)(
+    momentum, sigma = momentum_function(model).map(count)(
         q.reshape(count, -1).T, u.reshape(count, -1).T, params[: tilthex.N_PARAMETERS])
     return (np.array(momentum).T.reshape(lead + (6,)), np.array(sigma).T.reshape(lead + (6,)))
 

@@ -27,8 +27,11 @@ with one (the quadrotor's ``"indi"``, a sampled-data loop:
 
 A robot that can also run the residual study of Sect. V-B is a :class:`ResidualRobot`:
 ``make_system(residual=True)`` appends its residual :math:`W` (eq. 24) to the plant's
-parameters, nominal zero, and :func:`sensitube.robots.truths.truth_model` gives its :class:`TruthPlant`, the
-simulated "real" robot with the effects its model lacks.
+parameters, nominal zero, :func:`sensitube.robots.truths.truth_model` gives its
+:class:`TruthPlant`, the simulated "real" robot with the effects its model lacks, and
+:meth:`ResidualRobot.residual_defaults` its :class:`ResidualDefaults`: the study's
+default flights, the parameter the test flights offset, and (optionally) the robot's
+own momentum model for the observer.
 
 Implementations: :class:`sensitube.robots.tilthex.robot.TilthexRobot`,
 :class:`sensitube.robots.quadrotor.QuadrotorRobot` and
@@ -38,6 +41,8 @@ by name.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -45,7 +50,8 @@ import numpy as np
 from ..core.system import ClosedLoopSystem
 from ..core.uncertainty import Uncertainty
 
-__all__ = ["ResidualRobot", "Robot", "TruthPlant", "check_uncertainty_names"]
+__all__ = ["ResidualDefaults", "ResidualRobot", "Robot", "TruthPlant",
+           "check_uncertainty_names"]
 
 
 @runtime_checkable
@@ -187,6 +193,59 @@ class TruthPlant(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class ResidualDefaults:
+    r"""A robot's defaults of the residual study (SI units; poses in the robot's
+    :attr:`Robot.pose_size` layout), given by :meth:`ResidualRobot.residual_defaults`.
+
+    ``calibration`` are the calibration moves and ``flight`` the test move (each
+    ``{"start": pose, "goal": pose}``), flown for ``duration`` s and held ``hold`` s on
+    steps of ``dt`` s; ``observer_gain`` is :math:`K_O` (1/s) and ``initial_position``
+    the bound on each initial-position row (unit ``initial_position_unit``).
+
+    ``offset_parameter`` names the parameter whose offset the test flights carry
+    (``mass_offsets``), ``offset_in`` says whether the controller (``"controller"``) or
+    the plant (``"plant"``) carries it, ``offset_nominal`` is its nominal value, and
+    :attr:`mass_bound` the tubes' bound on the plant's value of it
+    (:meth:`mass_bound_for` the default offsets).
+
+    ``momentum`` is the robot's own observer model, where it has one: a function of no
+    argument returning the CasADi function ``(q, u, p) -> (p_g, sigma)`` of the
+    momentum observer (:mod:`sensitube.observers.momentum`; the Tilthex's closed form).
+    ``None``: the generic one, by automatic differentiation of the robot's
+    :math:`(M, h, F)` (:func:`sensitube.observers.momentum.rigid_body_momentum`)."""
+
+    calibration: tuple
+    flight: dict
+    mass_offsets: tuple
+    offset_parameter: str
+    offset_in: str
+    offset_nominal: float
+    duration: float
+    hold: float
+    dt: float
+    observer_gain: float
+    initial_position: float
+    initial_position_unit: str
+    momentum: Callable | None = None
+
+    def mass_bound_for(self, offsets) -> float:
+        r"""The smallest symmetric bound on the plant's value of the offset parameter that
+        holds every flight of ``offsets``: :math:`\max_k |\delta_k|` for offsets the plant
+        carries, and for offsets of the controller the plant equivalents
+        :math:`\max_k |\delta_k|\, m_n / (m_n + \delta_k)`
+        (:mod:`sensitube.studies.residual_setup`; the Tilthex's -150 g give 161.5 g)."""
+        if self.offset_in == "plant":
+            return max((abs(float(d)) for d in offsets), default=0.0)
+        m = self.offset_nominal
+        return max((abs(float(d)) * m / (m + float(d)) for d in offsets), default=0.0)
+
+    @property
+    def mass_bound(self) -> float:
+        """The tubes' bound for the default offsets (:meth:`mass_bound_for`)."""
+        return self.mass_bound_for(self.mass_offsets)
+
+
 @runtime_checkable
 class ResidualRobot(Robot, Protocol):
     r"""A :class:`Robot` with what the residual study needs besides :math:`(M, h, F)`.
@@ -210,6 +269,12 @@ class ResidualRobot(Robot, Protocol):
 
     def nominal_parameters(self, residual: bool = False) -> np.ndarray:
         """The nominal parameters, with ``residual`` zeros appended for :math:`W`."""
+        ...
+
+    def residual_defaults(self) -> ResidualDefaults:
+        """The residual study's defaults for this robot (its flights, offset parameter
+        and, where it has one, its observer model); a ``ValueError`` naming the robot
+        where it has no residual study (e.g. an arm without a payload parameter)."""
         ...
 
 

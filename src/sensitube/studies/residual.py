@@ -23,11 +23,12 @@ import numpy as np
 from ..core.campaign import Perturbations, simulate_batches, within_tube
 from ..core.sampling import sample_ellipsoid
 from ..core.signals import BoundedSignal
+from ..robots import get_robot
 from ..robots.truths import truth_model
 from .execution import ExecutionOptions, execution_options
 from .input_limits import input_limit_report
 from .residual_config import ResidualConfig
-from .residual_setup import TILTHEX_DEFAULTS as _TILTHEX, ResidualSetup
+from .residual_setup import ResidualSetup, residual_defaults
 
 __all__ = [
     "DEFAULT_CALIBRATION",
@@ -49,23 +50,26 @@ __all__ = [
     "run_residual",
 ]
 
+#: The defaults of the registry's default robot (the Tilthex, Sect. V-B:
+#: :meth:`~sensitube.robots.base.ResidualRobot.residual_defaults`), those of the
+#: functions below when they are given no robot.
+_DEFAULTS = residual_defaults(get_robot())
 #: Calibration trajectories [x, y, z, roll, pitch, yaw] (m, rad): other directions,
 #: heights and yaw turns than the test flight, at similar speeds.
-DEFAULT_CALIBRATION = _TILTHEX.calibration
+DEFAULT_CALIBRATION = _DEFAULTS.calibration
 #: The test flight of Fig. 3 (the paper does not give its trajectory).
-#: On the nominal model its propellers stay within 185-436 rad/s (limits 100-600).
-DEFAULT_FLIGHT = _TILTHEX.flight
+DEFAULT_FLIGHT = _DEFAULTS.flight
 #: Controller mass offsets of the five flights (kg), Sect. V-B.
-DEFAULT_MASS_OFFSETS = _TILTHEX.mass_offsets
+DEFAULT_MASS_OFFSETS = _DEFAULTS.mass_offsets
 #: The tubes' plant-mass bound (kg): the plant equivalent of -150 g in the controller,
 #: m_n 0.15 / (m_n - 0.15) = 161.5 g, the largest of the flown offsets (see below).
-DEFAULT_MASS_BOUND = _TILTHEX.mass_bound
+DEFAULT_MASS_BOUND = _DEFAULTS.mass_bound
 
-DEFAULT_DURATION = _TILTHEX.duration
-DEFAULT_HOLD = _TILTHEX.hold
-DEFAULT_DT = _TILTHEX.dt
-DEFAULT_GAIN = _TILTHEX.observer_gain
-DEFAULT_INITIAL_POSITION = _TILTHEX.initial_position
+DEFAULT_DURATION = _DEFAULTS.duration
+DEFAULT_HOLD = _DEFAULTS.hold
+DEFAULT_DT = _DEFAULTS.dt
+DEFAULT_GAIN = _DEFAULTS.observer_gain
+DEFAULT_INITIAL_POSITION = _DEFAULTS.initial_position
 DEFAULT_REPEATS = 2
 DEFAULT_SEED = 2024
 
@@ -109,8 +113,6 @@ class FlightSettings:
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.robot is None:
-            from ..robots import get_robot
-
             robot = get_robot()
             if self.gains is not None:
                 if not isinstance(self.gains, type(robot.gains)):
@@ -298,8 +300,6 @@ def identified_residual_bounds(seed: int, robot=None) -> tuple[np.ndarray, str]:
     if robot is None or robot.name == DEFAULT_SETTINGS.robot.name:
         return identify_residual_bounds(seed=seed), \
             f"sensitube.studies.residual.identify_residual_bounds(seed={seed})"
-    from .residual_setup import residual_defaults
-
     defaults = residual_defaults(robot)
     settings = FlightSettings(duration=defaults.duration, hold=defaults.hold, dt=defaults.dt,
                               observer_gain=defaults.observer_gain,
@@ -626,8 +626,6 @@ def run_residual(config, robot=None, out=None, *, execution: ExecutionOptions | 
     if not isinstance(config, ResidualConfig):
         raise TypeError(f"config must be a ResidualConfig, got {type(config).__name__}")
     if robot is None:  # the config's [robot] table: the Tilthex when it names none
-        from ..robots import get_robot
-
         robot = get_robot({k: v for k, v in config.robot.as_dict().items() if v is not None})
     if out is not None:
         check_output_folder(out)  # before the work: a bad folder costs nothing

@@ -1,6 +1,6 @@
 """The residual study's configuration (:class:`ResidualConfig`): every key of
 ``sensitube residual``. The robot's defaults are written once, in its
-:class:`~sensitube.studies.residual_setup.ResidualDefaults`
+:class:`~sensitube.robots.base.ResidualDefaults`
 (:func:`~sensitube.studies.residual_setup.residual_defaults`); a key left out is derived
 from them and from the keys the user set (:meth:`ResidualConfig.derived_values`): the
 step divides the user's ``duration + hold``, and the tubes' mass bound holds the user's
@@ -13,7 +13,7 @@ from dataclasses import dataclass, fields
 from ..robots import CONTINUOUS
 from .config import (ControllerConfig, RobotConfig, StudyConfig, open_table, schema_robot,
                      setting, table, tables)
-from .residual_setup import TILTHEX_DEFAULTS, residual_defaults
+from .residual_setup import residual_defaults
 from .scenario import Field, ScenarioError, TableList, check_steps, fitted_step
 
 __all__ = ["CalibrationMove", "FlightMove", "MeasurementNoise", "ResidualConfig",
@@ -21,9 +21,9 @@ __all__ = ["CalibrationMove", "FlightMove", "MeasurementNoise", "ResidualConfig"
 
 
 def _defaults(robot):
-    """The :class:`~sensitube.studies.residual_setup.ResidualDefaults` of ``robot``
-    (``None``: the Tilthex)."""
-    return TILTHEX_DEFAULTS if robot is None else residual_defaults(robot)
+    """The :class:`~sensitube.robots.base.ResidualDefaults` of ``robot`` (``None``: the
+    registry's default robot, :func:`~sensitube.studies.config.schema_robot`)."""
+    return residual_defaults(schema_robot(robot))
 
 
 def _pose(robot, **options) -> Field:
@@ -144,7 +144,7 @@ class ResidualConfig(StudyConfig):
     calibration_repeats: int = setting(2, minimum=1, help="flights per calibration trajectory")
     measurement_noise: MeasurementNoise = table(MeasurementNoise)
     calibration: tuple[CalibrationMove, ...] = tables(CalibrationMove,
-                                                      TILTHEX_DEFAULTS.calibration)
+                                                      _defaults(None).calibration)
     flight: FlightMove = table(FlightMove)
     truth: TruthConfig = table(TruthConfig)
 
@@ -164,7 +164,7 @@ class ResidualConfig(StudyConfig):
         (:func:`~sensitube.studies.scenario.fitted_step`); ``mass_bound_kg`` the smallest
         bound that holds every flight of ``mass_offsets_kg``
         (:meth:`~sensitube.studies.residual_setup.ResidualDefaults.mass_bound_for`)."""
-        defaults = _defaults(None if robot is None else schema_robot(robot))
+        defaults = _defaults(robot)
         own = {"duration": defaults.duration, "hold": defaults.hold,
                "observer_gain": defaults.observer_gain,
                "initial_position": defaults.initial_position,

@@ -12,11 +12,16 @@ The study of Sect. V-B runs on any :class:`~sensitube.robots.base.Robot` that ha
   :class:`~sensitube.robots.base.TruthPlant`): the simulated "real" robot with the
   effects its model lacks.
 
-The Tilthex (:mod:`sensitube.robots.tilthex.truth`), the quadrotor
-(:mod:`sensitube.robots.quadrotor_truth`) and URDF arms
-(:mod:`sensitube.robots.urdf_truth`) have all three. :class:`ResidualSetup` gathers
-what the study does with them; :func:`residual_defaults` gives each robot's default
-flights.
+* its defaults, :meth:`~sensitube.robots.base.ResidualRobot.residual_defaults` (a
+  :class:`~sensitube.robots.base.ResidualDefaults`: the default flights, the parameter
+  the test flights offset and, where the robot has one, its own momentum model for the
+  observer).
+
+The Tilthex (:mod:`sensitube.robots.tilthex`), the quadrotor
+(:mod:`sensitube.robots.quadrotor`) and URDF arms (:mod:`sensitube.robots.urdf`) have
+all four. :class:`ResidualSetup` gathers what the study does with them;
+:func:`residual_defaults` gives a robot's defaults. Nothing here is particular to one
+robot.
 
 The mass offset of the test flights
 -----------------------------------
@@ -34,7 +39,6 @@ payload offset is not a reparametrisation of the controller (the payload enters
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import cached_property
 
 import casadi as ca
@@ -42,140 +46,25 @@ import numpy as np
 
 from ..core.trajectory import output_sensitivity
 from ..core.uncertainty import Uncertainty
-from ..observers.momentum import (estimate_residual, estimate_rigid_body_residual,
-                                  rigid_body_momentum)
+from ..observers.momentum import estimate_rigid_body_residual, rigid_body_momentum
+from ..robots.base import ResidualDefaults
 from ..robots.truths import truth_model
 
-__all__ = ["TILTHEX_DEFAULTS", "ResidualDefaults", "ResidualSetup", "residual_defaults",
-           "residual_setup"]
-
-
-@dataclass(frozen=True)
-class ResidualDefaults:
-    """A robot's defaults of the residual study (SI units; poses in the robot's
-    :attr:`~sensitube.robots.base.Robot.pose_size` layout).
-
-    ``offset_parameter`` names the parameter whose offset the test flights carry
-    (``mass_offsets``), ``offset_in`` says whether the controller (``"controller"``) or
-    the plant (``"plant"``) carries it, ``offset_nominal`` is its nominal value, and
-    :attr:`mass_bound` the tubes' bound on the plant's value of it
-    (:meth:`mass_bound_for` the default offsets)."""
-
-    calibration: tuple
-    flight: dict
-    mass_offsets: tuple
-    offset_parameter: str
-    offset_in: str
-    offset_nominal: float
-    duration: float
-    hold: float
-    dt: float
-    observer_gain: float
-    initial_position: float
-    initial_position_unit: str
-
-    def mass_bound_for(self, offsets) -> float:
-        r"""The smallest symmetric bound on the plant's value of the offset parameter that
-        holds every flight of ``offsets``: :math:`\max_k |\delta_k|` for offsets the plant
-        carries, and for offsets of the controller the plant equivalents
-        :math:`\max_k |\delta_k|\, m_n / (m_n + \delta_k)` (module docstring; the
-        Tilthex's -150 g give 161.5 g)."""
-        if self.offset_in == "plant":
-            return max((abs(float(d)) for d in offsets), default=0.0)
-        m = self.offset_nominal
-        return max((abs(float(d)) * m / (m + float(d)) for d in offsets), default=0.0)
-
-    @property
-    def mass_bound(self) -> float:
-        """The tubes' bound for the default offsets (:meth:`mass_bound_for`)."""
-        return self.mass_bound_for(self.mass_offsets)
-
-
-def _tilthex_defaults() -> ResidualDefaults:
-    from ..robots.tilthex.model import NOMINAL_MODEL
-
-    return ResidualDefaults(
-        calibration=(
-            {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-1.5, 1.0, 1.5, 0.0, 0.0, -0.5]},
-            {"start": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0], "goal": [1.0, 1.5, 1.0, 0.04, 0.04, 0.8]},
-            {"start": [1.0, -1.0, 1.0, 0.0, 0.0, 0.3],
-             "goal": [-0.5, -1.5, 2.0, -0.05, 0.03, -0.4]},
-            {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [0.3, -0.2, 1.2, 0.0, 0.0, 1.0]},
-        ),
-        flight={"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-                "goal": [1.5, -1.0, 1.8, 0.03, -0.03, 0.4]},
-        mass_offsets=(0.0, -0.08, 0.08, -0.15, 0.15),
-        offset_parameter="m", offset_in="controller", offset_nominal=NOMINAL_MODEL.mass,
-        duration=3.0, hold=1.0, dt=0.01,
-        observer_gain=20.0, initial_position=0.005, initial_position_unit="m")
-
-
-#: The Tilthex's defaults (Sect. V-B; the trajectories, the initial-position bound and
-#: the observer gain are ours: the paper gives none).
-TILTHEX_DEFAULTS = _tilthex_defaults()
+__all__ = ["ResidualDefaults", "ResidualSetup", "residual_defaults", "residual_setup"]
 
 
 def residual_defaults(robot) -> ResidualDefaults:
-    """The default flights of the residual study for ``robot`` (the Tilthex's are those
-    of Sect. V-B; the others are ours, sized to the robot and flyable within its input
-    limits: the tests check it). A robot without a residual study is a ValueError
-    naming it."""
-    name = getattr(robot, "name", None)
-    if name == "tilthex":
-        return TILTHEX_DEFAULTS
-    if name == "quadrotor":
-        # The Tilthex's test and calibration moves in (x, y, z, yaw), and +-7 % of the
-        # mass (the Tilthex's 150 g of 2.1 kg): +-30 and +-50 g of 716 g.
-        return ResidualDefaults(
-            calibration=(
-                {"start": [0.0, 0.0, 1.0, 0.0], "goal": [-1.5, 1.0, 1.5, -0.5]},
-                {"start": [0.0, 0.0, 1.5, 0.0], "goal": [1.0, 1.5, 1.0, 0.8]},
-                {"start": [1.0, -1.0, 1.0, 0.3], "goal": [-0.5, -1.5, 2.0, -0.4]},
-                {"start": [0.0, 0.0, 1.0, 0.0], "goal": [0.3, -0.2, 1.2, 1.0]},
-            ),
-            flight={"start": [0.0, 0.0, 1.0, 0.0], "goal": [1.5, -1.0, 1.8, 0.4]},
-            mass_offsets=(0.0, -0.03, 0.03, -0.05, 0.05),
-            offset_parameter="m", offset_in="controller", offset_nominal=robot.model.mass,
-            duration=3.0, hold=1.0, dt=0.01,
-            observer_gain=20.0, initial_position=0.005, initial_position_unit="m")
-    if getattr(robot, "position_rows", 0) is None and hasattr(robot, "robot"):
-        return _arm_defaults(robot)
-    raise ValueError(f"robot: {name!r} has no residual study (it needs (M, h, F), a "
-                     "residual input and a truth model: the tilthex, the quadrotor and "
-                     "URDF arms have them)")
-
-
-#: The UR5's calibration moves (rad): other joints, directions and amplitudes than the
-#: test move of :data:`sensitube.robots.urdf.UR5_CASES`, at similar joint speeds.
-_UR5_CALIBRATION = (
-    {"start": [0.0, -1.2, 1.2, -1.57, -1.57, 0.0], "goal": [-1.0, -1.6, 1.6, -1.0, -1.2, -0.6]},
-    {"start": [0.5, -1.0, 1.0, -1.57, -1.57, 0.0], "goal": [1.5, -1.4, 0.6, -2.0, -1.9, 0.8]},
-    {"start": [-0.5, -1.5, 1.4, -1.2, -1.57, 0.5], "goal": [0.4, -0.9, 1.1, -1.7, -1.3, -0.5]},
-)
-
-
-def _arm_defaults(arm) -> ResidualDefaults:
-    """An arm's defaults: the UR5's worked moves, or for another arm its default case as
-    the test move and, as calibration, that move backwards and at half amplitude. The
-    payload offsets are +-25 and +-50 % of the nominal payload, carried by the plant."""
-    blocks = arm.robot._blocks
-    if "payload_mass" not in blocks:
-        raise ValueError(f"robot: {arm.name!r} has no payload parameter (make_urdf_system("
-                         "payload=True)), the residual study's offset")
-    payload = float(arm.robot.nominal[blocks["payload_mass"]][0])
-    flight = dict(arm.default_cases[0])
-    if arm.name == "ur5":
-        calibration = _UR5_CALIBRATION
-    else:
-        start, goal = np.asarray(flight["start"]), np.asarray(flight["goal"])
-        calibration = ({"start": goal.tolist(), "goal": start.tolist()},
-                       {"start": start.tolist(), "goal": (0.5 * (start + goal)).tolist()})
-    offsets = tuple(float(f * payload) for f in (0.0, -0.25, 0.25, -0.5, 0.5))
-    return ResidualDefaults(
-        calibration=calibration, flight=flight, mass_offsets=offsets,
-        offset_parameter="m_payload", offset_in="plant", offset_nominal=payload,
-        duration=3.0, hold=1.0, dt=0.005, observer_gain=25.0, initial_position=0.002,
-        initial_position_unit="rad")
+    """The residual study's defaults for ``robot``: its
+    :meth:`~sensitube.robots.base.ResidualRobot.residual_defaults` (the Tilthex's are
+    those of Sect. V-B; the others are ours, sized to the robot and flyable within its
+    input limits: the tests check it). A robot without them is a ValueError naming it."""
+    own = getattr(robot, "residual_defaults", None)
+    if own is None:
+        raise ValueError(f"robot: {getattr(robot, 'name', robot)!r} has no residual study "
+                         "(it needs (M, h, F), a residual input, a truth model and "
+                         "residual_defaults(): the tilthex, the quadrotor and URDF arms have "
+                         "them)")
+    return own()
 
 
 class ResidualSetup:
@@ -303,16 +192,17 @@ class ResidualSetup:
 
     def observe(self, q, u, dt: float, gain: float, p) -> np.ndarray:
         """The momentum observer's estimate of :math:`W_{residual}` along measured states
-        ``q (..., N+1, n_q)`` and commanded inputs: the Tilthex's closed form
-        (:func:`~sensitube.observers.momentum.estimate_residual`), any other robot's
-        through its :math:`(M, h, F)` (:func:`~sensitube.observers.momentum.
-        rigid_body_momentum`)."""
-        if self.robot.name == "tilthex":
-            return estimate_residual(q, u, dt, gain, p)
+        ``q (..., N+1, n_q)`` and commanded inputs
+        (:func:`~sensitube.observers.momentum.estimate_rigid_body_residual`), with the
+        robot's own momentum model where its defaults give one (the Tilthex's closed
+        form), else its :math:`(M, h, F)` differentiated
+        (:func:`~sensitube.observers.momentum.rigid_body_momentum`)."""
         return estimate_rigid_body_residual(self._momentum, q, u, p, dt, gain)
 
     @cached_property
     def _momentum(self) -> ca.Function:
+        if self.defaults.momentum is not None:
+            return self.defaults.momentum()
         system = self.nominal_system(False)
         return rigid_body_momentum(self.robot, system.n_u, system.n_p)
 
@@ -326,12 +216,6 @@ class ResidualSetup:
         the offset parameter within ``mass_bound``, the residual within
         ``residual_bounds`` (zeros: left out) and each initial-position row within
         ``initial``."""
-        if self.robot.name == "tilthex":  # its own preset (the numbers of Sect. V-B)
-            from ..robots.tilthex import model as tilthex
-
-            return tilthex.uncertainty(mass=mass_bound / tilthex.NOMINAL_MODEL.mass,
-                                       residual_wrench=residual_bounds,
-                                       initial_position=initial)
         system = self.nominal_system(True)
         bounds = np.zeros(system.n_p)
         bounds[self.offset_index] = mass_bound

@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 
 from ...core.system import ClosedLoopSystem
-from ..base import check_uncertainty_names
+from ..base import ResidualDefaults, check_uncertainty_names
 from .model import (
     DEFAULT_GAINS,
     NOMINAL_MODEL,
@@ -81,6 +81,24 @@ class QuadrotorRobot:
 
     def nominal_parameters(self, residual: bool = False) -> np.ndarray:
         return nominal_parameters(residual, model=self.model)
+
+    def residual_defaults(self) -> ResidualDefaults:
+        """The residual study's defaults: the Tilthex's test and calibration moves in
+        (x, y, z, yaw), and +-7 % of the mass (the Tilthex's 150 g of 2.1 kg) in the
+        controller: +-30 and +-50 g of 716 g; the observer by automatic differentiation
+        of :func:`rigid_body_terms`."""
+        return ResidualDefaults(
+            calibration=(
+                {"start": [0.0, 0.0, 1.0, 0.0], "goal": [-1.5, 1.0, 1.5, -0.5]},
+                {"start": [0.0, 0.0, 1.5, 0.0], "goal": [1.0, 1.5, 1.0, 0.8]},
+                {"start": [1.0, -1.0, 1.0, 0.3], "goal": [-0.5, -1.5, 2.0, -0.4]},
+                {"start": [0.0, 0.0, 1.0, 0.0], "goal": [0.3, -0.2, 1.2, 1.0]},
+            ),
+            flight={"start": [0.0, 0.0, 1.0, 0.0], "goal": [1.5, -1.0, 1.8, 0.4]},
+            mass_offsets=(0.0, -0.03, 0.03, -0.05, 0.05),
+            offset_parameter="m", offset_in="controller", offset_nominal=self.model.mass,
+            duration=3.0, hold=1.0, dt=0.01,
+            observer_gain=20.0, initial_position=0.005, initial_position_unit="m")
 
     def uncertainty(self, **bounds):
         return uncertainty(**check_uncertainty_names(self.name, UNCERTAINTY_PRESET, bounds),

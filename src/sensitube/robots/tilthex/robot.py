@@ -14,11 +14,12 @@ from dataclasses import dataclass, replace
 import casadi as ca
 import numpy as np
 
-from ..base import check_uncertainty_names
+from ..base import ResidualDefaults, check_uncertainty_names
 from . import model
+from .momentum import momentum_function
 from .reference import body_rates_from_rpy, rest_to_rest
 
-__all__ = ["DEFAULT_CASES", "TilthexRobot"]
+__all__ = ["DEFAULT_CASES", "RESIDUAL_DEFAULTS", "TilthexRobot"]
 
 #: Three rest-to-rest cases [x, y, z, roll, pitch, yaw] (m, rad) of our choosing for the
 #: validation study: moves of 1.1-1.6 m in 3 s (peak reference acceleration about
@@ -36,6 +37,28 @@ PRESET = {"mass": 0.10, "thrust_coeff": 0.10, "drag_coeff": 0.10, "tilt": 0.10,
 UNITS = {"mass": "fraction of nominal", "thrust_coeff": "fraction of nominal",
          "drag_coeff": "fraction of nominal", "tilt": "fraction of nominal",
          "com": "m, each component", "initial_position": "m, each component"}
+
+#: The residual study's defaults (Sect. V-B): four calibration moves (other directions,
+#: heights and yaw turns than the test flight, at similar speeds), the test flight of
+#: Fig. 3 (on the nominal model its propellers stay within 185-436 rad/s, limits
+#: 100-600), the controller mass offsets of the five flights (kg), and the closed-form
+#: momentum of :mod:`.momentum` for the observer. The trajectories, the initial-position
+#: bound and the observer gain are ours: the paper gives none.
+RESIDUAL_DEFAULTS = ResidualDefaults(
+    calibration=(
+        {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [-1.5, 1.0, 1.5, 0.0, 0.0, -0.5]},
+        {"start": [0.0, 0.0, 1.5, 0.0, 0.0, 0.0], "goal": [1.0, 1.5, 1.0, 0.04, 0.04, 0.8]},
+        {"start": [1.0, -1.0, 1.0, 0.0, 0.0, 0.3],
+         "goal": [-0.5, -1.5, 2.0, -0.05, 0.03, -0.4]},
+        {"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "goal": [0.3, -0.2, 1.2, 0.0, 0.0, 1.0]},
+    ),
+    flight={"start": [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+            "goal": [1.5, -1.0, 1.8, 0.03, -0.03, 0.4]},
+    mass_offsets=(0.0, -0.08, 0.08, -0.15, 0.15),
+    offset_parameter="m", offset_in="controller", offset_nominal=model.NOMINAL_MODEL.mass,
+    duration=3.0, hold=1.0, dt=0.01,
+    observer_gain=20.0, initial_position=0.005, initial_position_unit="m",
+    momentum=momentum_function)
 
 
 @dataclass(frozen=True)
@@ -64,6 +87,10 @@ class TilthexRobot:
 
     def nominal_parameters(self, residual: bool = False) -> np.ndarray:
         return model.nominal_parameters(residual)
+
+    def residual_defaults(self) -> ResidualDefaults:
+        """:data:`RESIDUAL_DEFAULTS`."""
+        return RESIDUAL_DEFAULTS
 
     def uncertainty(self, **bounds):
         return model.uncertainty(**check_uncertainty_names(self.name, PRESET, bounds))

@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from ...core.system import ClosedLoopSystem
-from ..base import check_uncertainty_names
+from ..base import ResidualDefaults, check_uncertainty_names
 from .builtin import BUILT_IN_ARMS, UNCERTAINTY_PRESET
 from .factory import closed_loop, make_urdf_system, residual_names
 from .files import example_robot_path
@@ -128,6 +128,7 @@ class URDFArm:
     name: str = "urdf"
     cases: tuple = ()
     preset: dict = field(default_factory=lambda: dict(UNCERTAINTY_PRESET))
+    calibration: tuple | None = None
     position_rows = None
     uncertainty_units = UNCERTAINTY_UNITS
 
@@ -135,7 +136,8 @@ class URDFArm:
     def from_urdf(cls, path, joints=None, root: str | None = None, tip: str | None = None, *,
                   name: str | None = None, cases: tuple | None = None,
                   preset: dict | None = None, gains: ComputedTorqueGains = DEFAULT_GAINS,
-                  damping=None, payload_mass: float = 1.0) -> "URDFArm":
+                  damping=None, payload_mass: float = 1.0,
+                  calibration: tuple | None = None) -> "URDFArm":
         """Build the arm of :func:`make_urdf_system` (its argument checks, every
         uncertain block on; ``damping`` the nominal joint friction, as there).
 
@@ -143,7 +145,8 @@ class URDFArm:
         are sized to the arm: a nominal payload of 10 % of the moving links' mass with
         50 % on it, and a friction bound no larger than keeps the nominal loop stable
         (:func:`_arm_preset`); with ``preset`` (a :class:`BuiltInArm`'s) the payload is
-        ``payload_mass`` (kg)."""
+        ``payload_mass`` (kg). ``calibration``: the residual study's calibration moves
+        (:meth:`residual_defaults`)."""
         if preset is not None:
             _, robot = make_urdf_system(path, joints, root, tip, payload_mass=payload_mass,
                                         damping=damping, compile=False)
@@ -159,7 +162,7 @@ class URDFArm:
             preset = _stable_preset(robot, gains, _arm_preset(robot, cases[0]["start"], gains),
                                     cases[0], Path(path).stem if name is None else name)
         return cls(robot, gains, name=Path(path).stem if name is None else name, cases=cases,
-                   preset=preset)
+                   preset=preset, calibration=calibration)
 
     @classmethod
     def built_in(cls, name: str) -> "URDFArm":
@@ -168,7 +171,8 @@ class URDFArm:
         return cls.from_urdf(example_robot_path(setting.file), tip=setting.tip, name=name,
                              cases=setting.cases, preset=dict(setting.preset),
                              gains=setting.gains, damping=setting.damping,
-                             payload_mass=setting.payload_mass)
+                             payload_mass=setting.payload_mass,
+                             calibration=setting.calibration)
 
     @property
     def pose_size(self) -> int:
@@ -209,6 +213,32 @@ class URDFArm:
     def nominal_parameters(self, residual: bool = False) -> np.ndarray:
         nominal = self.robot.nominal_parameters()
         return np.concatenate([nominal, np.zeros(self.robot.n_joints)]) if residual else nominal
+
+    def residual_defaults(self) -> ResidualDefaults:
+        """The residual study's defaults: the arm's default case as the test move; as
+        calibration its :attr:`calibration` (the UR5's worked moves) or, without them,
+        that move backwards and at half amplitude. The payload offsets are +-25 and +-50 %
+        of the nominal payload, carried by the plant (:mod:`sensitube.studies.
+        residual_setup`); the observer by automatic differentiation of
+        :meth:`rigid_body_terms`. An arm without a payload parameter has no residual
+        study (a ``ValueError`` naming it)."""
+        blocks = self.robot._blocks
+        if "payload_mass" not in blocks:
+            raise ValueError(f"robot: {self.name!r} has no payload parameter "
+                             "(make_urdf_system(payload=True)), the residual study's offset")
+        payload = float(self.robot.nominal[blocks["payload_mass"]][0])
+        flight = dict(self.default_cases[0])
+        calibration = self.calibration
+        if calibration is None:
+            start, goal = np.asarray(flight["start"]), np.asarray(flight["goal"])
+            calibration = ({"start": goal.tolist(), "goal": start.tolist()},
+                           {"start": start.tolist(), "goal": (0.5 * (start + goal)).tolist()})
+        offsets = tuple(float(f * payload) for f in (0.0, -0.25, 0.25, -0.5, 0.5))
+        return ResidualDefaults(
+            calibration=calibration, flight=flight, mass_offsets=offsets,
+            offset_parameter="m_payload", offset_in="plant", offset_nominal=payload,
+            duration=3.0, hold=1.0, dt=0.005, observer_gain=25.0, initial_position=0.002,
+            initial_position_unit="rad")
 
     @property
     def residual_names(self) -> tuple[str, ...]:

@@ -12,6 +12,13 @@ from .model import DEFAULT_GAINS, ComputedTorqueGains
 #: wrist down; 1.2 rad on the base joint in 3 s.
 UR5_CASES = ({"start": [0.0, -1.2, 1.2, -1.57, -1.57, 0.0],
               "goal": [1.2, -0.6, 0.8, -1.2, -1.57, 0.5]},)
+#: The UR5's calibration moves of the residual study (rad): other joints, directions and
+#: amplitudes than the test move :data:`UR5_CASES`, at similar joint speeds.
+UR5_CALIBRATION = (
+    {"start": [0.0, -1.2, 1.2, -1.57, -1.57, 0.0], "goal": [-1.0, -1.6, 1.6, -1.0, -1.2, -0.6]},
+    {"start": [0.5, -1.0, 1.0, -1.57, -1.57, 0.0], "goal": [1.5, -1.4, 0.6, -2.0, -1.9, 0.8]},
+    {"start": [-0.5, -1.5, 1.4, -1.2, -1.57, 0.5], "goal": [0.4, -0.9, 1.1, -1.7, -1.3, -0.5]},
+)
 #: The bounds of :meth:`URDFRobot.default_uncertainty`, by keyword of
 #: :meth:`URDFRobot.uncertainty` (kg, m, fraction, fraction, rad).
 UNCERTAINTY_PRESET = {"payload_mass": 0.5, "payload_com": 0.02, "friction": 0.5,
@@ -21,8 +28,9 @@ class BuiltInArm:
     """An arm :func:`sensitube.robots.get_robot` knows by name: its example-robot-data
     ``file`` and ``tip`` link, its worked ``cases``, its uncertainty ``preset`` (keywords
     of :meth:`URDFRobot.uncertainty`), its ``gains``, the nominal joint friction
-    ``damping`` (``None``: the URDF's, or ``friction_per_effort``'s) and the nominal
-    ``payload_mass`` (kg)."""
+    ``damping`` (``None``: the URDF's, or ``friction_per_effort``'s), the nominal
+    ``payload_mass`` (kg) and the residual study's ``calibration`` moves (``None``: those
+    of :meth:`URDFArm.residual_defaults` for an arm without its own)."""
 
     file: str
     tip: str
@@ -31,6 +39,7 @@ class BuiltInArm:
     gains: ComputedTorqueGains = DEFAULT_GAINS
     damping: tuple | None = None
     payload_mass: float = 1.0
+    calibration: tuple | None = None
 
 
 #: The Panda's rest-to-rest case (rad): from Franka's "ready" pose (franka_ros,
@@ -66,7 +75,7 @@ PANDA_GAINS = ComputedTorqueGains.critically_damped(10.0)
 #: The arms known by name, each a :class:`BuiltInArm`.
 BUILT_IN_ARMS = {
     "ur5": BuiltInArm("ur_description/urdf/ur5_joint_limited_robot.urdf", "tool0", UR5_CASES,
-                      UNCERTAINTY_PRESET),
+                      UNCERTAINTY_PRESET, calibration=UR5_CALIBRATION),
     "panda": BuiltInArm("panda_description/urdf/panda.urdf", "panda_hand_tcp", PANDA_CASES,
                         PANDA_PRESET, PANDA_GAINS, PANDA_DAMPING),
 }
