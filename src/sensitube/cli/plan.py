@@ -52,8 +52,9 @@ def prepare(scenario=None, overrides: dict | None = None, robot_name: str | None
                      config.verification_steps, 2 * config.samples, trajectories_held=4)
     else:
         config = kind.load(scenario, {**overrides, "robot": table}, robot=robot)
-        check_memory(scenario, "'samples', 'duration', 'dt'", config.n_steps,
-                     2 * config.samples, trajectories_held=4, robot=robot)
+        check_memory(scenario, "'samples', 'duration', 'dt', 'verification_dt'",
+                     max(config.n_steps, config.verification_steps), 2 * config.samples,
+                     trajectories_held=4, robot=robot)
     return config, robot
 
 
@@ -78,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def print_table(summary: dict) -> None:
-    """The two plans side by side (stderr); the energy study's rows (cost, inputs, truth
-    model) where its summary has them."""
+    """The two plans side by side (stderr); the energy study's rows (cost, inputs) where
+    its summary has them, and the truth model's and the fine grid's where they ran."""
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
@@ -104,7 +105,12 @@ def print_table(summary: dict) -> None:
             f"-{1e-3 * e['nominal_input_max']:.0f}")] if energy else []),
         ("violations, simulator", lambda e: f"{e['mc']['violations']} / {e['mc']['samples']}"),
         *([("violations, truth model", lambda e: "-" if e["mc_truth"] is None else
-            f"{e['mc_truth']['violations']} / {e['mc_truth']['samples']}")] if energy else []),
+            f"{e['mc_truth']['violations']} / {e['mc_truth']['samples']}")]
+          if "mc_truth" in summary["robust"] else []),
+        *([(f"fine grid: min margin [{unit}], violations", lambda e:
+            f"{scale * e['fine_grid']['min_margin_m']:.3f}, "
+            f"{e['fine_grid']['mc']['violations']} / {e['fine_grid']['mc']['samples']}")]
+          if "fine_grid" in summary["robust"] else []),
         ("violations, adversarial worst case",
          lambda e: f"{e['adversarial']['violations']} / {e['adversarial']['cases']}"),
     ]

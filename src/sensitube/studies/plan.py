@@ -20,8 +20,10 @@ The configuration picks the study's shape:
   :func:`~sensitube.studies.plan_problem.plans_by_set`): :class:`PlanResult`;
 * a :class:`~sensitube.studies.plan_config.RobotPlanConfig` (any other robot, whose
   defaults are its :class:`~sensitube.studies.plan_config.PlanSetting`): the plan of the
-  squared pose speed on one grid: :class:`SpherePlanResult`, whose two plans are
-  :class:`SpherePlan`.
+  squared pose speed, checked on its grid and, when asked (``verification_dt``,
+  ``truth_runs``), on a second, fine grid and on the robot's truth model
+  (:mod:`sensitube.studies.plan_verification`): :class:`SpherePlanResult`, whose two
+  plans are :class:`SpherePlan`.
 
 The maths, the grids and the history are in ``docs/concepts.md`` and ``docs/robots.md``.
 """
@@ -41,12 +43,14 @@ from ..planning.problem import Plan, RobustTrajectoryProblem
 from ..planning.worst_case import adversarial_check
 from .execution import ExecutionOptions, check_robot_argument, execution_options
 from .input_limits import input_limit_report
-from .plan_config import PlanConfig, PlanSetting, RobotPlanConfig
+from .plan_config import CHECKS_OFF, PlanConfig, PlanSetting, RobotPlanConfig
 from .plan_failures import api_warnings_silenced, check_endpoints, failed_plans
-from .plan_problem import (Obstacle, PlanEvaluation, PlanningProblem, body_distances,
-                           count_violations, default_robot, evaluate_plan, perturbed_distances,
-                           plan_cost, plans_by_set, problem_from, running_cost,
+from .plan_problem import (Obstacle, PlanEvaluation, PlanningProblem, count_violations,
+                           default_robot, evaluate_plan, perturbed_distances, plan_cost,
+                           plans_by_set, problem_from, running_cost, steps_of,
                            trajectory_problem, uncertainty_from)
+from .plan_verification import (closest_approach, fine_grid_check, flown_clearance, run_counts,
+                                truth_perturbations)
 
 __all__ = ["PlanResult", "SpherePlan", "SpherePlanResult", "benchmark_solve", "plan_robot",
            "plan_config_for", "plan_views", "run_plan", "uses_energy_study"]
@@ -384,7 +388,9 @@ def benchmark_solve(scenario: PlanConfig, compile: bool | None = None) -> dict:
 # --------------------------------------------------------------------------- sphere study
 @dataclass(frozen=True)
 class SpherePlan:
-    """A solved plan with its re-evaluation and its Monte Carlo check (:meth:`summary`)."""
+    """A solved plan with its re-evaluation and its Monte Carlo check (:meth:`summary`);
+    ``fine_grid`` and ``mc_truth`` the checks on the fine grid and the truth model
+    (:mod:`sensitube.studies.plan_verification`), ``None`` when not run."""
 
     plan: object
     distances: np.ndarray       # (N+1, k) nominal body-point distances to the centre
@@ -395,6 +401,8 @@ class SpherePlan:
     obstacle: np.ndarray        # (4,) centre (m) and radius (m)
     input_report: dict
     adversarial: dict | None = None
+    fine_grid: dict | None = None
+    mc_truth: dict | None = None
 
     @property
     def runs_clearance(self) -> np.ndarray:
@@ -402,37 +410,41 @@ class SpherePlan:
         return self.runs_closest.min(axis=1)
 
     def summary(self) -> dict:
-        """The keys of the energy study's plan entries that apply, and the solve's."""
-        plan, clearance = self.plan, self.distances - self.safe_distance
-        k, i = np.unravel_index(np.argmin(clearance), clearance.shape)
-        margins = clearance - self.tubes
+        """The keys of the energy study's plan entries that apply, and the solve's; with
+        ``fine_grid`` and ``mc_truth`` only for the checks that were run."""
+        plan = self.plan
+        checks = {key: value for key, value in (("fine_grid", self.fine_grid),
+                                                ("mc_truth", self.mc_truth))
+                  if value is not None}
         return {
             "converged": bool(plan.converged), "failed": not plan.converged,
             "iterations": int(plan.iterations),
             "status": plan.status, "setup_s": float(plan.setup_s),
             "solve_time_s": float(plan.solve_time_s), "cost": float(plan.cost),
-            "clearance_m": float(clearance[k, i]),
-            "tube_radius_at_closest_m": float(self.tubes[k, i]),
-            "closest_time_s": float(plan.trajectory.t[k]), "closest_point": int(i),
-            "min_margin_m": float(margins.min()),
-            "max_distance_tube_m": float(self.tubes.max()),
+            **closest_approach(self.distances, self.tubes, plan.trajectory.t,
+                               self.safe_distance),
             "margin": float(plan.margin), "binding_row": plan.binding[0],
             "coefficients": plan.coefficients.tolist(),
             **self.input_report,
-            "mc": {"samples": int(self.runs_clearance.size),
-                   "violations": int(np.sum(self.runs_clearance < 0.0)),
-                   "min_clearance_m": float(self.runs_clearance.min())},
+            "mc": run_counts(self.runs_closest),
             "repair_rounds": int(plan.repair_rounds), "offset_change": float(plan.offset_change),
             "offsets_converged": bool(plan.offsets_converged), "adversarial": self.adversarial,
+            **checks,
         }
 
 
 def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: float = 1e-5,
                max_iter: int = 200, compile: bool | None = None, scheduler=None,
-               batch_size: int = 250, tube_order: int = 1) -> tuple[SpherePlan, SpherePlan, dict]:
+               batch_size: int = 250, tube_order: int = 1, verification_dt: float | None = None,
+               truth=None) -> tuple[SpherePlan, SpherePlan, dict]:
     """Solve the nominal and the robust problem of ``setting`` for ``robot`` (tubes of
     ``tube_order``) and fly both ``samples`` times and at their adversarial worst cases;
-    returns ``(nominal, robust, problem description)``."""
+    returns ``(nominal, robust, problem description)``.
+
+    With ``verification_dt`` (s) each plan is also checked on that grid, and with
+    ``truth`` (a :class:`~sensitube.robots.base.TruthPlant` of ``robot``) the same draws
+    are flown on the truth model, on the ``verification_dt`` grid when given, else on
+    ``setting.dt`` (:mod:`sensitube.studies.plan_verification`)."""
     system = robot.make_system(compile=compile)
     p = robot.nominal_parameters()
     uncertainty = robot.uncertainty(**setting.uncertainty)
@@ -443,10 +455,12 @@ def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: flo
                             propeller_radius=setting.body_radius, robot=robot)
     q0, n_steps, safe = posed.initial_state, posed.n_steps, posed.safe_distance
     reference = posed.reference()
-    problem = trajectory_problem(posed, uncertainty, system, tube_order=tube_order,
-                                 cost="pose_speed", epsilon_input=1e-6,
-                                 distance_scale=setting.obstacle_radius,
-                                 distance_name="distance", geometry_of_p=True)
+    shape = dict(tube_order=tube_order, cost="pose_speed", epsilon_input=1e-6,
+                 distance_scale=setting.obstacle_radius, distance_name="distance",
+                 geometry_of_p=True)
+    problem = trajectory_problem(posed, uncertainty, system, **shape)
+    fine = None if verification_dt is None else \
+        trajectory_problem(posed, uncertainty, system, dt=verification_dt, **shape)
     lower, upper = robot.input_bounds()
     options = {"tol": tol, "max_iter": max_iter}
     check_endpoints(problem, reference)  # before IPOPT
@@ -457,19 +471,32 @@ def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: flo
 
     d_p, d_q0 = sample_deviations(uncertainty, np.random.default_rng(seed), samples)
     runs = Perturbations.around(q0, p, d_q0, d_p)
+    batches = dict(scheduler=scheduler, batch_size=batch_size)
+    if truth is not None:
+        truth_system = truth.closed_loop(robot, compile=compile)
+        truth_runs = truth_perturbations(truth, robot, runs)
+        truth_dt = setting.dt if verification_dt is None else verification_dt
     results = []
     for name, plan in (("nominal", nominal), ("robust", robust)):
-        q, _ = simulate_batches(system, runs, plan.reference, setting.dt, n_steps,
-                                scheduler=scheduler, batch_size=batch_size)
-        flown = _flown_distances(robot, q, runs.p, centre)
+        q, _ = simulate_batches(system, runs, plan.reference, setting.dt, n_steps, **batches)
+        closest = flown_clearance(robot, q, runs.p, centre, safe)
         report = input_limit_report(f"plan {robot.name} {name}", plan.trajectory.t,
                                     plan.trajectory.u, lower, upper, tube=plan.input_tubes)
         path = output_sensitivity(plan.trajectory, robot.position).y
         worst = adversarial_check(problem, plan.reference, evaluation={
             "margins": plan.margins, "trajectory": plan.trajectory})
+        checks = {}
+        if fine is not None:
+            checks["fine_grid"] = fine_grid_check(fine, plan.reference, system, runs, robot,
+                                                  centre, safe, **batches)
+        if truth is not None:
+            q_truth, _ = simulate_batches(truth_system, truth_runs, plan.reference, truth_dt,
+                                          steps_of(setting.duration, truth_dt), **batches)
+            checks["mc_truth"] = {"dt_s": truth_dt, **run_counts(flown_clearance(
+                robot, truth.measured(q_truth), runs.p, centre, safe))}
         results.append(SpherePlan(plan, plan.outputs[0], plan.output_tubes[0], safe,
-                                  (flown - safe).min(axis=2), path,
-                                  np.append(centre, setting.obstacle_radius), report, worst))
+                                  closest, path, np.append(centre, setting.obstacle_radius),
+                                  report, worst, **checks))
     description = {"start": list(setting.start), "goal": list(setting.goal),
                    "duration": setting.duration, "dt": setting.dt,
                    "obstacle": {"centre": centre.tolist(), "radius": setting.obstacle_radius},
@@ -480,20 +507,14 @@ def plan_robot(robot, setting: PlanSetting, *, samples: int, seed: int, tol: flo
     return results[0], results[1], description
 
 
-def _flown_distances(robot, q: np.ndarray, p: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """Body-point distances ``(B, N+1, k)`` along perturbed runs (each with its own ``p``)."""
-    runs = Trajectory(t=np.arange(q.shape[1], dtype=float), q=q, xi=None, u=None, p=p,
-                      p_controller=p)
-    return output_sensitivity(runs, body_distances(robot, centre)).y
-
-
 @dataclass(frozen=True)
 class SpherePlanResult:
     """The outcome of :func:`run_plan` for a :class:`RobotPlanConfig`: the configuration
     (checked for the robot), the robot's name, the ``nominal`` and ``robust``
     :class:`SpherePlan` (each with its flown runs' clearances and the nominal path, what
     ``plan.png`` draws), the problem's description, the controller's gains, the input limits ``(lower, upper)`` in
-    ``input_unit`` and the wall-clock times. :meth:`summary` is ``summary.json``."""
+    ``input_unit``, the wall-clock times and the module of the truth model the runs were
+    also flown on (``None``: no truth runs). :meth:`summary` is ``summary.json``."""
 
     config: RobotPlanConfig
     robot: str
@@ -504,15 +525,22 @@ class SpherePlanResult:
     input_limits: tuple[float, float]
     input_unit: str
     timing_s: dict
+    truth_model: str | None = None
 
     def summary(self) -> dict:
         """The content of ``summary.json``: ``robot``, ``robust``, ``nominal``,
-        ``problem``, ``controller``, the input limits and
-        :func:`~sensitube.report.output.run_metadata`."""
+        ``problem``, ``controller``, the input limits, ``truth_model`` (with truth runs)
+        and :func:`~sensitube.report.output.run_metadata`. The keys of the checks that
+        are off (:data:`~sensitube.studies.plan_config.CHECKS_OFF`) are left out, the
+        scenario's included, so a scenario without them has the summary it had before
+        they existed."""
         from ..report.output import run_metadata, to_jsonable
 
         config = self.config
-        return to_jsonable({
+        scenario = {key: value for key, value in config.as_dict().items()
+                    if key not in CHECKS_OFF or CHECKS_OFF[key] != value}
+        truth = {} if self.truth_model is None else {"truth_model": self.truth_model}
+        return to_jsonable({**truth,
             "robot": self.robot, "tube_order": config.tube_order,
             "failed_plans": [name for name, plan in (("robust", self.robust),
                                                      ("nominal", self.nominal))
@@ -521,7 +549,7 @@ class SpherePlanResult:
             "nominal": self.nominal.summary(), "problem": self.problem,
             "controller": {**config.controller.as_dict(), "gains": asdict(self.gains)},
             "input_limits": list(self.input_limits), "input_limits_unit": self.input_unit,
-            **run_metadata(config.as_dict(), config.seed, self.timing_s)})
+            **run_metadata(scenario, config.seed, self.timing_s)})
 
     def headline_rows(self) -> list[tuple[str, str]]:
         """``(plan, result)`` for each plan: its clearance without tubes, the tube at the
@@ -534,21 +562,25 @@ def _sphere_study(config: RobotPlanConfig, robot, out,
     """:func:`run_plan` for a :class:`RobotPlanConfig` (see :func:`run_plan`)."""
     from ..report.output import Stopwatch, staged_output, write_json
     from ..report.planning import plot_sphere_plan
+    from ..robots.truths import truth_model
 
     config = execution.applied_to(config.checked(robot))
     robot = config.controller.apply_to(robot)
+    truth = truth_model(robot) if config.truth_runs else None  # checked: it has one
     watch = Stopwatch()
     with watch("plan"):
         nominal, robust, description = plan_robot(
             robot, config.plan_setting(), samples=config.samples, seed=config.seed,
             tol=config.solver.tol, max_iter=config.solver.max_iter,
             compile=config.compile, scheduler=execution.scheduler,
-            batch_size=config.batch_size, tube_order=config.tube_order)
+            batch_size=config.batch_size, tube_order=config.tube_order,
+            verification_dt=config.verification_dt, truth=truth)
     lower, upper = robot.input_bounds()
     result = SpherePlanResult(config=config, robot=robot.name, nominal=nominal, robust=robust,
                               problem=description, gains=robot.gains,
                               input_limits=(float(lower.min()), float(upper.max())),
-                              input_unit=robot.input_unit, timing_s=watch.times)
+                              input_unit=robot.input_unit, timing_s=watch.times,
+                              truth_model=None if truth is None else type(truth).__module__)
     if out is not None:
         with staged_output(out) as folder:
             plot_sphere_plan(robot.name, nominal, robust, folder / "plan.png")

@@ -32,11 +32,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..robots import CONTINUOUS
 from .config import (ControllerConfig, RobotConfig, StudyConfig, check_study_steps, open_table,
                      schema_robot, setting, table)
-from .scenario import Field, check_multiple, check_steps, fitted_multiple, fitted_step
+from .scenario import (Field, ScenarioError, check_multiple, check_steps, fitted_multiple,
+                       fitted_step)
 
-__all__ = ["ObstacleConfig", "PlanUncertaintyConfig", "SolverConfig", "PlanSolverConfig",
+__all__ = ["CHECKS_OFF", "ObstacleConfig", "PlanUncertaintyConfig", "SolverConfig", "PlanSolverConfig",
            "PlanConfig", "PlanSetting", "SETTINGS", "setting_for", "arm_setting",
            "RobotObstacleConfig", "RobotUncertaintyConfig", "RobotPlanConfig"]
 
@@ -195,6 +197,11 @@ SETTINGS = {
 }
 
 
+#: The checks of a sphere plan beyond its own grid, by key of :class:`RobotPlanConfig`,
+#: with the value that turns each off (its default): the fine grid and the truth runs
+#: (:mod:`sensitube.studies.plan_verification`).
+CHECKS_OFF = {"verification_dt": None, "truth_runs": False}
+
 #: :func:`arm_setting`: the sphere's radius is this share of the tip's travel, at most
 #: :data:`ARM_OBSTACLE_RADIUS` (m), and its centre this share of the radius below the tip.
 ARM_OBSTACLE_SHARE, ARM_OBSTACLE_RADIUS, ARM_OBSTACLE_DEPTH = 0.1, 0.05, 0.4
@@ -288,7 +295,13 @@ class RobotPlanConfig(StudyConfig):
     configuration is read or checked for it (a URDF arm's is :func:`arm_setting`).
     ``compile`` ``None`` builds C kernels for the Monte Carlo runs when a compiler is
     found; ``duration`` must be a whole number of steps ``dt`` (derived to be one when
-    ``dt`` is left out)."""
+    ``dt`` is left out).
+
+    ``verification_dt`` (a second, fine grid) and ``truth_runs`` (the perturbed runs also
+    on the robot's truth model) are the checks of the Tilthex's study for every robot
+    (:mod:`sensitube.studies.plan_verification`). Both are off by default
+    (:data:`CHECKS_OFF`), so the summary of a scenario that does not set them is the
+    one it had before they existed."""
 
     robot: RobotConfig = table(RobotConfig)
     controller: ControllerConfig = table(ControllerConfig)
@@ -312,6 +325,13 @@ class RobotPlanConfig(StudyConfig):
     solver: SolverConfig = table(SolverConfig)
     tube_order: int = setting(1, choices=(1, 2), help="order of the tubes that tighten the "
                               "constraints: 1 (eq. 17) or 2 (plus the second-order term)")
+    verification_dt: float | None = setting(
+        None, minimum=0.0, exclusive=True,
+        help="the second (fine) time grid (s): both plans re-evaluated with their tubes and "
+             "flown again on it (default: not checked; a step that divides the duration, "
+             "finer than dt)")
+    truth_runs: bool = setting(False, help="also fly the perturbed runs on the robot's truth "
+                                           "model (on verification_dt when set, else dt)")
 
     @classmethod
     def schema(cls, robot=None) -> dict:
@@ -351,14 +371,38 @@ class RobotPlanConfig(StudyConfig):
     @classmethod
     def check_for(cls, resolved: dict, source: str, robot, prefix: str = "") -> None:
         """The tables' checks; ``dt`` a sampled-data controller's sample period (when it
-        has one) and ``duration`` a whole number of steps of it."""
+        has one) and ``duration`` a whole number of steps of it; ``duration`` a whole
+        number of steps of ``verification_dt`` when it is set. The fine grid and the truth
+        runs need the robot's continuous controller (a sampled-data one runs on its sample
+        period; the truth plants fly the continuous controller), and the truth runs a
+        truth model of the robot."""
         super().check_for(resolved, source, robot, prefix)
         check_study_steps(resolved, source, cls._default_dt(robot))
+        given = [key for key, off in CHECKS_OFF.items() if resolved[key] != off]
+        if given and resolved["controller"]["kind"] != CONTINUOUS:
+            raise ScenarioError(f"{source}: key '{given[0]}': only with the robot's continuous "
+                                f"controller, not kind = {resolved['controller']['kind']!r}")
+        if resolved["verification_dt"] is not None:
+            check_steps(resolved, source, dt="verification_dt")
+        if resolved["truth_runs"]:
+            from ..robots.truths import truth_model
+
+            try:
+                truth_model(schema_robot(robot))
+            except ValueError:
+                raise ScenarioError(f"{source}: key 'truth_runs': the "
+                                    f"{schema_robot(robot).name} has no truth model") from None
 
     @property
     def n_steps(self) -> int:
         """RK4 steps of the plan and of each Monte Carlo run."""
         return int(round(self.duration / self.dt))
+
+    @property
+    def verification_steps(self) -> int:
+        """Steps of the fine-grid check and of its runs (0 when it is off)."""
+        return 0 if self.verification_dt is None else \
+            int(round(self.duration / self.verification_dt))
 
     def plan_setting(self) -> PlanSetting:
         """The problem of this configuration (a checked one: no ``None`` left)."""
