@@ -10,8 +10,7 @@ The study of Sect. V-B runs on any :class:`~sensitube.robots.base.Robot` that ha
   respect to it give the tubes of W_residual, as a constant or as a bounded signal;
 * a truth model (:func:`sensitube.robots.truths.truth_model`, a
   :class:`~sensitube.robots.base.TruthPlant`): the simulated "real" robot with the
-  effects its model lacks.
-
+  effects its model lacks;
 * its defaults, :meth:`~sensitube.robots.base.ResidualRobot.residual_defaults` (a
   :class:`~sensitube.robots.base.ResidualDefaults`: the default flights, the parameter
   the test flights offset and, where the robot has one, its own momentum model for the
