@@ -274,3 +274,20 @@ def test_order_two_offsets_are_the_second_order_tubes_of_the_library(system):
     fly(system, mpc, state, 2)
     assert all(r.accepted for r in state.records)
     assert not np.array_equal(state.offsets, offsets.reshape(-1))
+
+
+def test_order_two_hessians_through_the_kernel_are_casadis(system):
+    """The horizon's signal Hessians (inputs, obstacle distance) from the pair kernel and
+    each node's chain rule equal CasADi's forward-over-forward AD of the horizon."""
+    base = make_problem(system)
+    problem = st.RobustTrajectoryProblem(system, base.reference, P, base.q0, uncertainty(),
+                                         dt=DT, n_steps=base.n_steps, tube_order=2)
+    problem.minimise(lambda q, u, p: ca.sumsqr(u))
+    problem.input_constraint(lower=-U_MAX, upper=U_MAX)
+    obstacle = MovingObstacle(OBSTACLE[0], OBSTACLE[1], velocity=[0.0, -0.3, 0.0])
+    mpc = RobustMPC(problem, [obstacle], body, horizon=1.0, replan_period=0.1)
+    state = mpc.start()
+    z = state.reference.pieces[0].free[mpc.free].reshape(-1)
+    kernel, casadi = (mpc._horizon_hessians(z, kernel=k) for k in (True, False))
+    assert kernel.shape == casadi.shape and np.abs(casadi).max() > 1e-3
+    np.testing.assert_allclose(kernel, casadi, rtol=1e-9, atol=1e-12 * np.abs(casadi).max())

@@ -11,6 +11,8 @@ import math
 import casadi as ca
 import numpy as np
 
+from .._engine.errors import KernelUnavailable
+from .._engine.kernels import compiled
 from .compiled_nlp import nlp_functions
 from .horizon_nlp import _held_functions
 from .problem import DEFAULT_OPTIONS, WARM_START_OPTIONS
@@ -148,17 +150,15 @@ class _InFlightSolves:
         epsilons = [self.problem._row_epsilons()[:, 0]] if self.problem.row_names else []
         return np.concatenate(epsilons + [np.full(rows, self.distance_epsilon)])[:, None]
 
-    def _hessian_function(self) -> ca.Function:
-        r"""``(x0, W, V, z) -> H``: the second-order sensitivities
-        :math:`\partial^2 s_k/\partial\gamma^2` of every signal (the problem's outputs,
-        the inputs, the obstacle distances) at the horizon's nodes over the kept columns,
-        by CasADi's forward-over-forward AD of the nominal recursion with the plant at
-        :math:`p_n + \Delta p` and the state at :math:`x_0 + \Delta x_0` (the controller
-        keeps :math:`p_n`, as in every sensitivity)."""
-        if "hessian" in self._solvers:
-            return self._solvers["hessian"]
-        problem, system, N = self.problem, self.problem.system, self.n_steps
-        m, n_x, n_q, n_p = problem.columns.size, system.n_x, system.n_q, system.n_p
+    def _horizon_signals(self) -> tuple[ca.Function, ca.Function, ca.Function]:
+        """``(reference, stages, node)``: the horizon's reference ``r(w, z)`` from one
+        stage's data, the three stage references of a step from its data ``w3``, and
+        the rows' signals ``s(x, v, z, p)`` at a node (the problem's outputs, the inputs,
+        the obstacle distances, in the order of the row matrices)."""
+        if "signals" in self._solvers:
+            return self._solvers["signals"]
+        problem, system = self.problem, self.problem.system
+        n_x, n_q, n_p = system.n_x, system.n_q, system.n_p
         n_ref = self._reference_data_size
         p_n = ca.DM(problem.p_nominal)
         z, w3 = ca.SX.sym("c", self.n_z), ca.SX.sym("w", 3 * n_ref)
@@ -166,23 +166,41 @@ class _InFlightSolves:
         v = ca.SX.sym("v", n_ref + 3 * self.n_obstacles)
         w1 = ca.SX.sym("w", n_ref)
         reference = ca.Function("mpc_reference", [w1, z], [self._reference_expression(w1, z)])
-        stages = ca.vertcat(*(reference(w3[i * n_ref:(i + 1) * n_ref], z) for i in range(3)))
-        step = ca.Function("step", [x, w3, z, p],
-                           [system.step_function(x, stages, p, p_n, problem.dt)])
+        stages = ca.Function("mpc_stages", [w3, z], [ca.vertcat(
+            *(reference(w3[i * n_ref:(i + 1) * n_ref], z) for i in range(3)))])
         r = reference(v[:n_ref], z)
         signals = [c.derivatives(x[:n_q], p)[0] for c in problem._outputs]
         if problem._inputs is not None:
             signals.append(system.control_law(x, r, p_n))
         signals.append(self._distance_terms()(x[:n_q], p, v[n_ref:])[0])
         node = ca.Function("signals", [x, v, z, p], [ca.vertcat(*signals)])
-        x0, W = ca.MX.sym("x0", n_x), ca.MX.sym("W", 3 * n_ref, N)
-        V, Z, d = ca.MX.sym("V", v.numel(), N + 1), ca.MX.sym("z", self.n_z), ca.MX.sym("d", m)
-        kept_p = problem.columns[problem.columns < n_p]
-        P = np.zeros((n_p, m))
-        P[kept_p, np.arange(kept_p.size)] = 1.0
-        full = np.zeros((n_x, system.n_gamma))
-        full[:n_q, n_p:] = np.eye(n_q)
-        start = x0 + ca.mtimes(ca.DM(full[:, problem.columns]), d)
+        self._solvers["signals"] = (reference, stages, node)
+        return self._solvers["signals"]
+
+    def _hessian_function(self) -> ca.Function:
+        r"""``(x0, W, V, z) -> H``: the second-order sensitivities
+        :math:`\partial^2 s_k/\partial\gamma^2` of every signal (the problem's outputs,
+        the inputs, the obstacle distances) at the horizon's nodes over the kept columns,
+        by CasADi's forward-over-forward AD of the nominal recursion with the plant at
+        :math:`p_n + \Delta p` and the state at :math:`x_0 + \Delta x_0` (the controller
+        keeps :math:`p_n`, as in every sensitivity): the path of a system without the
+        second-order kernel (:meth:`_horizon_hessians`)."""
+        if "hessian" in self._solvers:
+            return self._solvers["hessian"]
+        problem, system, N = self.problem, self.problem.system, self.n_steps
+        m, n_x, n_q, n_p = problem.columns.size, system.n_x, system.n_q, system.n_p
+        _, stage_references, node = self._horizon_signals()
+        p_n = ca.DM(problem.p_nominal)
+        z, w3 = ca.SX.sym("c", self.n_z), ca.SX.sym("w", 3 * self._reference_data_size)
+        x, p = ca.SX.sym("x", n_x), ca.SX.sym("p", n_p)
+        step = ca.Function("step", [x, w3, z, p],
+                           [system.step_function(x, stage_references(w3, z), p, p_n,
+                                                 problem.dt)])
+        x0, W = ca.MX.sym("x0", n_x), ca.MX.sym("W", w3.numel(), N)
+        V = ca.MX.sym("V", node.size1_in(1), N + 1)
+        Z, d = ca.MX.sym("z", self.n_z), ca.MX.sym("d", m)
+        P, full = self._column_maps()
+        start = x0 + ca.mtimes(ca.DM(full), d)
         plant = p_n + ca.mtimes(ca.DM(P), d)
         X = step.mapaccum("steps", N)(start, W, ca.repmat(Z, 1, N), ca.repmat(plant, 1, N))
         S = node.map(N + 1)(ca.horzcat(start, X), V, ca.repmat(Z, 1, N + 1),
@@ -193,18 +211,103 @@ class _InFlightSolves:
         self._solvers["hessian"] = ca.Function("horizon_hessians", [x0, W, V, Z], [H])
         return self._solvers["hessian"]
 
+    def _column_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        r"""``(P, Q)``: :math:`\partial p/\partial\gamma` ``(n_p, m)`` and
+        :math:`\partial x_0/\partial\gamma` ``(n_x, m)`` over the kept columns."""
+        problem, system = self.problem, self.problem.system
+        n_p, n_q = system.n_p, system.n_q
+        kept_p = problem.columns[problem.columns < n_p]
+        P = np.zeros((n_p, problem.columns.size))
+        P[kept_p, np.arange(kept_p.size)] = 1.0
+        full = np.zeros((system.n_x, system.n_gamma))
+        full[:n_q, n_p:] = np.eye(n_q)
+        return P, full[:, problem.columns]
+
+    def _node_hessians(self) -> ca.Function:
+        r"""``(x, v, z, p, S, H_x) -> H_s``: a node's signal Hessians
+        :math:`s_x H_x + [S; P]^T \nabla^2 s\, [S; P]` (``H_s`` and ``H_x`` flattened,
+        row-major ``(rows, m, m)``) from the state's first- and second-order sensitivities
+        :math:`S`, :math:`H_x` over the kept columns, :math:`P = \partial p/\partial\gamma`:
+        the chain rule of :math:`s(x(\gamma), p(\gamma))` to second order, by CasADi's
+        forward-over-forward AD of the node alone."""
+        if "node_hessians" in self._solvers:
+            return self._solvers["node_hessians"]
+        system, m = self.problem.system, self.problem.columns.size
+        node = self._horizon_signals()[2]
+        x, v = ca.SX.sym("x", system.n_x), ca.SX.sym("v", node.size1_in(1))
+        z, p = ca.SX.sym("c", self.n_z), ca.SX.sym("p", system.n_p)
+        S, Hx = ca.SX.sym("S", system.n_x, m), ca.SX.sym("Hx", system.n_x, m * m)
+        d = ca.SX.sym("d", m)
+        P = ca.DM(self._column_maps()[0])
+        signal = node(x + ca.mtimes(S, d), v, z, p + ca.mtimes(P, d))
+        rows = signal.numel()
+        second = ca.jacobian(ca.jacobian(signal, d), d)  # row a rows + i: d2 s_i / dd_a dd
+        curvature = ca.horzcat(*(second[a * rows:(a + 1) * rows, :] for a in range(m)))
+        curvature = ca.substitute(curvature, d, ca.DM.zeros(m))
+        chained = ca.mtimes(ca.jacobian(node(x, v, z, p), x), Hx)  # (rows, m m), row-major
+        total = curvature + chained
+        function = ca.Function("mpc_node_hessians", [x, v, z, p, S, Hx],
+                               [ca.vec(total.T)]).map(self.n_steps + 1)
+        if self.compile is not False:  # CasADi's generated C: its VM takes ~45 ms a call
+            try:
+                function = compiled(function)
+            except KernelUnavailable:
+                if self.compile:
+                    raise
+        self._solvers["node_hessians"] = function
+        return function
+
+    def _horizon_hessians(self, z, kernel: bool | None = None) -> np.ndarray:
+        r"""``H (N+1, rows, m, m)``: :math:`\partial^2 s_k/\partial\gamma^2` of every
+        signal at the horizon's nodes, with the data set, at the free coefficients ``z``.
+
+        Through the closed loop's second-order kernel when it has one: ``propagate(...,
+        order=2)`` from the horizon's start over the kept columns, its reference the
+        horizon's at ``z``, then each node's chain rule (:meth:`_node_hessians`); else
+        (or with ``kernel=False``) :meth:`_hessian_function`. Both are exact for the RK4
+        scheme."""
+        nlp, problem, N = self.nlp(), self.problem, self.n_steps
+        system, m = problem.system, problem.columns.size
+        x0, W, V = nlp._data["nominal"]
+        W, V = W[:N], V[:N + 1]
+        rows = self._row_matrices()[0].shape[1]
+        if kernel is None:
+            kernel = system._pair_kernel() is not None
+        if not kernel:
+            H = np.array(self._hessian_function()(x0, W.T, V.T, z))
+            return H.reshape(m, N + 1, rows, m).transpose(1, 2, 0, 3)
+        stages = np.array(self._horizon_signals()[1].map(N)(W.T, z)).T
+        n_q, n_p = system.n_q, system.n_p
+        kept_p = np.zeros(n_p, dtype=bool)
+        kept_p[problem.columns[problem.columns < n_p]] = True
+        kept_q = np.zeros(n_q, dtype=bool)
+        kept_q[problem.columns[problem.columns >= n_p] - n_p] = True
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        run = system.propagate(x0[:n_q], problem.p_nominal, stages, problem.dt, N, order=2,
+                               parameters=kept_p, initial_states=kept_q, xi0=x0[n_q:])
+        gamma = np.concatenate([np.concatenate([run.Pi, run.Psi], axis=-1),
+                                np.concatenate([run.Pi_xi, run.Psi_xi], axis=-1)], axis=1)
+        S = gamma[..., problem.columns]                                # (N+1, n_x, m)
+        Hx = np.concatenate([run.state_hessian, run.xi_hessian], axis=1)  # tracked, sorted
+        X = np.concatenate([run.q, run.xi], axis=1)
+        steps = N + 1
+
+        def side_by_side(per_node):  # (steps, r, c) -> (r, steps c), as a map takes it
+            return np.concatenate(list(per_node), axis=1)
+
+        H = self._node_hessians()(
+            X.T, V.T, np.repeat(np.asarray(z, dtype=float).reshape(-1, 1), steps, axis=1),
+            np.repeat(problem.p_nominal[:, None], steps, axis=1), side_by_side(S),
+            side_by_side(Hx.reshape(steps, system.n_x, m * m)))
+        return np.array(H).T.reshape(steps, rows, m, m)
+
     def _second_order_offsets(self, z) -> np.ndarray:
         r"""The order-2 term :math:`\beta` of every row at ``t_1 .. t_N`` (grid-major)
         with the data set, at the free coefficients ``z``: the set's bound on
         :math:`\tfrac12|\Delta\gamma^T H \Delta\gamma|`
         (:meth:`Uncertainty._second_order_radius`), the offsets of the next solve."""
-        nlp, problem, N = self.nlp(), self.problem, self.n_steps
-        x0, W, V = nlp._data["nominal"]
-        W, V = W[:N], V[:N + 1]
-        m = problem.columns.size
-        H = np.array(self._hessian_function()(x0, W.T, V.T, z))
-        n_sig = self._row_matrices()[0].shape[1]
-        H = H.reshape(m, N + 1, n_sig, m).transpose(1, 2, 0, 3)
+        problem = self.problem
+        H = self._horizon_hessians(z)
         beta = problem.uncertainty._second_order_radius(H, problem.columns, None)
         E = self._row_matrices()[2]
         return (beta[1:] @ E.T).reshape(-1)
