@@ -119,37 +119,61 @@ def test_order_1_is_unchanged(system, solved):
     assert plan_1.summary()["tube_order"] == 1
 
 
-@pytest.mark.parametrize("value", [3, 0, True, 1.5, "2"])
+@pytest.mark.parametrize("value", [4, 0, True, 1.5, "2"])
 def test_a_bad_tube_order_is_named(system, value):
-    with pytest.raises(ValueError, match="tube_order must be 1 or 2"):
+    with pytest.raises(ValueError, match="tube_order must be 1, 2 or 3"):
         make(system, value)
-    with pytest.raises(ValueError, match="tube_order must be 1 or 2"):
+    with pytest.raises(ValueError, match="tube_order must be 1, 2 or 3"):
         make(system).evaluate(np.zeros(2), tube_order=value)
+
+
+def test_the_order_3_plan_holds_its_tubes_the_order_2_term_plus_the_third(system, solved):
+    """tube_order=3: the output row's tube is its order-2 tube plus third_order_radius
+    (computed here apart), the input rows' stay of order 2; the fixed point holds them,
+    and the plan gives up progress for it. An MPC refuses the order."""
+    _, _, _, plan_2 = solved
+    problem = make(system, 3)
+    plan_3 = problem.solve(robust=True)
+    assert plan_3.converged and plan_3.tube_order == 3
+    u = uncertainty()
+    exact = _exact_order_2_margins(system, plan_3.reference)
+    third = st.third_order_radius(system, u, Q0, P, plan_3.reference, DT, N_STEPS,
+                                  rows=position)[:, 0]
+    assert third.max() > 1e-5
+    exact[:, 0] -= third
+    np.testing.assert_allclose(plan_3.margins, exact, rtol=0, atol=1e-12)
+    tolerance = OFFSET_TOLERANCE * plan_3.tube_offsets.max(axis=0) + 1e-7
+    assert np.all(exact[1:] >= -tolerance)
+    assert exact[1:, 0].min() < 1e-4  # the bound is active
+    assert plan_3.cost > plan_2.cost
+    with pytest.raises(ValueError, match="tube_order 1 or 2"):
+        st.RobustMPC(problem, [], lambda q, p: q[0:1], horizon=1.0, replan_period=0.1)
 
 
 @pytest.mark.parametrize("robot", [[], ["--robot", "quadrotor"]])
 def test_the_scenario_key_is_strict(tmp_path, capsys, robot):
     """``tube_order`` in the Tilthex's and the generic robots' plan scenarios: 1 by
-    default, 1 or 2, else one line naming the file and the key (exit 2)."""
+    default, 1, 2 or 3, else one line naming the file and the key (exit 2)."""
     from sensitube.cli import main
     from sensitube.studies import PlanConfig, RobotPlanConfig
     from sensitube.studies.scenario import ScenarioError
 
     assert PlanConfig().tube_order == 1 and RobotPlanConfig().tube_order == 1
     assert PlanConfig.from_mapping({"tube_order": 2}).tube_order == 2
-    for bad in (3, 2.0, "2", True):
+    assert PlanConfig.from_mapping({"tube_order": 3}).tube_order == 3
+    for bad in (4, 2.0, "2", True):
         with pytest.raises(ScenarioError, match="key 'tube_order'"):
             PlanConfig.from_mapping({"tube_order": bad})
     scenario = tmp_path / "bad.toml"
-    scenario.write_text("tube_order = 3\n")
+    scenario.write_text("tube_order = 4\n")
     assert main(["plan", *robot, "--scenario", str(scenario), "--out", str(tmp_path / "out"),
                  "--quiet"]) == 2
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1, error
-    assert f"{scenario}: key 'tube_order': expected one of 1, 2, got 3" in error
+    assert f"{scenario}: key 'tube_order': expected one of 1, 2, 3, got 4" in error
     assert not (tmp_path / "out").exists()
-    with pytest.raises(SystemExit):  # argparse: --tube-order {1,2}
-        main(["plan", "--tube-order", "3"])
+    with pytest.raises(SystemExit):  # argparse: --tube-order {1,2,3}
+        main(["plan", "--tube-order", "4"])
 
 
 @pytest.mark.slow

@@ -7,8 +7,8 @@ plan, :class:`~sensitube.studies.plan_config.RobotPlanConfig` for any other robo
 sphere, whose defaults are its :class:`~sensitube.studies.plan_config.PlanSetting`);
 :func:`run` runs :func:`sensitube.studies.plan.run_plan` and prints the two plans side by
 side. The default flight, the uncertainty, the obstacle and the reasons for each are in
-``docs/plan.md``; ``--tube-order 2`` tightens the constraints by the order-2 tubes
-(:mod:`sensitube.planning.tube_order`).
+``docs/plan.md``; ``--tube-order 2`` (or 3) tightens the constraints by the order-2 (or
+3) tubes (:mod:`sensitube.planning.tube_order`).
 """
 
 from __future__ import annotations
@@ -25,10 +25,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add_output_options(parser, "plan")
     add_campaign_options(parser, "perturbed runs per plan and simulator (overrides the scenario)")
     add_robot_option(parser)
-    parser.add_argument("--tube-order", type=int, choices=(1, 2), default=None,
-                        help="order of the tubes that tighten the constraints: 1 (eq. 17) or "
-                             "2 (plus the second-order term; overrides the scenario's "
-                             "tube_order, default 1)")
+    parser.add_argument("--tube-order", type=int, choices=(1, 2, 3), default=None,
+                        help="order of the tubes that tighten the constraints: 1 (eq. 17), "
+                             "2 (plus the second-order term) or 3 (the outputs' also plus "
+                             "the third-order term; overrides the scenario's tube_order, "
+                             "default 1)")
 
 
 def prepare(scenario=None, overrides: dict | None = None, robot_name: str | None = None):

@@ -208,6 +208,9 @@ class RobustMPC(_HorizonRows, _InFlightSolves):
         if compile is not None and not isinstance(compile, (bool, np.bool_)):
             raise TypeError(f"compile must be True, False or None, got {compile!r}")
         self.compile = compile
+        if problem.tube_order > 2:  # its 2m order-2 propagations per period
+            raise ValueError(f"RobustMPC takes a problem of tube_order 1 or 2, got "
+                             f"{problem.tube_order}: order 3 is for offline plans")
         degree = max(ref.order, 5)
         self._hermite = _hermite_matrix(degree)
         self._basis = ref.basis()[2:]

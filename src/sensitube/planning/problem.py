@@ -70,11 +70,12 @@ class RobustTrajectoryProblem(_Transcription, _Repair):
         at most 4). 1 uses CasADi's own.
     max_repair_rounds : int, keyword-only
         Most re-solves of the fine-grid repair, or of the offsets' fixed point with
-        ``tube_order=2`` (default 4).
-    tube_order : {1, 2}, keyword-only
-        The order of the tubes that tighten the constraints: 1 (default, eq. 17) or 2
-        (plus the set's bound on the second-order term, through the offsets' fixed
-        point of :mod:`sensitube.planning.tube_order`; the NLP itself is unchanged).
+        ``tube_order`` 2 or 3 (default 4).
+    tube_order : {1, 2, 3}, keyword-only
+        The order of the tubes that tighten the constraints: 1 (default, eq. 17), 2
+        (plus the set's bound on the second-order term) or 3 (the outputs' also plus the
+        third-order term), through the offsets' fixed point of
+        :mod:`sensitube.planning.tube_order`; the NLP itself is unchanged.
     compile : bool or None, keyword-only
         Evaluate the NLP's functions and exact Jacobians with compiled tangent kernels
         (:mod:`sensitube.planning.compiled_nlp`; the same numbers to rounding, about ten
@@ -277,9 +278,9 @@ class RobustTrajectoryProblem(_Transcription, _Repair):
         else:
             solver, setup_s = self._built(robust, warm if multipliers is not None else cold)
             began = time.perf_counter()
-        repairing = robust and (self.sensitivity_stride > 1 or self.tube_order == 2
+        repairing = robust and (self.sensitivity_stride > 1 or self.tube_order >= 2
                                 or self.uncertainty.signals is not None)
-        # order 2 starts from the order-1 repair's offsets (tube_order module docstring)
+        # orders 2, 3 start from the order-1 repair's offsets (tube_order module docstring)
         offsets = (self._check_grid(guess, tube_order=1)[0] if repairing
                    else np.zeros((rows, self.n_steps)))
         counter = self._iterations(guess.size, rows * self.n_steps, rows * self.n_steps)

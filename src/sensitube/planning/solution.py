@@ -17,6 +17,7 @@ import numpy as np
 from .compiled_nlp import scaled_constraints
 from .polynomial import PolynomialReference
 from .tube_order import check_tube_order, propagation_options
+from ..core.third_order import third_order_terms
 from ..core.trajectory import Trajectory, output_sensitivity
 
 __all__ = ["DEFAULT_OPTIONS", "WARM_SCREEN_SLACK", "WARM_START_OPTIONS", "Plan",
@@ -261,11 +262,25 @@ class _Repair:
             return dict(system=self.system, trajectory=trajectory, **output)
         return dict(system=self.system)
 
+    def _third_order_terms(self, reference) -> list[np.ndarray]:
+        """The third-order term ``(N+1, rows)`` of each output constraint's tube along
+        ``reference`` (:func:`~sensitube.core.third_order.third_order_terms`, one set
+        of 2m order-2 propagations for them all)."""
+        rows = {str(index): constraint.function for index, constraint in
+                enumerate(self._outputs)}
+        if not rows:
+            return []
+        terms = third_order_terms(self.system, {"tubes": self.uncertainty}, self.q0,
+                                  self.p_nominal, reference, self.dt, self.n_steps, rows)
+        return [terms[("tubes", name)] for name in rows]
+
     def evaluate(self, reference, *, tube_order: int | None = None) -> dict:
         """Propagate ``reference`` (a PolynomialReference or free coefficients) and evaluate
         every constraint with the exact tubes of eq. (17), or of order 2 (first-order
         radius plus the set's bound on the second-order term, ``propagate(order=2)``)
-        with ``tube_order=2`` (default: the problem's ``tube_order``): the fields
+        with ``tube_order=2``, or with ``tube_order=3`` the output rows' also plus their
+        third-order term (:meth:`_third_order_terms`; default: the problem's
+        ``tube_order``): the fields
         ``cost``, ``trajectory``, ``outputs``, ``output_tubes``, ``input_tubes``,
         ``margins``, ``nominal_margins`` and ``row_names`` of a :class:`Plan`."""
         order = self.tube_order if tube_order is None else check_tube_order(tube_order)
@@ -274,16 +289,21 @@ class _Repair:
         system, N = self.system, self.n_steps
         trajectory = system.propagate(self.q0, self.p_nominal, reference, self.dt, N,
                                       **propagation_options(self.columns, system.n_p, order))
+        third = self._third_order_terms(reference) if order == 3 else None
         outputs, tubes, tight, loose = [], [], [], []
-        for constraint in self._outputs:
+        for index, constraint in enumerate(self._outputs):
             output = output_sensitivity(trajectory, constraint.function)
-            alpha = self.uncertainty.output_tubes(output, order=order, **self._signal_arguments(
-                trajectory, output_function=constraint.function))
+            alpha = self.uncertainty.output_tubes(output, order=min(order, 2),
+                                                  **self._signal_arguments(
+                                                      trajectory,
+                                                      output_function=constraint.function))
+            if third is not None:
+                alpha = alpha + third[index]
             outputs.append(output.y)
             tubes.append(alpha)
             tight += constraint.bounds.slacks(output.y.T, alpha.T)
             loose += constraint.bounds.slacks(output.y.T, np.zeros_like(alpha.T))
-        input_tubes = self.uncertainty.input_tubes(trajectory, order=order,
+        input_tubes = self.uncertainty.input_tubes(trajectory, order=min(order, 2),
                                                    **self._signal_arguments(trajectory))
         if self._inputs is not None:
             tight += self._inputs.slacks(trajectory.u.T, input_tubes.T)

@@ -19,6 +19,15 @@ row's signal (output or input), exact for the RK4 scheme
 (:meth:`~sensitube.ClosedLoopSystem.propagate` with ``order=2``, over the columns of γ
 with a non-zero bound only).
 
+Order 3
+-------
+``tube_order=3`` adds to each output row's order-2 tube the bound on its third-order
+term, :func:`~sensitube.core.third_order.third_order_terms` (docs/second_order.md, "What
+is still neglected"), for closed loops whose nonlinear worst case exceeds the order-2
+tube (``sensitube validate --adversarial`` tells). The input rows keep their order-2
+tubes, as in ``validate --tube-order 3``. It costs 2m order-2 propagations per
+evaluation, so per round of the fixed point below, which is the same for both orders.
+
 The fixed point
 ---------------
 The NLP keeps its first-order radii :math:`\hat\alpha(c)` (the compiled or CasADi
@@ -90,7 +99,7 @@ __all__ = ["OFFSET_TOLERANCE", "TUBE_ORDERS", "check_tube_order", "next_offsets"
            "offset_change", "propagation_options"]
 
 #: The tube orders a plan may use.
-TUBE_ORDERS = (1, 2)
+TUBE_ORDERS = (1, 2, 3)
 
 #: The order-2 fixed point stops when :func:`offset_change` is at most this: each row's
 #: offsets moved by at most this fraction of the row's largest offset (or its epsilon),
@@ -101,9 +110,9 @@ OFFSET_TOLERANCE = 1e-3
 
 
 def check_tube_order(value) -> int:
-    """``value`` as a tube order (1 or 2), else a ``ValueError`` naming ``tube_order``."""
+    """``value`` as a tube order (1, 2 or 3), else a ``ValueError`` naming ``tube_order``."""
     if isinstance(value, (bool, np.bool_)) or value not in TUBE_ORDERS:
-        raise ValueError(f"tube_order must be 1 or 2, got {value!r}")
+        raise ValueError(f"tube_order must be 1, 2 or 3, got {value!r}")
     return int(value)
 
 
@@ -111,8 +120,8 @@ def propagation_options(columns: np.ndarray, n_p: int, order: int) -> dict:
     """The keywords of :meth:`~sensitube.ClosedLoopSystem.propagate` for tubes of
     ``order`` over the γ ``columns`` with a non-zero bound: none for order 1 (all
     first-order sensitivities, as before), ``order=2`` with those columns tracked for
-    order 2 (the others are structural zeros in every tube, and the second-order
-    propagation costs ``1 + m`` times the states for ``m`` tracked columns)."""
+    orders 2 and 3 (the others are structural zeros in every tube; the cost grows with
+    the pairs of tracked columns)."""
     if order == 1:
         return {}
     return dict(order=2, parameters=columns[columns < n_p],
@@ -136,8 +145,8 @@ def next_offsets(order: int, offsets: np.ndarray, shortfall: np.ndarray, short: 
     ``shortfall`` is :math:`T(c)` at the solution and ``short`` whether a grid slack with
     the full tubes falls below :math:`-\\varepsilon/10`
     (:meth:`RobustTrajectoryProblem._check_grid`). Order 1 (the fine-grid repair):
-    ``max(offsets, shortfall)``, done when not ``short``. Order 2 (the fixed point of the
-    module docstring): ``shortfall``, done when :func:`offset_change` is at most
+    ``max(offsets, shortfall)``, done when not ``short``. Orders 2 and 3 (the fixed point
+    of the module docstring): ``shortfall``, done when :func:`offset_change` is at most
     :data:`OFFSET_TOLERANCE`."""
     if order == 1:
         raised = np.maximum(offsets, shortfall)

@@ -329,9 +329,10 @@ def _energy_study(config: PlanConfig, robot, out, execution: ExecutionOptions,
 def plan_views(evaluations: dict, uncertainty: Uncertainty, tube_order: int = 1,
                robot=None) -> dict:
     """Per plan (``"robust plan"``, ``"nominal plan"``): the position's path, its per-axis
-    tube (the robust plan's, of ``tube_order``: its evaluation's trajectory must have the
-    second-order sensitivities for 2) and the body points along its evaluation on the
-    verification grid (the 3-D view of the demo report); ``robot`` the flying robot
+    tube (the robust plan's, of ``tube_order`` but at most 2: its evaluation's trajectory
+    must have the second-order sensitivities; the third-order term of ``tube_order=3``
+    is in the distances' tubes, not drawn here) and the body points along its evaluation
+    on the verification grid (the 3-D view of the demo report); ``robot`` the flying robot
     (default: the registry's default robot), whose position is three state rows."""
     robot = default_robot() if robot is None else robot
     rows = robot.position_rows
@@ -341,7 +342,7 @@ def plan_views(evaluations: dict, uncertainty: Uncertainty, tube_order: int = 1,
         q = trajectory.q
         views[f"{name} plan"] = {
             "position": q[:, rows],
-            "tube": (uncertainty.state_tubes(trajectory, order=tube_order)[:, rows]
+            "tube": (uncertainty.state_tubes(trajectory, order=min(tube_order, 2))[:, rows]
                      if name == "robust" else None),
             "propellers": np.stack([robot.body_points(state) for state in q]),
         }

@@ -123,8 +123,9 @@ class PlanConfig(StudyConfig):
     batch_size: int = setting(250, minimum=1, help="simulations per compiled call")
     by_set: bool = setting(False, help="also plan with a superquadric tube, and evaluate the "
                                        "bounded-signal residual tube")
-    tube_order: int = setting(1, choices=(1, 2), help="order of the tubes that tighten the "
-                              "constraints: 1 (eq. 17) or 2 (plus the second-order term)")
+    tube_order: int = setting(1, choices=(1, 2, 3), help="order of the tubes that tighten "
+                              "the constraints: 1 (eq. 17), 2 (plus the second-order term) "
+                              "or 3 (the outputs' also plus the third-order term)")
     start: tuple[float, ...] = setting([0.0, 0.0, 1.5, 0.0, 0.0, 0.0], length=6, help=_POSE_HELP)
     goal: tuple[float, ...] = setting([2.5, 0.0, 1.5, 0.0, 0.0, 0.4], length=6, help=_POSE_HELP)
     propeller_radius: float = setting(0.1524, minimum=0.0, exclusive=True,
@@ -323,8 +324,9 @@ class RobotPlanConfig(StudyConfig):
     obstacle: RobotObstacleConfig = table(RobotObstacleConfig)
     uncertainty: RobotUncertaintyConfig = table(RobotUncertaintyConfig)
     solver: SolverConfig = table(SolverConfig)
-    tube_order: int = setting(1, choices=(1, 2), help="order of the tubes that tighten the "
-                              "constraints: 1 (eq. 17) or 2 (plus the second-order term)")
+    tube_order: int = setting(1, choices=(1, 2, 3), help="order of the tubes that tighten "
+                              "the constraints: 1 (eq. 17), 2 (plus the second-order term) "
+                              "or 3 (the outputs' also plus the third-order term)")
     verification_dt: float | None = setting(
         None, minimum=0.0, exclusive=True,
         help="the second (fine) time grid (s): both plans re-evaluated with their tubes and "
