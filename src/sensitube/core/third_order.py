@@ -38,6 +38,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .._engine.pairs import pair_layout
 from .adversarial import controller_held_system
 from .system import ClosedLoopSystem
 from .trajectory import Trajectory, output_sensitivity
@@ -60,6 +61,16 @@ def _rows_hessian(trajectory: Trajectory, rows, n_p: int) -> np.ndarray:
     if rows == "input":
         return trajectory.input_hessian
     return output_sensitivity(trajectory, lambda q, p: rows(q, p[:n_p])).hessian
+
+
+def _second_order_bound(uncertainty: Uncertainty, H: np.ndarray, packed: np.ndarray,
+                        columns: np.ndarray) -> np.ndarray:
+    """The set's bound on ½|δᵀHδ| per row: from the upper triangles ``packed`` of ``H``
+    through :meth:`Uncertainty._packed_second_order_radius` (ρ in C, from above) when
+    the set takes all of ``columns``, else from ``H`` itself."""
+    if uncertainty._second_order_set(columns)[1] is None:
+        return uncertainty._packed_second_order_radius(packed, columns, packed.shape[-2])
+    return uncertainty._second_order_radius(H, columns, None)
 
 
 def third_order_radius(system: ClosedLoopSystem, uncertainty: Uncertainty, q0, p, reference,
@@ -115,6 +126,7 @@ def third_order_terms(system: ClosedLoopSystem, uncertainties: dict, q0, p, refe
     held = controller_held_system(system)
     stages = system.reference_stages(reference, dt, n_steps)
     semi_axes = first.semi_axes[columns]
+    upper = pair_layout(columns.size)
     K = {}  # (set, rows) -> (N+1, n_rows, m)
     for j, (column, a) in enumerate(zip(columns, semi_axes)):
         step = np.zeros(n_p + system.n_q)
@@ -126,10 +138,13 @@ def third_order_terms(system: ClosedLoopSystem, uncertainties: dict, q0, p, refe
         differences = {name: 0.5 * (_rows_hessian(ends[0], kind, n_p)
                                     - _rows_hessian(ends[1], kind, n_p))
                        for name, kind in rows.items() if any(n == name for _, n in pairs)}
+        packed = {name: np.ascontiguousarray(value[..., upper[0], upper[1]])
+                  for name, value in differences.items()}
         for key, name in pairs:
             if column >= n_p and not sets[key].include_initial_state:
                 continue  # a set of the parameters alone: its support leaves the column out
-            bound = 2.0 * sets[key]._second_order_radius(differences[name], columns, None)
+            bound = 2.0 * _second_order_bound(sets[key], differences[name], packed[name],
+                                              columns)
             K.setdefault((key, name), np.zeros(bound.shape + (columns.size,)))[..., j] = bound
     terms = {}
     nominal = None
