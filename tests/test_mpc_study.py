@@ -142,7 +142,7 @@ def test_scenario_keys_are_strict(tmp_path, capsys):
 
 
 def test_a_dask_cluster_flies_the_same_runs(result):
-    """--scheduler: the runs go to the workers in batches (each worker thread builds its
+    """--scheduler: the runs go to the workers in batches (each task builds its
     own MPCs) and come back as in-process."""
     distributed = pytest.importorskip("distributed")
     from sensitube.studies.mpc import _campaign
@@ -152,7 +152,8 @@ def test_a_dask_cluster_flies_the_same_runs(result):
     d_p, d_q0 = sample_deviations(setup.uncertainty, np.random.default_rng(result.config.seed),
                                   2)
     d_p = d_p[:, :setup.p_robot.size]
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+    # worker processes, as docs/mpc.md asks: the tasks of one process take turns
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   protocol="tcp://", host="127.0.0.1",
                                   dashboard_address=None) as cluster:
         flights = _campaign(setup, "robust", d_q0, d_p, scheduler=cluster.scheduler_address)

@@ -37,6 +37,7 @@ come back as in-process.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass
 
@@ -311,15 +312,23 @@ def fly(setup: MPCSetup, name: str, index: int, d_q0: np.ndarray, d_p: np.ndarra
         reference=state.reference if keep else None)
 
 
+#: One MPC task at a time in a process: CasADi builds one graph at a time, and IPOPT's
+#: MUMPS is not thread-safe (two threads of one dask worker crashed the process). A
+#: cluster's parallelism for this study is its worker processes.
+_ONE_TASK = threading.Lock()
+
+
 def fly_rows(setup, q0, p, p_controller, variant, dt, n_steps, offset):
     """A dask task: the runs ``offset ..`` (rows of ``q0`` the initial-state deviations,
     of ``p`` the plant-parameter deviations) flown by the MPC ``variant[0]`` (1: robust,
     0: nominal); the signature of :func:`sensitube.core._distributed.iterate_batches`'
-    ``run_batch`` (``p_controller``, ``dt`` and ``n_steps`` unused)."""
+    ``run_batch`` (``p_controller``, ``dt`` and ``n_steps`` unused). The tasks of one
+    process run one at a time (:data:`_ONE_TASK`)."""
     name = "robust" if float(np.asarray(variant).reshape(-1)[0]) > 0.5 else "nominal"
-    setup = setup if isinstance(setup, MPCSetup) else _setup(setup)
-    return [fly(setup, name, offset + i, q0[i], p[i], keep=offset + i < KEPT_FLIGHTS)
-            for i in range(len(q0))]
+    with _ONE_TASK:
+        setup = setup if isinstance(setup, MPCSetup) else _setup(setup)
+        return [fly(setup, name, offset + i, q0[i], p[i], keep=offset + i < KEPT_FLIGHTS)
+                for i in range(len(q0))]
 
 
 def _campaign(setup: MPCSetup, name: str, d_q0, d_p, scheduler=None,
