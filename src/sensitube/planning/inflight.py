@@ -223,6 +223,13 @@ class _InFlightSolves:
         full[:n_q, n_p:] = np.eye(n_q)
         return P, full[:, problem.columns]
 
+    def _stage_references(self) -> ca.Function:
+        """``(W, z) -> R``: the stage references ``(3 n_r, N)`` of the horizon's steps
+        from their data (:meth:`_horizon_signals`, mapped over the steps)."""
+        if "stage_references" not in self._solvers:
+            self._solvers["stage_references"] = self._horizon_signals()[1].map(self.n_steps)
+        return self._solvers["stage_references"]
+
     def _node_hessians(self) -> ca.Function:
         r"""``(x, v, z, p, S, H_x) -> H_s``: a node's signal Hessians
         :math:`s_x H_x + [S; P]^T \nabla^2 s\, [S; P]` (``H_s`` and ``H_x`` flattened,
@@ -276,7 +283,7 @@ class _InFlightSolves:
         if not kernel:
             H = np.array(self._hessian_function()(x0, W.T, V.T, z))
             return H.reshape(m, N + 1, rows, m).transpose(1, 2, 0, 3)
-        stages = np.array(self._horizon_signals()[1].map(N)(W.T, z)).T
+        stages = self._stage_references()(W.T, z).full().T
         n_q, n_p = system.n_q, system.n_p
         kept_p = np.zeros(n_p, dtype=bool)
         kept_p[problem.columns[problem.columns < n_p]] = True
@@ -299,7 +306,7 @@ class _InFlightSolves:
             X.T, V.T, np.repeat(np.asarray(z, dtype=float).reshape(-1, 1), steps, axis=1),
             np.repeat(problem.p_nominal[:, None], steps, axis=1), side_by_side(S),
             side_by_side(Hx.reshape(steps, system.n_x, m * m)))
-        return np.array(H).T.reshape(steps, rows, m, m)
+        return H.full().T.reshape(steps, rows, m, m)
 
     def _second_order_offsets(self, z) -> np.ndarray:
         r"""The order-2 term :math:`\beta` of every row at ``t_1 .. t_N`` (grid-major)
