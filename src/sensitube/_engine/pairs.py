@@ -412,21 +412,26 @@ class _Emitter:
         lines.append(f"const double {name} = {expression};")
         return name
 
+    def _slot(self, name: str, lines: list[str]) -> int:
+        """The slot of ``cf`` that the first pass sets to its double ``name`` (stored by
+        ``lines`` the first time)."""
+        if name not in self.coefficients:
+            self.coefficients[name] = len(self.coefficients)
+            lines.append(f"cf[{self.coefficients[name]}] = {name};")
+        return self.coefficients[name]
+
     def _stored(self, name: str, lines: list[str]) -> str:
         """``cf[slot]``, the later passes' reading of the first pass's double ``name``."""
         if name in ("1.0", "-1.0"):
             return name
-        if name not in self.coefficients:
-            self.coefficients[name] = len(self.coefficients)
-            lines.append(f"cf[{self.coefficients[name]}] = {name};")
-        return f"cf[{self.coefficients[name]}]"
+        return f"cf[{self._slot(name, lines)}]"
 
     def _weight(self, name: str, lines: list[str]) -> tuple[float, int | None]:
         """``(sign, slot)``: the coefficient ``name`` as a factor of the second pass,
         ``cf[slot]`` (``None``: 1) times the sign."""
         if name in ("1.0", "-1.0"):
             return (1.0 if name == "1.0" else -1.0), None
-        return 1.0, int(self._stored(name, lines)[3:-1])
+        return 1.0, self._slot(name, lines)
 
     def _second_pass(self, local: list) -> None:
         """The second pass's statements from each value's terms ``local[k]`` (``None``:

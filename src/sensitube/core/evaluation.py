@@ -249,6 +249,8 @@ class Evaluation:
         radii = np.empty((batch, steps, n_q + n_u))  # state rows, then input rows
         state, inputs = radii[..., :n_q], radii[..., n_q:]
 
+        columns = np.concatenate([columns_p, self.n_p + columns_q])  # gamma's, tracked
+
         def through_propagate(b):
             if order == 2 and kernel is None:  # CasADi's second order, unpacked
                 trajectory = self._propagate_second_order(X0[b], P[b], stages[b], dt, n_steps,
@@ -258,7 +260,6 @@ class Evaluation:
             elif order == 2:  # packed from the pair kernel, bounded in C
                 trajectory, (PX, PU) = self._propagate_second_order(
                     X0[b], P[b], stages[b], dt, n_steps, columns_p, columns_q, parts, True)
-                columns = np.concatenate([columns_p, self.n_p + columns_q])
                 split = dict(submit=pool().submit, parts=parts)
                 state[b] = uncertainty.state_tubes(trajectory) + \
                     uncertainty._packed_second_order_radius(PX, columns, n_q, **split)

@@ -16,6 +16,7 @@ from .._engine.kernels import compiled
 from .compiled_nlp import nlp_functions
 from .horizon_nlp import _held_functions
 from .problem import DEFAULT_OPTIONS, WARM_START_OPTIONS
+from .tube_order import propagation_options
 
 __all__ = ["FIRST_OPTIONS", "RTI_OPTIONS"]
 
@@ -284,14 +285,10 @@ class _InFlightSolves:
             H = np.array(self._hessian_function()(x0, W.T, V.T, z))
             return H.reshape(m, N + 1, rows, m).transpose(1, 2, 0, 3)
         stages = self._stage_references()(W.T, z).full().T
-        n_q, n_p = system.n_q, system.n_p
-        kept_p = np.zeros(n_p, dtype=bool)
-        kept_p[problem.columns[problem.columns < n_p]] = True
-        kept_q = np.zeros(n_q, dtype=bool)
-        kept_q[problem.columns[problem.columns >= n_p] - n_p] = True
+        n_q = system.n_q
         x0 = np.asarray(x0, dtype=float).reshape(-1)
-        run = system.propagate(x0[:n_q], problem.p_nominal, stages, problem.dt, N, order=2,
-                               parameters=kept_p, initial_states=kept_q, xi0=x0[n_q:])
+        run = system.propagate(x0[:n_q], problem.p_nominal, stages, problem.dt, N, xi0=x0[n_q:],
+                               **propagation_options(problem.columns, system.n_p, 2))
         gamma = np.concatenate([np.concatenate([run.Pi, run.Psi], axis=-1),
                                 np.concatenate([run.Pi_xi, run.Psi_xi], axis=-1)], axis=1)
         S = gamma[..., problem.columns]                                # (N+1, n_x, m)
